@@ -1,0 +1,5 @@
+//! One module per subcommand: argument structs (clap, with env-var twins) and a `run` function that
+//! calls the library crates and prints.
+
+pub(crate) mod dataset;
+pub(crate) mod demo;

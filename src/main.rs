@@ -1,0 +1,54 @@
+//! `squeezepose`: the command-line interface of squeezepose, GNSS-free 6-DoF camera localization.
+//!
+//! Run `squeezepose --help` for the subcommands. This binary only parses arguments and prints; the work
+//! lives in the library crates (`crates/*`) and services (`services/*`).
+
+mod cli;
+
+use clap::{Parser, Subcommand};
+
+/// GNSS-free 6-DoF camera localization: train SqueezePoseNet per environment, render augmentation
+/// views from a textured mesh, and serve poses over HTTP and gRPC.
+#[derive(Debug, Parser)]
+#[command(name = "squeezepose", version, about, long_about = None)]
+struct Cli {
+    /// Log filter (tracing `EnvFilter` syntax), e.g. `info` or `squeezepose=debug`.
+    #[arg(long, global = true, env = "SQUEEZEPOSE_LOG", default_value = "warn")]
+    log: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the paper's experiment end to end on a generated environment.
+    Demo(cli::demo::DemoArgs),
+    /// Inspect and convert posed-image datasets (COLMAP, Cambridge, 7-Scenes).
+    #[command(subcommand)]
+    Dataset(cli::dataset::DatasetCommand),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    init_tracing(&cli.log);
+    let result = match cli.command {
+        Command::Demo(args) => cli::demo::run(args),
+        Command::Dataset(cmd) => cli::dataset::run(cmd),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn init_tracing(filter: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_new(filter)
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+}
