@@ -1,0 +1,249 @@
+//! Posed-image datasets, the way users bring them: COLMAP text models, Cambridge Landmarks
+//! `dataset_*.txt` files and 7-Scenes sequences, read into one [`Dataset`] in squeezepose's pose
+//! convention (camera-to-world, see `squeezepose_geom`), and written back out.
+//!
+//! [`load`] detects the format of a path ([`detect`]), parses it, validates every row and resolves
+//! every image file. Bad rows are collected with their file and line; by default any bad row fails the
+//! whole load (nothing is imported), with [`LoadOptions::skip_bad`] they are dropped and listed in
+//! [`Dataset::skipped`].
+
+pub mod cambridge;
+pub mod colmap;
+mod detect;
+mod error;
+pub mod seven_scenes;
+
+use std::collections::{BTreeMap, HashSet};
+use std::path::{Path, PathBuf};
+
+use squeezepose_geom::{Camera, Pose};
+
+pub use detect::{Format, detect};
+pub use error::{BadRow, DatasetError};
+
+/// Quaternions whose norm is off by more than this are rejected; within it they are renormalized
+/// with a warning.
+pub const QUATERNION_TOLERANCE: f64 = 1e-3;
+
+/// One image with its pose.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PosedImage {
+    /// The image's name as the dataset spells it (a relative path, kept on conversion).
+    pub name: String,
+    /// Key into [`Dataset::cameras`].
+    pub camera_id: u32,
+    /// Camera-to-world pose.
+    pub pose: Pose,
+    /// The resolved image file (absolute or relative to the working directory); `None` when the
+    /// load did not look for image files.
+    pub path: Option<PathBuf>,
+}
+
+/// A set of posed images and the cameras that took them.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Dataset {
+    /// Cameras by id. Empty when the source had no intrinsics (a Cambridge file alone).
+    pub cameras: BTreeMap<u32, Camera>,
+    /// Images in file order.
+    pub images: Vec<PosedImage>,
+    /// Rows dropped by [`LoadOptions::skip_bad`].
+    pub skipped: Vec<BadRow>,
+    /// Non-fatal findings (renormalized quaternions, assumed intrinsics).
+    pub warnings: Vec<String>,
+}
+
+/// How to load a dataset.
+#[derive(Clone, Debug)]
+pub struct LoadOptions {
+    /// Intrinsics to use instead of (or for lack of) the dataset's own.
+    pub camera: Option<Camera>,
+    /// Drop bad rows (listed in [`Dataset::skipped`]) instead of failing.
+    pub skip_bad: bool,
+    /// Resolve every image file and treat a missing one as a bad row.
+    pub require_images: bool,
+    /// An extra folder to look for images in (tried first).
+    pub image_root: Option<PathBuf>,
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        Self {
+            camera: None,
+            skip_bad: false,
+            require_images: true,
+            image_root: None,
+        }
+    }
+}
+
+impl Dataset {
+    /// The camera of an image, if the dataset has intrinsics for it.
+    pub fn camera_of(&self, image: &PosedImage) -> Option<&Camera> {
+        self.cameras.get(&image.camera_id)
+    }
+
+    /// Number of images.
+    pub fn len(&self) -> usize {
+        self.images.len()
+    }
+
+    /// Whether the dataset has no images.
+    pub fn is_empty(&self) -> bool {
+        self.images.is_empty()
+    }
+}
+
+/// Loads the dataset at `path`, detecting its format.
+pub fn load(path: &Path, opts: &LoadOptions) -> Result<Dataset, DatasetError> {
+    match detect(path)? {
+        (Format::Colmap, dir) => colmap::read(&dir, opts),
+        (Format::Cambridge, file) => cambridge::read(&file, opts),
+        (Format::SevenScenes, dir) => seven_scenes::read(&dir, opts),
+    }
+}
+
+/// Collects bad rows while parsing and applies the skip-or-fail policy at the end.
+#[derive(Debug, Default)]
+pub(crate) struct RowCheck {
+    bad: Vec<BadRow>,
+    names: HashSet<String>,
+}
+
+impl RowCheck {
+    pub(crate) fn bad(&mut self, file: &Path, line: usize, message: impl Into<String>) {
+        self.bad.push(BadRow {
+            file: file.to_path_buf(),
+            line,
+            message: message.into(),
+        });
+    }
+
+    /// Records a name; false (and a bad row) when it was seen before.
+    pub(crate) fn unique_name(&mut self, file: &Path, line: usize, name: &str) -> bool {
+        if self.names.insert(name.to_string()) {
+            true
+        } else {
+            self.bad(file, line, format!("duplicate image name {name:?}"));
+            false
+        }
+    }
+
+    pub(crate) fn finish(
+        self,
+        mut dataset: Dataset,
+        opts: &LoadOptions,
+    ) -> Result<Dataset, DatasetError> {
+        if self.bad.is_empty() {
+            return Ok(dataset);
+        }
+        if opts.skip_bad {
+            for row in &self.bad {
+                tracing::warn!(file = %row.file.display(), line = row.line, "skipped bad row: {}", row.message);
+            }
+            dataset.skipped = self.bad;
+            Ok(dataset)
+        } else {
+            Err(DatasetError::BadRows(self.bad))
+        }
+    }
+}
+
+/// Where to look for an image named `name` of a dataset whose poses file is in `dir`: the extra root,
+/// beside the model, under `images/`, and, for COLMAP's `sparse/0` layout, under `../images` and
+/// `../../images`.
+pub(crate) fn resolve_image(dir: &Path, name: &str, opts: &LoadOptions) -> Option<PathBuf> {
+    let mut candidates = Vec::new();
+    if let Some(root) = &opts.image_root {
+        candidates.push(root.join(name));
+    }
+    candidates.push(dir.join(name));
+    candidates.push(dir.join("images").join(name));
+    candidates.push(dir.join("..").join("images").join(name));
+    candidates.push(dir.join("..").join("..").join("images").join(name));
+    candidates.into_iter().find(|p| p.is_file())
+}
+
+/// Whether an image name is a safe relative path (no `..`, not absolute), so writing it under an
+/// output folder stays inside that folder.
+pub fn is_safe_relative_name(name: &str) -> bool {
+    let p = Path::new(name);
+    !name.is_empty()
+        && !p.is_absolute()
+        && !name.starts_with('\\')
+        && p.components()
+            .all(|c| matches!(c, std::path::Component::Normal(_)))
+}
+
+/// Parses whitespace-separated floats, naming the field that failed.
+pub(crate) fn parse_floats(tokens: &[&str], fields: &[&str]) -> Result<Vec<f64>, String> {
+    tokens
+        .iter()
+        .zip(fields)
+        .map(|(t, f)| match t.parse::<f64>() {
+            Ok(v) if v.is_finite() => Ok(v),
+            Ok(_) => Err(format!("{f} is not finite ({t})")),
+            Err(_) => Err(format!("{f} is not a number ({t:?})")),
+        })
+        .collect()
+}
+
+/// Copies (hard-linking where possible) every image of `dataset` under `out_dir`, keeping names.
+pub fn copy_images(dataset: &Dataset, out_dir: &Path) -> Result<(), DatasetError> {
+    for image in &dataset.images {
+        let Some(src) = &image.path else {
+            return Err(DatasetError::Invalid {
+                path: out_dir.to_path_buf(),
+                message: format!("image {:?} has no resolved file to copy", image.name),
+            });
+        };
+        if !is_safe_relative_name(&image.name) {
+            return Err(DatasetError::Invalid {
+                path: src.clone(),
+                message: format!("image name {:?} would escape the output folder", image.name),
+            });
+        }
+        let dst = out_dir.join(&image.name);
+        if let Some(parent) = dst.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| DatasetError::io(parent, e))?;
+        }
+        if dst.exists() {
+            std::fs::remove_file(&dst).map_err(|e| DatasetError::io(&dst, e))?;
+        }
+        if std::fs::hard_link(src, &dst).is_err() {
+            std::fs::copy(src, &dst).map_err(|e| DatasetError::io(&dst, e))?;
+        }
+    }
+    Ok(())
+}
+
+/// Writes `contents` to `path` atomically (a temporary file beside it, then a rename), so a failed
+/// write never leaves a half-written model.
+pub(crate) fn write_atomic(path: &Path, contents: &str) -> Result<(), DatasetError> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| DatasetError::io(dir, e))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp{}",
+        path.file_name().and_then(|n| n.to_str()).unwrap_or("out"),
+        std::process::id()
+    ));
+    std::fs::write(&tmp, contents).map_err(|e| DatasetError::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| DatasetError::io(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn safe_names() {
+        assert!(is_safe_relative_name("a.png"));
+        assert!(is_safe_relative_name("seq1/frame00001.png"));
+        assert!(!is_safe_relative_name("../a.png"));
+        assert!(!is_safe_relative_name("/etc/passwd"));
+        assert!(!is_safe_relative_name("a/../../b.png"));
+        assert!(!is_safe_relative_name(""));
+    }
+}
