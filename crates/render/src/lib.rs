@@ -1,0 +1,1 @@
+//! Rendering augmentation (being written).
