@@ -1,0 +1,252 @@
+//! Posed images of an environment: split, source, pose, camera and the blob holding the pixels.
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use sqlx::Row;
+use sqlx::any::AnyRow;
+
+use crate::db::Store;
+use crate::error::{Error, Result};
+use crate::util::{is_unique_violation, json, json_opt, json_text};
+
+/// Which split an image belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    /// Training.
+    Train,
+    /// Validation (early stopping).
+    Val,
+    /// Test (evaluation only; never rendered images).
+    Test,
+}
+
+/// Where an image came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Source {
+    /// A real photograph.
+    Real,
+    /// Rendered from the environment's scene (augmentation).
+    Rendered,
+}
+
+macro_rules! text_enum {
+    ($t:ty, $what:literal, $($v:ident => $s:literal),+) => {
+        impl $t {
+            /// The stored name.
+            pub fn as_str(self) -> &'static str {
+                match self { $(Self::$v => $s),+ }
+            }
+        }
+        impl ::std::fmt::Display for $t {
+            fn fmt(&self, f: &mut ::std::fmt::Formatter<'_>) -> ::std::fmt::Result {
+                f.write_str(self.as_str())
+            }
+        }
+        impl ::std::str::FromStr for $t {
+            type Err = Error;
+            fn from_str(s: &str) -> Result<Self> {
+                match s {
+                    $($s => Ok(Self::$v),)+
+                    other => Err(Error::UnknownValue { what: $what, value: other.to_owned() }),
+                }
+            }
+        }
+    };
+}
+pub(crate) use text_enum;
+
+text_enum!(Split, "split", Train => "train", Val => "val", Test => "test");
+text_enum!(Source, "image source", Real => "real", Rendered => "rendered");
+
+/// A new image.
+#[derive(Debug, Clone)]
+pub struct NewImage {
+    /// Its environment.
+    pub environment_id: i64,
+    /// Unique within the environment (e.g. the dataset's relative path, or `render/<job>/<n>.png`).
+    pub name: String,
+    /// Its split.
+    pub split: Split,
+    /// Real or rendered.
+    pub source: Source,
+    /// The camera-to-world pose (DESIGN §3 JSON).
+    pub pose: Value,
+    /// Intrinsics, when they differ from the environment's.
+    pub camera: Option<Value>,
+    /// The blob holding the encoded image.
+    pub blob_key: String,
+    /// The render job that produced it.
+    pub produced_by_job: Option<i64>,
+}
+
+/// An image as stored.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Image {
+    /// Its id.
+    pub id: i64,
+    /// Its environment.
+    pub environment_id: i64,
+    /// Unique within the environment.
+    pub name: String,
+    /// Its split.
+    pub split: Split,
+    /// Real or rendered.
+    pub source: Source,
+    /// Camera-to-world pose.
+    pub pose: Value,
+    /// Intrinsics override.
+    pub camera: Option<Value>,
+    /// The blob with the pixels.
+    pub blob_key: String,
+    /// The render job that produced it.
+    pub produced_by_job: Option<i64>,
+    /// Creation time (epoch ms).
+    pub created_at: i64,
+}
+
+/// A filter for [`Images::list`].
+#[derive(Debug, Clone, Default)]
+pub struct ImageFilter {
+    /// Only this split.
+    pub split: Option<Split>,
+    /// Only this source.
+    pub source: Option<Source>,
+    /// Only ids above this (pagination, ascending).
+    pub after_id: Option<i64>,
+    /// At most this many (default 1000, at most 10000).
+    pub limit: Option<u32>,
+}
+
+const COLUMNS: &str = "id, environment_id, name, split, source, pose, camera, blob_key, produced_by_job, created_at";
+
+fn from_row(row: &AnyRow) -> Result<Image> {
+    Ok(Image {
+        id: row.try_get("id")?,
+        environment_id: row.try_get("environment_id")?,
+        name: row.try_get("name")?,
+        split: row.try_get::<String, _>("split")?.parse()?,
+        source: row.try_get::<String, _>("source")?.parse()?,
+        pose: json(row, "pose")?,
+        camera: json_opt(row, "camera")?,
+        blob_key: row.try_get("blob_key")?,
+        produced_by_job: row.try_get("produced_by_job")?,
+        created_at: row.try_get("created_at")?,
+    })
+}
+
+/// The images repository; get it with [`Store::images`].
+#[derive(Debug, Clone, Copy)]
+pub struct Images<'a> {
+    store: &'a Store,
+}
+
+impl Store {
+    /// The images repository.
+    pub fn images(&self) -> Images<'_> {
+        Images { store: self }
+    }
+}
+
+impl Images<'_> {
+    /// Adds an image; [`Error::AlreadyExists`] when the name is taken in the environment.
+    /// Rendered images never enter the test split ([`Error::InvalidArgument`]).
+    pub async fn create(&self, new: &NewImage) -> Result<Image> {
+        self.insert(new, false).await?.ok_or_else(|| Error::AlreadyExists { what: "image", value: new.name.clone() })
+    }
+
+    /// Adds an image, or returns the one already stored under that name: the idempotent form
+    /// for job effects.
+    pub async fn create_or_get(&self, new: &NewImage) -> Result<Image> {
+        match self.insert(new, true).await? {
+            Some(img) => Ok(img),
+            None => self.get_by_name(new.environment_id, &new.name).await?.ok_or_else(|| Error::NotFound {
+                what: "image",
+                id: new.name.clone(),
+            }),
+        }
+    }
+
+    async fn insert(&self, new: &NewImage, ignore_conflict: bool) -> Result<Option<Image>> {
+        if new.source == Source::Rendered && new.split == Split::Test {
+            return Err(Error::InvalidArgument("rendered images never enter the test split".into()));
+        }
+        let sql = format!(
+            "INSERT INTO images (environment_id, name, split, source, pose, camera, blob_key, produced_by_job, created_at) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) {} RETURNING {COLUMNS}",
+            if ignore_conflict { "ON CONFLICT (environment_id, name) DO NOTHING" } else { "" }
+        );
+        let r = sqlx::query(&sql)
+            .bind(new.environment_id)
+            .bind(&new.name)
+            .bind(new.split.as_str())
+            .bind(new.source.as_str())
+            .bind(new.pose.to_string())
+            .bind(json_text(&new.camera))
+            .bind(&new.blob_key)
+            .bind(new.produced_by_job)
+            .bind(self.store.now_ms())
+            .fetch_optional(self.store.pool())
+            .await;
+        match r {
+            Ok(row) => row.as_ref().map(from_row).transpose(),
+            Err(e) if is_unique_violation(&e) => Ok(None),
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    /// One image by id.
+    pub async fn get(&self, id: i64) -> Result<Option<Image>> {
+        let sql = format!("SELECT {COLUMNS} FROM images WHERE id = $1");
+        sqlx::query(&sql).bind(id).fetch_optional(self.store.pool()).await?.as_ref().map(from_row).transpose()
+    }
+
+    /// One image by environment and name.
+    pub async fn get_by_name(&self, environment_id: i64, name: &str) -> Result<Option<Image>> {
+        let sql = format!("SELECT {COLUMNS} FROM images WHERE environment_id = $1 AND name = $2");
+        sqlx::query(&sql)
+            .bind(environment_id)
+            .bind(name)
+            .fetch_optional(self.store.pool())
+            .await?
+            .as_ref()
+            .map(from_row)
+            .transpose()
+    }
+
+    /// An environment's images matching `filter`, by ascending id.
+    pub async fn list(&self, environment_id: i64, filter: &ImageFilter) -> Result<Vec<Image>> {
+        let limit = i64::from(filter.limit.unwrap_or(1000).clamp(1, 10_000));
+        let sql = format!(
+            "SELECT {COLUMNS} FROM images WHERE environment_id = $1 AND ($2 IS NULL OR split = $2) \
+             AND ($3 IS NULL OR source = $3) AND id > $4 ORDER BY id LIMIT {limit}"
+        );
+        sqlx::query(&sql)
+            .bind(environment_id)
+            .bind(filter.split.map(Split::as_str))
+            .bind(filter.source.map(Source::as_str))
+            .bind(filter.after_id.unwrap_or(0))
+            .fetch_all(self.store.pool())
+            .await?
+            .iter()
+            .map(from_row)
+            .collect()
+    }
+
+    /// How many images an environment has in a split (all splits when `None`).
+    pub async fn count(&self, environment_id: i64, split: Option<Split>) -> Result<i64> {
+        let row = sqlx::query("SELECT COUNT(*) AS n FROM images WHERE environment_id = $1 AND ($2 IS NULL OR split = $2)")
+            .bind(environment_id)
+            .bind(split.map(Split::as_str))
+            .fetch_one(self.store.pool())
+            .await?;
+        Ok(row.try_get("n")?)
+    }
+
+    /// Deletes an image; answers whether it existed. The blob is left to the caller.
+    pub async fn delete(&self, id: i64) -> Result<bool> {
+        let r = sqlx::query("DELETE FROM images WHERE id = $1").bind(id).execute(self.store.pool()).await?;
+        Ok(r.rows_affected() == 1)
+    }
+}

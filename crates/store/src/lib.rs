@@ -1,0 +1,42 @@
+//! `squeezepose-store`: what the API and the workers share.
+//!
+//! - [`Store`]: metadata in SQLite (embedded default) or PostgreSQL (scale-out) through one sqlx
+//!   [`AnyPool`](sqlx::AnyPool) chosen from the URL; migrations from `migrations/sqlite` or
+//!   `migrations/postgres` run at start-up (safe when several processes start at once).
+//! - Repositories: [`Store::environments`], [`Store::images`], [`Store::scenes`],
+//!   [`Store::models`], [`Store::api_keys`], [`Store::audit_log`] and the job queue
+//!   [`Store::jobs`].
+//! - [`worker::Worker`]: `run_once(kinds, handler) -> Outcome` and a loop around it that heartbeats
+//!   while the handler runs and finishes or releases its job on shutdown.
+//! - [`blobs::BlobStore`]: SHA-256 content-addressed, atomic, streaming blobs through
+//!   `object_store` (`file://DIR` or `s3://BUCKET?endpoint=…`).
+//!
+//! Conventions (DESIGN §7): times are epoch milliseconds ([`Clock`]), ids are 64-bit integers,
+//! JSON is stored as TEXT, and the SQL is portable with `$1`-style placeholders (which SQLite also
+//! accepts); per-backend strings appear only where the dialects differ (the claim query).
+//!
+//! ```no_run
+//! # async fn demo() -> squeezepose_store::Result<()> {
+//! use squeezepose_store::{Store, jobs::{JobKind, NewJob}};
+//! let store = Store::connect("sqlite://squeezepose-data/squeezepose.db").await?;
+//! let job = store.jobs().enqueue(NewJob::new(JobKind::Train, serde_json::json!({"epochs": 10}))).await?;
+//! # Ok(()) }
+//! ```
+
+pub mod audit;
+pub mod blobs;
+mod clock;
+mod db;
+pub mod environments;
+mod error;
+mod util;
+pub mod images;
+pub mod jobs;
+pub mod keys;
+pub mod models;
+pub mod scenes;
+pub mod worker;
+
+pub use clock::{Clock, ManualClock, SystemClock};
+pub use db::{Backend, ConnectRetry, Store, StoreConfig, redact_url};
+pub use error::{Error, Result};

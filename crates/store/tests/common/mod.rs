@@ -1,0 +1,163 @@
+//! Shared test harness: a fresh database per test on either backend, a store opened on it, and
+//! quiet tracing unless `RUST_LOG` asks.
+#![allow(dead_code, unreachable_pub)]
+
+use std::sync::Once;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::Duration;
+
+use sqlx::Connection;
+use squeezepose_store::{ConnectRetry, Store, StoreConfig};
+
+/// The environment variable naming the PostgreSQL server the postgres tests use.
+pub const PG_ENV: &str = "SQUEEZEPOSE_TEST_POSTGRES";
+
+pub fn init_tracing() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+            .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("off"));
+        let _ = tracing_subscriber::fmt().with_env_filter(filter).with_test_writer().try_init();
+    });
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    Sqlite,
+    Postgres,
+}
+
+/// A fresh, empty database that is dropped with this value.
+pub struct TestDb {
+    pub kind: Kind,
+    pub url: String,
+    /// PostgreSQL: the server URL (admin database) and the test database's name.
+    pg: Option<(String, String)>,
+    _dir: Option<tempfile::TempDir>,
+}
+
+impl std::fmt::Debug for TestDb {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "TestDb({})", self.url)
+    }
+}
+
+static COUNTER: AtomicU32 = AtomicU32::new(0);
+
+impl TestDb {
+    pub fn sqlite() -> TestDb {
+        init_tracing();
+        let dir = tempfile::tempdir().expect("temp dir");
+        let url = format!("sqlite://{}/squeezepose.db", dir.path().display());
+        TestDb { kind: Kind::Sqlite, url, pg: None, _dir: Some(dir) }
+    }
+
+    /// A fresh PostgreSQL database, or `None` (after a loud SKIP line on stderr) when
+    /// `SQUEEZEPOSE_TEST_POSTGRES` is unset.
+    pub async fn postgres(test: &str) -> Option<TestDb> {
+        init_tracing();
+        let Ok(server) = std::env::var(PG_ENV) else {
+            eprintln!(
+                "\n*** SKIP {test}: {PG_ENV} is not set; set it (e.g. postgres://postgres@127.0.0.1:5432/postgres) \
+                 to run the PostgreSQL tests ***\n"
+            );
+            return None;
+        };
+        let name = format!(
+            "sp_test_{}_{}_{}",
+            std::process::id(),
+            COUNTER.fetch_add(1, Ordering::SeqCst),
+            rand_suffix()
+        );
+        let mut admin = sqlx::postgres::PgConnection::connect(&server)
+            .await
+            .unwrap_or_else(|e| panic!("{PG_ENV}={server} is set but the server is unreachable: {e}"));
+        sqlx::query(&format!("CREATE DATABASE {name}")).execute(&mut admin).await.expect("create database");
+        admin.close().await.ok();
+        let url = with_database(&server, &name);
+        Some(TestDb { kind: Kind::Postgres, url, pg: Some((server, name)), _dir: None })
+    }
+
+    /// A fresh database of the given kind; `None` when that backend is skipped.
+    pub async fn new(kind: Kind, test: &str) -> Option<TestDb> {
+        match kind {
+            Kind::Sqlite => Some(TestDb::sqlite()),
+            Kind::Postgres => TestDb::postgres(test).await,
+        }
+    }
+
+    pub fn config(&self) -> StoreConfig {
+        let mut c = StoreConfig::new(self.url.clone());
+        c.max_connections = 12;
+        c.connect_retry = ConnectRetry {
+            initial_delay: Duration::from_millis(50),
+            max_delay: Duration::from_millis(500),
+            max_attempts: Some(5),
+        };
+        c.backoff_base = Duration::from_secs(1);
+        c.backoff_max = Duration::from_secs(60);
+        c
+    }
+
+    pub async fn store(&self) -> Store {
+        Store::open(self.config()).await.expect("open store")
+    }
+
+    pub fn pg_database(&self) -> Option<&str> {
+        self.pg.as_ref().map(|(_, n)| n.as_str())
+    }
+    pub fn pg_server(&self) -> Option<&str> {
+        self.pg.as_ref().map(|(s, _)| s.as_str())
+    }
+}
+
+impl Drop for TestDb {
+    fn drop(&mut self) {
+        if let Some((server, name)) = self.pg.take() {
+            // Drop runs outside any runtime we may block: use a thread with its own.
+            let _ = std::thread::spawn(move || {
+                let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime");
+                rt.block_on(async {
+                    if let Ok(mut c) = sqlx::postgres::PgConnection::connect(&server).await {
+                        let _ = sqlx::query(&format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)")).execute(&mut c).await;
+                        let _ = c.close().await;
+                    }
+                });
+            })
+            .join();
+        }
+    }
+}
+
+/// The server URL with its database replaced by `db`.
+pub fn with_database(server: &str, db: &str) -> String {
+    let mut u = url::Url::parse(server).expect("postgres url");
+    u.set_path(&format!("/{db}"));
+    u.to_string()
+}
+
+pub fn rand_suffix() -> String {
+    use rand::Rng;
+    let n: u32 = rand::rng().random();
+    format!("{n:08x}")
+}
+
+/// Generates `$sqlite` and `$postgres` tests that run the async suite function `$suite` with
+/// a fresh [`TestDb`] of each backend.
+#[macro_export]
+macro_rules! both_backends {
+    ($( $suite:ident => $sqlite:ident, $postgres:ident; )+) => {
+        $(
+            #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+            async fn $sqlite() {
+                let db = $crate::common::TestDb::sqlite();
+                $suite(&db).await;
+            }
+            #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+            async fn $postgres() {
+                let Some(db) = $crate::common::TestDb::postgres(stringify!($postgres)).await else { return };
+                $suite(&db).await;
+            }
+        )+
+    };
+}
