@@ -700,7 +700,8 @@ impl Jobs<'_> {
         let sql = format!(
             "UPDATE jobs SET status = 'succeeded', result = $1, progress = 1, lease_expires_at = NULL, \
              finished_at = $2, updated_at = $2 WHERE id = $3 AND status = 'running' AND lease_owner = $4 \
-             AND attempts = $5 RETURNING {COLUMNS}"
+             AND attempts = $5 RETURNING {COLUMNS}, \
+             (SELECT COUNT(*) FROM jobs c WHERE c.parent_id = jobs.id AND c.status = 'queued') AS waiting_children"
         );
         let row = sqlx::query(&sql)
             .bind(result.to_string())
@@ -714,8 +715,10 @@ impl Jobs<'_> {
             Some(row) => {
                 let job = job_from_row(&row)?;
                 tracing::debug!(job_id = job.id, worker_id = %lease.worker_id, "job succeeded");
-                // Children waiting on this job are now runnable.
-                self.store.wake_workers(job.kind.as_str()).await;
+                if row.try_get::<i64, _>("waiting_children")? > 0 {
+                    // Children waiting on this job are now runnable.
+                    self.store.wake_workers(job.kind.as_str()).await;
+                }
                 Ok(job)
             }
             None => match self.get(lease.job_id).await? {

@@ -543,9 +543,12 @@ async fn the_worker_loop_heartbeats_while_a_long_handler_runs(db: &TestDb) {
     let seen_progress = Arc::new(Mutex::new(Vec::new()));
     let s2 = store.clone();
     let seen = seen_progress.clone();
+    let started = Arc::new(tokio::sync::Notify::new());
+    let started2 = started.clone();
     let handler = move |ctx: JobContext| {
-        let (s2, seen) = (s2.clone(), seen.clone());
+        let (s2, seen, started) = (s2.clone(), seen.clone(), started2.clone());
         async move {
+            started.notify_one();
             for i in 1..=10 {
                 ctx.set_progress(i as f64 / 10.0, format!("step {i}"));
                 tokio::time::sleep(Duration::from_millis(200)).await;
@@ -558,6 +561,7 @@ async fn the_worker_loop_heartbeats_while_a_long_handler_runs(db: &TestDb) {
     let thief = {
         let store = store.clone();
         tokio::spawn(async move {
+            started.notified().await;
             let mut w = Worker::new(store, fast_worker("thief", Duration::from_secs(5)));
             let mut stolen = 0;
             for _ in 0..20 {
