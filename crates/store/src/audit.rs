@@ -52,7 +52,13 @@ impl Store {
 
 impl AuditLog<'_> {
     /// Appends an entry; answers it.
-    pub async fn append(&self, actor: &str, action: &str, target: &str, details: &Value) -> Result<AuditEntry> {
+    pub async fn append(
+        &self,
+        actor: &str,
+        action: &str,
+        target: &str,
+        details: &Value,
+    ) -> Result<AuditEntry> {
         let row = sqlx::query(
             "INSERT INTO audit_log (at, actor, action, target, details) VALUES ($1, $2, $3, $4, $5) \
              RETURNING id, at, actor, action, target, details",
@@ -68,7 +74,12 @@ impl AuditLog<'_> {
     }
 
     /// The newest entries (optionally of one action), below `before_id` when paging.
-    pub async fn list(&self, action: Option<&str>, before_id: Option<i64>, limit: u32) -> Result<Vec<AuditEntry>> {
+    pub async fn list(
+        &self,
+        action: Option<&str>,
+        before_id: Option<i64>,
+        limit: u32,
+    ) -> Result<Vec<AuditEntry>> {
         let limit = i64::from(limit.clamp(1, 1000));
         let sql = format!(
             "SELECT id, at, actor, action, target, details FROM audit_log WHERE ($1 IS NULL OR action = $1) \

@@ -53,7 +53,10 @@ pub struct BlobStore {
 }
 
 fn invalid(url: &str, reason: impl Into<String>) -> Error {
-    Error::InvalidStorageUrl { url: url.to_owned(), reason: reason.into() }
+    Error::InvalidStorageUrl {
+        url: url.to_owned(),
+        reason: reason.into(),
+    }
 }
 
 /// The content-addressed key of a digest.
@@ -77,7 +80,10 @@ impl BlobStore {
     pub fn open(url: &str) -> Result<Self> {
         let inner: Arc<dyn ObjectStore> = if let Some(rest) = url.strip_prefix("s3://") {
             let parsed = url::Url::parse(url).map_err(|e| invalid(url, e.to_string()))?;
-            let bucket = parsed.host_str().filter(|b| !b.is_empty()).ok_or_else(|| invalid(url, "no bucket"))?;
+            let bucket = parsed
+                .host_str()
+                .filter(|b| !b.is_empty())
+                .ok_or_else(|| invalid(url, "no bucket"))?;
             let mut b = AmazonS3Builder::from_env().with_bucket_name(bucket);
             for (k, v) in parsed.query_pairs() {
                 b = match k.as_ref() {
@@ -86,30 +92,45 @@ impl BlobStore {
                     "allow_http" => b.with_allow_http(v == "true" || v == "1"),
                     "access_key_id" => b.with_access_key_id(v.as_ref()),
                     "secret_access_key" => b.with_secret_access_key(v.as_ref()),
-                    "virtual_hosted_style" => b.with_virtual_hosted_style_request(v == "true" || v == "1"),
+                    "virtual_hosted_style" => {
+                        b.with_virtual_hosted_style_request(v == "true" || v == "1")
+                    }
                     other => return Err(invalid(url, format!("unknown parameter {other:?}"))),
                 };
             }
             let s3 = b.build().map_err(|e| invalid(url, e.to_string()))?;
             let prefix = parsed.path().trim_matches('/');
             let _ = rest;
-            if prefix.is_empty() { Arc::new(s3) } else { Arc::new(PrefixStore::new(s3, prefix)) }
+            if prefix.is_empty() {
+                Arc::new(s3)
+            } else {
+                Arc::new(PrefixStore::new(s3, prefix))
+            }
         } else if url == "memory://" {
             Arc::new(InMemory::new())
         } else {
             let dir = url.strip_prefix("file://").unwrap_or(url);
             if dir.is_empty() || dir.contains("://") {
-                return Err(invalid(url, "expected file://DIR, s3://BUCKET or memory://"));
+                return Err(invalid(
+                    url,
+                    "expected file://DIR, s3://BUCKET or memory://",
+                ));
             }
             std::fs::create_dir_all(dir)?;
             Arc::new(LocalFileSystem::new_with_prefix(dir)?.with_automatic_cleanup(true))
         };
-        Ok(Self { inner, url: url.to_owned() })
+        Ok(Self {
+            inner,
+            url: url.to_owned(),
+        })
     }
 
     /// Wraps any `object_store` implementation.
     pub fn from_object_store(inner: Arc<dyn ObjectStore>, label: &str) -> Self {
-        Self { inner, url: label.to_owned() }
+        Self {
+            inner,
+            url: label.to_owned(),
+        }
     }
 
     /// The URL it was opened from (may hold credentials for S3: do not log).
@@ -186,7 +207,9 @@ impl BlobStore {
     /// Stores bytes under a chosen key (job outputs keyed by job id, reports), atomically,
     /// replacing what was there. A re-run writing the same key leaves one object.
     pub async fn put_at(&self, key: &str, data: Bytes) -> Result<()> {
-        self.inner.put(&parse_key(key)?, PutPayload::from(data)).await?;
+        self.inner
+            .put(&parse_key(key)?, PutPayload::from(data))
+            .await?;
         Ok(())
     }
 
@@ -194,7 +217,10 @@ impl BlobStore {
     pub async fn get(&self, key: &str) -> Result<Bytes> {
         match self.inner.get(&parse_key(key)?).await {
             Ok(r) => Ok(r.bytes().await?),
-            Err(object_store::Error::NotFound { .. }) => Err(Error::NotFound { what: "blob", id: key.to_owned() }),
+            Err(object_store::Error::NotFound { .. }) => Err(Error::NotFound {
+                what: "blob",
+                id: key.to_owned(),
+            }),
             Err(e) => Err(e.into()),
         }
     }
@@ -203,7 +229,10 @@ impl BlobStore {
     pub async fn get_stream(&self, key: &str) -> Result<BoxStream<'static, Result<Bytes>>> {
         match self.inner.get(&parse_key(key)?).await {
             Ok(r) => Ok(r.into_stream().map_err(Error::from).boxed()),
-            Err(object_store::Error::NotFound { .. }) => Err(Error::NotFound { what: "blob", id: key.to_owned() }),
+            Err(object_store::Error::NotFound { .. }) => Err(Error::NotFound {
+                what: "blob",
+                id: key.to_owned(),
+            }),
             Err(e) => Err(e.into()),
         }
     }
@@ -240,7 +269,11 @@ impl BlobStore {
 
     /// Keys under a prefix (`""` for all), for maintenance and tests.
     pub async fn list(&self, prefix: &str) -> Result<Vec<String>> {
-        let prefix = if prefix.is_empty() { None } else { Some(parse_key(prefix)?) };
+        let prefix = if prefix.is_empty() {
+            None
+        } else {
+            Some(parse_key(prefix)?)
+        };
         let metas: Vec<_> = self.inner.list(prefix.as_ref()).try_collect().await?;
         let mut keys: Vec<String> = metas.into_iter().map(|m| m.location.to_string()).collect();
         keys.sort();

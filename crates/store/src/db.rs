@@ -228,7 +228,10 @@ impl Store {
 
     /// The same store seen through another clock (tests use a [`crate::ManualClock`]).
     pub fn with_clock(&self, clock: Arc<dyn Clock>) -> Self {
-        Self { inner: self.inner.clone(), clock }
+        Self {
+            inner: self.inner.clone(),
+            clock,
+        }
     }
 
     /// The current time of this store's clock, in epoch milliseconds.
@@ -339,4 +342,66 @@ pub fn redact_url(url: &str) -> String {
 /// `d` times a random factor in [0.5, 1).
 pub(crate) fn jitter(d: Duration) -> Duration {
     d.mul_f64(rand::rng().random_range(0.5..1.0))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_backend_follows_the_url_scheme() {
+        assert_eq!(Backend::from_url("sqlite://a.db").unwrap(), Backend::Sqlite);
+        assert_eq!(Backend::from_url("sqlite:a.db").unwrap(), Backend::Sqlite);
+        assert_eq!(
+            Backend::from_url("postgres://u@h/db").unwrap(),
+            Backend::Postgres
+        );
+        assert_eq!(
+            Backend::from_url("postgresql://u@h/db").unwrap(),
+            Backend::Postgres
+        );
+        assert!(
+            matches!(Backend::from_url("mysql://u:pw@h/db"), Err(Error::UnsupportedUrl(u)) if !u.contains("pw"))
+        );
+    }
+
+    #[test]
+    fn sqlite_urls_create_the_file_and_its_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let url = format!("sqlite://{}/a/b/x.db", dir.path().display());
+        assert_eq!(prepare_sqlite_url(&url).unwrap(), format!("{url}?mode=rwc"));
+        assert!(dir.path().join("a/b").is_dir());
+        let ro = format!("sqlite://{}/x.db?mode=ro", dir.path().display());
+        assert_eq!(prepare_sqlite_url(&ro).unwrap(), ro);
+        let other = format!("sqlite://{}/x.db?cache=shared", dir.path().display());
+        assert_eq!(
+            prepare_sqlite_url(&other).unwrap(),
+            format!("{other}&mode=rwc")
+        );
+        assert!(matches!(
+            prepare_sqlite_url("sqlite::memory:"),
+            Err(Error::InvalidArgument(_))
+        ));
+    }
+
+    #[test]
+    fn passwords_never_reach_the_logs() {
+        assert_eq!(
+            redact_url("postgres://u:secret@h:5432/db"),
+            "postgres://u:***@h:5432/db"
+        );
+        assert_eq!(redact_url("postgres://u@h/db"), "postgres://u@h/db");
+        assert_eq!(redact_url("sqlite://x.db"), "sqlite://x.db");
+    }
+
+    #[test]
+    fn jitter_stays_within_half_to_full() {
+        for _ in 0..1000 {
+            let d = jitter(Duration::from_millis(1000));
+            assert!(
+                d >= Duration::from_millis(500) && d < Duration::from_millis(1000),
+                "{d:?}"
+            );
+        }
+    }
 }

@@ -44,7 +44,8 @@ pub struct EnvironmentFields {
     pub extent: Option<Value>,
 }
 
-const COLUMNS: &str = "id, name, description, camera, geodetic_origin, extent, created_at, updated_at";
+const COLUMNS: &str =
+    "id, name, description, camera, geodetic_origin, extent, created_at, updated_at";
 
 fn from_row(row: &AnyRow) -> Result<Environment> {
     Ok(Environment {
@@ -75,7 +76,12 @@ impl Store {
 impl Environments<'_> {
     /// Creates an environment; [`Error::AlreadyExists`] when the name is taken.
     pub async fn create(&self, name: &str, fields: EnvironmentFields) -> Result<Environment> {
-        if name.is_empty() || name.len() > 128 || !name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)) {
+        if name.is_empty()
+            || name.len() > 128
+            || !name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+        {
             return Err(Error::InvalidArgument(format!(
                 "environment name {name:?} must be 1–128 characters of [A-Za-z0-9._-]"
             )));
@@ -96,7 +102,10 @@ impl Environments<'_> {
             .await
             .map_err(|e| {
                 if is_unique_violation(&e) {
-                    Error::AlreadyExists { what: "environment", value: name.to_owned() }
+                    Error::AlreadyExists {
+                        what: "environment",
+                        value: name.to_owned(),
+                    }
                 } else {
                     e.into()
                 }
@@ -107,19 +116,36 @@ impl Environments<'_> {
     /// One environment by id.
     pub async fn get(&self, id: i64) -> Result<Option<Environment>> {
         let sql = format!("SELECT {COLUMNS} FROM environments WHERE id = $1");
-        sqlx::query(&sql).bind(id).fetch_optional(self.store.pool()).await?.as_ref().map(from_row).transpose()
+        sqlx::query(&sql)
+            .bind(id)
+            .fetch_optional(self.store.pool())
+            .await?
+            .as_ref()
+            .map(from_row)
+            .transpose()
     }
 
     /// One environment by name.
     pub async fn get_by_name(&self, name: &str) -> Result<Option<Environment>> {
         let sql = format!("SELECT {COLUMNS} FROM environments WHERE name = $1");
-        sqlx::query(&sql).bind(name).fetch_optional(self.store.pool()).await?.as_ref().map(from_row).transpose()
+        sqlx::query(&sql)
+            .bind(name)
+            .fetch_optional(self.store.pool())
+            .await?
+            .as_ref()
+            .map(from_row)
+            .transpose()
     }
 
     /// All environments by name.
     pub async fn list(&self) -> Result<Vec<Environment>> {
         let sql = format!("SELECT {COLUMNS} FROM environments ORDER BY name");
-        sqlx::query(&sql).fetch_all(self.store.pool()).await?.iter().map(from_row).collect()
+        sqlx::query(&sql)
+            .fetch_all(self.store.pool())
+            .await?
+            .iter()
+            .map(from_row)
+            .collect()
     }
 
     /// Changes the given fields; [`Error::NotFound`] when there is no such environment.
@@ -139,13 +165,22 @@ impl Environments<'_> {
             .bind(id)
             .fetch_optional(self.store.pool())
             .await?;
-        row.as_ref().map(from_row).transpose()?.ok_or(Error::NotFound { what: "environment", id: id.to_string() })
+        row.as_ref()
+            .map(from_row)
+            .transpose()?
+            .ok_or(Error::NotFound {
+                what: "environment",
+                id: id.to_string(),
+            })
     }
 
     /// Deletes an environment and, by cascade, its images, scenes, models, jobs and scoped keys.
     /// Answers whether it existed.
     pub async fn delete(&self, id: i64) -> Result<bool> {
-        let r = sqlx::query("DELETE FROM environments WHERE id = $1").bind(id).execute(self.store.pool()).await?;
+        let r = sqlx::query("DELETE FROM environments WHERE id = $1")
+            .bind(id)
+            .execute(self.store.pool())
+            .await?;
         Ok(r.rows_affected() == 1)
     }
 }

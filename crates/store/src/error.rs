@@ -124,8 +124,7 @@ fn is_transient_sqlx(e: &sqlx::Error) -> bool {
                     || code == "53300" // too many connections
             } else {
                 // SQLite result codes: the primary code is the low byte of an extended one.
-                code.parse::<u32>()
-                    .is_ok_and(|c| matches!(c & 0xff, 5 | 6)) // SQLITE_BUSY, SQLITE_LOCKED
+                code.parse::<u32>().is_ok_and(|c| matches!(c & 0xff, 5 | 6)) // SQLITE_BUSY, SQLITE_LOCKED
             }
         }
         _ => false,

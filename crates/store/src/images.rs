@@ -119,7 +119,8 @@ pub struct ImageFilter {
     pub limit: Option<u32>,
 }
 
-const COLUMNS: &str = "id, environment_id, name, split, source, pose, camera, blob_key, produced_by_job, created_at";
+const COLUMNS: &str =
+    "id, environment_id, name, split, source, pose, camera, blob_key, produced_by_job, created_at";
 
 fn from_row(row: &AnyRow) -> Result<Image> {
     Ok(Image {
@@ -153,7 +154,12 @@ impl Images<'_> {
     /// Adds an image; [`Error::AlreadyExists`] when the name is taken in the environment.
     /// Rendered images never enter the test split ([`Error::InvalidArgument`]).
     pub async fn create(&self, new: &NewImage) -> Result<Image> {
-        self.insert(new, false).await?.ok_or_else(|| Error::AlreadyExists { what: "image", value: new.name.clone() })
+        self.insert(new, false)
+            .await?
+            .ok_or_else(|| Error::AlreadyExists {
+                what: "image",
+                value: new.name.clone(),
+            })
     }
 
     /// Adds an image, or returns the one already stored under that name: the idempotent form
@@ -161,21 +167,30 @@ impl Images<'_> {
     pub async fn create_or_get(&self, new: &NewImage) -> Result<Image> {
         match self.insert(new, true).await? {
             Some(img) => Ok(img),
-            None => self.get_by_name(new.environment_id, &new.name).await?.ok_or_else(|| Error::NotFound {
-                what: "image",
-                id: new.name.clone(),
-            }),
+            None => self
+                .get_by_name(new.environment_id, &new.name)
+                .await?
+                .ok_or_else(|| Error::NotFound {
+                    what: "image",
+                    id: new.name.clone(),
+                }),
         }
     }
 
     async fn insert(&self, new: &NewImage, ignore_conflict: bool) -> Result<Option<Image>> {
         if new.source == Source::Rendered && new.split == Split::Test {
-            return Err(Error::InvalidArgument("rendered images never enter the test split".into()));
+            return Err(Error::InvalidArgument(
+                "rendered images never enter the test split".into(),
+            ));
         }
         let sql = format!(
             "INSERT INTO images (environment_id, name, split, source, pose, camera, blob_key, produced_by_job, created_at) \
              VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) {} RETURNING {COLUMNS}",
-            if ignore_conflict { "ON CONFLICT (environment_id, name) DO NOTHING" } else { "" }
+            if ignore_conflict {
+                "ON CONFLICT (environment_id, name) DO NOTHING"
+            } else {
+                ""
+            }
         );
         let r = sqlx::query(&sql)
             .bind(new.environment_id)
@@ -199,7 +214,13 @@ impl Images<'_> {
     /// One image by id.
     pub async fn get(&self, id: i64) -> Result<Option<Image>> {
         let sql = format!("SELECT {COLUMNS} FROM images WHERE id = $1");
-        sqlx::query(&sql).bind(id).fetch_optional(self.store.pool()).await?.as_ref().map(from_row).transpose()
+        sqlx::query(&sql)
+            .bind(id)
+            .fetch_optional(self.store.pool())
+            .await?
+            .as_ref()
+            .map(from_row)
+            .transpose()
     }
 
     /// One image by environment and name.
@@ -246,7 +267,10 @@ impl Images<'_> {
 
     /// Deletes an image; answers whether it existed. The blob is left to the caller.
     pub async fn delete(&self, id: i64) -> Result<bool> {
-        let r = sqlx::query("DELETE FROM images WHERE id = $1").bind(id).execute(self.store.pool()).await?;
+        let r = sqlx::query("DELETE FROM images WHERE id = $1")
+            .bind(id)
+            .execute(self.store.pool())
+            .await?;
         Ok(r.rows_affected() == 1)
     }
 }

@@ -36,7 +36,12 @@ pub enum JobKind {
 
 impl JobKind {
     /// Every kind, in a stable order.
-    pub const ALL: [JobKind; 4] = [JobKind::Render, JobKind::Train, JobKind::Evaluate, JobKind::Retrain];
+    pub const ALL: [JobKind; 4] = [
+        JobKind::Render,
+        JobKind::Train,
+        JobKind::Evaluate,
+        JobKind::Retrain,
+    ];
 
     /// The stored name.
     pub fn as_str(self) -> &'static str {
@@ -111,7 +116,10 @@ impl JobStatus {
 
     /// Whether the job will not change any more.
     pub fn is_terminal(self) -> bool {
-        matches!(self, JobStatus::Succeeded | JobStatus::Failed | JobStatus::Cancelled | JobStatus::Dead)
+        matches!(
+            self,
+            JobStatus::Succeeded | JobStatus::Failed | JobStatus::Cancelled | JobStatus::Dead
+        )
     }
 }
 
@@ -127,7 +135,10 @@ impl FromStr for JobStatus {
         JobStatus::ALL
             .into_iter()
             .find(|k| k.as_str() == s)
-            .ok_or_else(|| Error::UnknownValue { what: "job status", value: s.to_owned() })
+            .ok_or_else(|| Error::UnknownValue {
+                what: "job status",
+                value: s.to_owned(),
+            })
     }
 }
 
@@ -171,7 +182,8 @@ impl NewJob {
     /// [`Error::UnknownJobKind`] and malformed JSON with [`Error::InvalidPayload`].
     pub fn from_json(kind: &str, payload: &str) -> Result<Self> {
         let kind: JobKind = kind.parse()?;
-        let payload: Value = serde_json::from_str(payload).map_err(|e| Error::InvalidPayload(e.to_string()))?;
+        let payload: Value =
+            serde_json::from_str(payload).map_err(|e| Error::InvalidPayload(e.to_string()))?;
         Ok(Self::new(kind, payload))
     }
 
@@ -345,11 +357,19 @@ pub struct JobCounts {
 impl JobCounts {
     /// Jobs of this kind in this status.
     pub fn get(&self, kind: JobKind, status: JobStatus) -> i64 {
-        self.rows.iter().filter(|r| r.0 == kind && r.1 == status).map(|r| r.2).sum()
+        self.rows
+            .iter()
+            .filter(|r| r.0 == kind && r.1 == status)
+            .map(|r| r.2)
+            .sum()
     }
     /// Jobs in this status, any kind.
     pub fn by_status(&self, status: JobStatus) -> i64 {
-        self.rows.iter().filter(|r| r.1 == status).map(|r| r.2).sum()
+        self.rows
+            .iter()
+            .filter(|r| r.1 == status)
+            .map(|r| r.2)
+            .sum()
     }
     /// Jobs of this kind, any status.
     pub fn by_kind(&self, kind: JobKind) -> i64 {
@@ -367,7 +387,7 @@ const COLUMNS: &str = "id, kind, environment_id, status, priority, payload, atte
 
 /// The outcome of decoding a row: a job, or a job whose payload column is not JSON.
 enum Decoded {
-    Job(Job),
+    Job(Box<Job>),
     BadPayload { id: i64, error: String },
 }
 
@@ -376,17 +396,31 @@ fn decode_row(row: &AnyRow) -> Result<Decoded> {
     let payload_text: String = row.try_get("payload")?;
     let payload = match serde_json::from_str(&payload_text) {
         Ok(v) => v,
-        Err(e) => return Ok(Decoded::BadPayload { id, error: e.to_string() }),
+        Err(e) => {
+            return Ok(Decoded::BadPayload {
+                id,
+                error: e.to_string(),
+            });
+        }
     };
     let json_opt = |col: &'static str| -> Result<Option<Value>> {
         let s: Option<String> = row.try_get(col)?;
-        s.map(|s| serde_json::from_str(&s).map_err(|source| Error::Json { column: col, source })).transpose()
+        s.map(|s| {
+            serde_json::from_str(&s).map_err(|source| Error::Json {
+                column: col,
+                source,
+            })
+        })
+        .transpose()
     };
     let kind: String = row.try_get("kind")?;
     let status: String = row.try_get("status")?;
-    Ok(Decoded::Job(Job {
+    Ok(Decoded::Job(Box::new(Job {
         id,
-        kind: kind.parse().map_err(|_| Error::UnknownValue { what: "job kind", value: kind.clone() })?,
+        kind: kind.parse().map_err(|_| Error::UnknownValue {
+            what: "job kind",
+            value: kind.clone(),
+        })?,
         environment_id: row.try_get("environment_id")?,
         status: status.parse()?,
         priority: row.try_get("priority")?,
@@ -408,13 +442,15 @@ fn decode_row(row: &AnyRow) -> Result<Decoded> {
         updated_at: row.try_get("updated_at")?,
         started_at: row.try_get("started_at")?,
         finished_at: row.try_get("finished_at")?,
-    }))
+    })))
 }
 
 fn job_from_row(row: &AnyRow) -> Result<Job> {
     match decode_row(row)? {
-        Decoded::Job(j) => Ok(j),
-        Decoded::BadPayload { id, error } => Err(Error::InvalidPayload(format!("job {id}: {error}"))),
+        Decoded::Job(j) => Ok(*j),
+        Decoded::BadPayload { id, error } => {
+            Err(Error::InvalidPayload(format!("job {id}: {error}")))
+        }
     }
 }
 
@@ -428,7 +464,10 @@ fn lease_ms(d: Duration) -> i64 {
 
 /// `$first, $first+1, …` for `n` values.
 fn placeholders(first: usize, n: usize) -> String {
-    (first..first + n).map(|i| format!("${i}")).collect::<Vec<_>>().join(", ")
+    (first..first + n)
+        .map(|i| format!("${i}"))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// The job queue; get it with [`Store::jobs`].
@@ -465,10 +504,15 @@ impl Jobs<'_> {
     /// A child of a parent that already failed is failed at once.
     pub async fn enqueue(&self, new: NewJob) -> Result<Enqueued> {
         if new.max_attempts < 1 {
-            return Err(Error::InvalidArgument("max_attempts must be at least 1".into()));
+            return Err(Error::InvalidArgument(
+                "max_attempts must be at least 1".into(),
+            ));
         }
         let parent = match new.parent_id {
-            Some(pid) => Some(self.get(pid).await?.ok_or(Error::NotFound { what: "parent job", id: pid.to_string() })?),
+            Some(pid) => Some(self.get(pid).await?.ok_or(Error::NotFound {
+                what: "parent job",
+                id: pid.to_string(),
+            })?),
             None => None,
         };
         let now = self.store.now_ms();
@@ -494,10 +538,16 @@ impl Jobs<'_> {
             Some(row) => {
                 let mut job = job_from_row(&row)?;
                 if let Some(p) = parent
-                    && matches!(p.status, JobStatus::Failed | JobStatus::Dead | JobStatus::Cancelled)
+                    && matches!(
+                        p.status,
+                        JobStatus::Failed | JobStatus::Dead | JobStatus::Cancelled
+                    )
                 {
                     self.cascade(p.id, p.status).await?;
-                    job = self.get(job.id).await?.ok_or(Error::NotFound { what: "job", id: job.id.to_string() })?;
+                    job = self.get(job.id).await?.ok_or(Error::NotFound {
+                        what: "job",
+                        id: job.id.to_string(),
+                    })?;
                 }
                 tracing::debug!(job_id = job.id, kind = %job.kind, "job enqueued");
                 self.store.wake_workers(job.kind.as_str()).await;
@@ -515,7 +565,10 @@ impl Jobs<'_> {
                         existing_kind: job.kind.to_string(),
                     });
                 }
-                Ok(Enqueued { job, created: false })
+                Ok(Enqueued {
+                    job,
+                    created: false,
+                })
             }
         }
     }
@@ -532,7 +585,10 @@ impl Jobs<'_> {
             return Ok(out);
         }
         if let Some(bad) = batch.iter().find(|j| j.max_attempts < 1) {
-            return Err(Error::InvalidArgument(format!("max_attempts must be at least 1, got {}", bad.max_attempts)));
+            return Err(Error::InvalidArgument(format!(
+                "max_attempts must be at least 1, got {}",
+                bad.max_attempts
+            )));
         }
         let now = self.store.now_ms();
         let insert = format!(
@@ -557,7 +613,13 @@ impl Jobs<'_> {
                 .await?;
             let (row, created) = match row {
                 Some(r) => (r, true),
-                None => (sqlx::query(&existing).bind(new.idempotency_key.as_deref()).fetch_one(&mut *tx).await?, false),
+                None => (
+                    sqlx::query(&existing)
+                        .bind(new.idempotency_key.as_deref())
+                        .fetch_one(&mut *tx)
+                        .await?,
+                    false,
+                ),
             };
             let job = job_from_row(&row)?;
             if !created && job.kind != new.kind {
@@ -577,20 +639,31 @@ impl Jobs<'_> {
     /// One job by id.
     pub async fn get(&self, id: i64) -> Result<Option<Job>> {
         let sql = format!("SELECT {COLUMNS} FROM jobs WHERE id = $1");
-        let row = sqlx::query(&sql).bind(id).fetch_optional(self.pool()).await?;
+        let row = sqlx::query(&sql)
+            .bind(id)
+            .fetch_optional(self.pool())
+            .await?;
         row.as_ref().map(job_from_row).transpose()
     }
 
     /// One job by id, or [`Error::NotFound`].
     pub async fn require(&self, id: i64) -> Result<Job> {
-        self.get(id).await?.ok_or(Error::NotFound { what: "job", id: id.to_string() })
+        self.get(id).await?.ok_or(Error::NotFound {
+            what: "job",
+            id: id.to_string(),
+        })
     }
 
     /// Claims the most urgent runnable job of one of `kinds` (highest priority, then oldest
     /// `run_after`, then lowest id) for `worker_id`, leasing it for `lease`. Runnable: queued,
     /// `run_after` passed, and no parent or a parent that succeeded. A job whose stored payload
     /// is not JSON is failed permanently on the way and never handed out.
-    pub async fn claim(&self, worker_id: &str, kinds: &[JobKind], lease: Duration) -> Result<Option<Claimed>> {
+    pub async fn claim(
+        &self,
+        worker_id: &str,
+        kinds: &[JobKind],
+        lease: Duration,
+    ) -> Result<Option<Claimed>> {
         if kinds.is_empty() {
             return Ok(None);
         }
@@ -621,7 +694,13 @@ impl Jobs<'_> {
             };
             match decode_row(&row)? {
                 Decoded::Job(job) => {
-                    let lease = Lease { job_id: job.id, worker_id: worker_id.to_owned(), attempt: job.attempts, expires_at };
+                    let job = *job;
+                    let lease = Lease {
+                        job_id: job.id,
+                        worker_id: worker_id.to_owned(),
+                        attempt: job.attempts,
+                        expires_at,
+                    };
                     tracing::debug!(job_id = job.id, kind = %job.kind, worker_id, attempt = job.attempts, "job claimed");
                     return Ok(Some(Claimed { job, lease }));
                 }
@@ -632,7 +711,11 @@ impl Jobs<'_> {
                         "UPDATE jobs SET status = 'failed', error = $1, lease_expires_at = NULL, \
                          finished_at = $2, updated_at = $2 WHERE id = $3",
                     )
-                    .bind(error_json(&format!("malformed payload JSON: {error}"), attempt, false))
+                    .bind(error_json(
+                        &format!("malformed payload JSON: {error}"),
+                        attempt,
+                        false,
+                    ))
                     .bind(now)
                     .bind(id)
                     .execute(self.pool())
@@ -646,8 +729,18 @@ impl Jobs<'_> {
     /// Renews the lease for `extend` from now and records progress (clamped to 0–1) and a
     /// message. Answers [`Heartbeat::Cancelled`] when a cancel was asked (the job is then
     /// `cancelled`), or [`Error::LeaseLost`] when the lease is no longer this worker's.
-    pub async fn heartbeat(&self, lease: &Lease, progress: f64, message: Option<&str>, extend: Duration) -> Result<Heartbeat> {
-        let progress = if progress.is_finite() { progress.clamp(0.0, 1.0) } else { 0.0 };
+    pub async fn heartbeat(
+        &self,
+        lease: &Lease,
+        progress: f64,
+        message: Option<&str>,
+        extend: Duration,
+    ) -> Result<Heartbeat> {
+        let progress = if progress.is_finite() {
+            progress.clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
         let now = self.store.now_ms();
         let expires_at = now.saturating_add(lease_ms(extend));
         let row = sqlx::query(
@@ -690,7 +783,10 @@ impl Jobs<'_> {
     }
 
     fn lease_lost(&self, lease: &Lease) -> Error {
-        Error::LeaseLost { job_id: lease.job_id, worker_id: lease.worker_id.clone() }
+        Error::LeaseLost {
+            job_id: lease.job_id,
+            worker_id: lease.worker_id.clone(),
+        }
     }
 
     /// Marks the job `succeeded` with `result`. Safe to repeat after a lost reply: when the job
@@ -753,7 +849,11 @@ impl Jobs<'_> {
             .bind(retryable)
             .bind(retry_at)
             .bind(now)
-            .bind(error_json(message, lease.attempt, failure == Failure::Retryable))
+            .bind(error_json(
+                message,
+                lease.attempt,
+                failure == Failure::Retryable,
+            ))
             .bind(lease.job_id)
             .bind(&lease.worker_id)
             .bind(lease.attempt)
@@ -904,7 +1004,11 @@ impl Jobs<'_> {
         let limit = i64::from(filter.limit.unwrap_or(100).clamp(1, 1000));
         let sql = format!(
             "SELECT {COLUMNS} FROM jobs {where_} ORDER BY id DESC LIMIT {limit}",
-            where_ = if conds.is_empty() { String::new() } else { format!("WHERE {}", conds.join(" AND ")) }
+            where_ = if conds.is_empty() {
+                String::new()
+            } else {
+                format!("WHERE {}", conds.join(" AND "))
+            }
         );
         let mut q = sqlx::query(&sql);
         if let Some(s) = filter.status {
@@ -944,11 +1048,48 @@ impl Jobs<'_> {
         let mut out = JobCounts::default();
         for row in rows {
             let kind: String = row.try_get("kind")?;
-            let kind = kind.parse().map_err(|_| Error::UnknownValue { what: "job kind", value: kind })?;
+            let kind = kind.parse().map_err(|_| Error::UnknownValue {
+                what: "job kind",
+                value: kind,
+            })?;
             let status: JobStatus = row.try_get::<String, _>("status")?.parse()?;
             out.rows.push((kind, status, row.try_get::<i64, _>("n")?));
         }
         out.rows.sort();
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kinds_and_statuses_round_trip_through_text() {
+        for k in JobKind::ALL {
+            assert_eq!(k.as_str().parse::<JobKind>().unwrap(), k);
+            assert_eq!(
+                serde_json::to_value(k).unwrap(),
+                Value::String(k.to_string())
+            );
+        }
+        for s in JobStatus::ALL {
+            assert_eq!(s.as_str().parse::<JobStatus>().unwrap(), s);
+        }
+        assert!(matches!(
+            "Train".parse::<JobKind>(),
+            Err(Error::UnknownJobKind(_))
+        ));
+        assert_eq!(
+            JobStatus::ALL.iter().filter(|s| s.is_terminal()).count(),
+            4,
+            "succeeded, failed, cancelled, dead"
+        );
+    }
+
+    #[test]
+    fn placeholders_are_numbered_from_the_first() {
+        assert_eq!(placeholders(4, 3), "$4, $5, $6");
+        assert_eq!(placeholders(1, 1), "$1");
     }
 }

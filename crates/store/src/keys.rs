@@ -56,7 +56,8 @@ pub struct ApiKey {
     pub revoked_at: Option<i64>,
 }
 
-const COLUMNS: &str = "id, prefix, hash, role, environment_id, label, created_at, last_used_at, revoked_at";
+const COLUMNS: &str =
+    "id, prefix, hash, role, environment_id, label, created_at, last_used_at, revoked_at";
 
 fn from_row(row: &AnyRow) -> Result<ApiKey> {
     Ok(ApiKey {
@@ -95,7 +96,12 @@ impl Store {
 
 impl ApiKeys<'_> {
     /// Creates a key; answers the plaintext (show it once, it is not stored) and the record.
-    pub async fn create(&self, role: Role, environment_id: Option<i64>, label: &str) -> Result<(String, ApiKey)> {
+    pub async fn create(
+        &self,
+        role: Role,
+        environment_id: Option<i64>,
+        label: &str,
+    ) -> Result<(String, ApiKey)> {
         let mut bytes = [0u8; 26];
         rand::rng().fill_bytes(&mut bytes);
         let prefix = format!("sp_{}", hex::encode(&bytes[..6]));
@@ -123,7 +129,11 @@ impl ApiKeys<'_> {
             return Ok(None);
         };
         let sql = format!("SELECT {COLUMNS} FROM api_keys WHERE prefix = $1");
-        let Some(row) = sqlx::query(&sql).bind(prefix).fetch_optional(self.store.pool()).await? else {
+        let Some(row) = sqlx::query(&sql)
+            .bind(prefix)
+            .fetch_optional(self.store.pool())
+            .await?
+        else {
             return Ok(None);
         };
         let hash: String = row.try_get("hash")?;
@@ -145,7 +155,12 @@ impl ApiKeys<'_> {
     /// All keys, oldest first.
     pub async fn list(&self) -> Result<Vec<ApiKey>> {
         let sql = format!("SELECT {COLUMNS} FROM api_keys ORDER BY id");
-        sqlx::query(&sql).fetch_all(self.store.pool()).await?.iter().map(from_row).collect()
+        sqlx::query(&sql)
+            .fetch_all(self.store.pool())
+            .await?
+            .iter()
+            .map(from_row)
+            .collect()
     }
 
     /// Revokes a key (by id); [`Error::NotFound`] when there is none.
@@ -153,7 +168,17 @@ impl ApiKeys<'_> {
         let sql = format!(
             "UPDATE api_keys SET revoked_at = COALESCE(revoked_at, $1) WHERE id = $2 RETURNING {COLUMNS}"
         );
-        let row = sqlx::query(&sql).bind(self.store.now_ms()).bind(id).fetch_optional(self.store.pool()).await?;
-        row.as_ref().map(from_row).transpose()?.ok_or(Error::NotFound { what: "api key", id: id.to_string() })
+        let row = sqlx::query(&sql)
+            .bind(self.store.now_ms())
+            .bind(id)
+            .fetch_optional(self.store.pool())
+            .await?;
+        row.as_ref()
+            .map(from_row)
+            .transpose()?
+            .ok_or(Error::NotFound {
+                what: "api key",
+                id: id.to_string(),
+            })
     }
 }

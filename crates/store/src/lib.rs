@@ -29,12 +29,12 @@ mod clock;
 mod db;
 pub mod environments;
 mod error;
-mod util;
 pub mod images;
 pub mod jobs;
 pub mod keys;
 pub mod models;
 pub mod scenes;
+mod util;
 pub mod worker;
 
 pub use clock::{Clock, ManualClock, SystemClock};

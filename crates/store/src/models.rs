@@ -106,7 +106,10 @@ impl Models<'_> {
                 Ok(None) => {
                     let job = trained_by_job.unwrap_or_default();
                     let sql = format!("SELECT {COLUMNS} FROM models WHERE trained_by_job = $1");
-                    let row = sqlx::query(&sql).bind(job).fetch_one(self.store.pool()).await?;
+                    let row = sqlx::query(&sql)
+                        .bind(job)
+                        .fetch_one(self.store.pool())
+                        .await?;
                     return from_row(&row);
                 }
                 // Two writers took the same next version number: take the next one.
@@ -114,18 +117,27 @@ impl Models<'_> {
                 Err(e) => return Err(e.into()),
             }
         }
-        Err(Error::InvalidArgument("could not allocate a model version after 10 tries".into()))
+        Err(Error::InvalidArgument(
+            "could not allocate a model version after 10 tries".into(),
+        ))
     }
 
     /// One model by id.
     pub async fn get(&self, id: i64) -> Result<Option<Model>> {
         let sql = format!("SELECT {COLUMNS} FROM models WHERE id = $1");
-        sqlx::query(&sql).bind(id).fetch_optional(self.store.pool()).await?.as_ref().map(from_row).transpose()
+        sqlx::query(&sql)
+            .bind(id)
+            .fetch_optional(self.store.pool())
+            .await?
+            .as_ref()
+            .map(from_row)
+            .transpose()
     }
 
     /// One version of an environment's model.
     pub async fn get_version(&self, environment_id: i64, version: i64) -> Result<Option<Model>> {
-        let sql = format!("SELECT {COLUMNS} FROM models WHERE environment_id = $1 AND version = $2");
+        let sql =
+            format!("SELECT {COLUMNS} FROM models WHERE environment_id = $1 AND version = $2");
         sqlx::query(&sql)
             .bind(environment_id)
             .bind(version)
@@ -139,19 +151,39 @@ impl Models<'_> {
     /// The model trained by a job, if it recorded one.
     pub async fn get_by_job(&self, job_id: i64) -> Result<Option<Model>> {
         let sql = format!("SELECT {COLUMNS} FROM models WHERE trained_by_job = $1");
-        sqlx::query(&sql).bind(job_id).fetch_optional(self.store.pool()).await?.as_ref().map(from_row).transpose()
+        sqlx::query(&sql)
+            .bind(job_id)
+            .fetch_optional(self.store.pool())
+            .await?
+            .as_ref()
+            .map(from_row)
+            .transpose()
     }
 
     /// An environment's versions, newest first.
     pub async fn list(&self, environment_id: i64) -> Result<Vec<Model>> {
-        let sql = format!("SELECT {COLUMNS} FROM models WHERE environment_id = $1 ORDER BY version DESC");
-        sqlx::query(&sql).bind(environment_id).fetch_all(self.store.pool()).await?.iter().map(from_row).collect()
+        let sql =
+            format!("SELECT {COLUMNS} FROM models WHERE environment_id = $1 ORDER BY version DESC");
+        sqlx::query(&sql)
+            .bind(environment_id)
+            .fetch_all(self.store.pool())
+            .await?
+            .iter()
+            .map(from_row)
+            .collect()
     }
 
     /// The environment's active version.
     pub async fn active(&self, environment_id: i64) -> Result<Option<Model>> {
-        let sql = format!("SELECT {COLUMNS} FROM models WHERE environment_id = $1 AND status = 'active'");
-        sqlx::query(&sql).bind(environment_id).fetch_optional(self.store.pool()).await?.as_ref().map(from_row).transpose()
+        let sql =
+            format!("SELECT {COLUMNS} FROM models WHERE environment_id = $1 AND status = 'active'");
+        sqlx::query(&sql)
+            .bind(environment_id)
+            .fetch_optional(self.store.pool())
+            .await?
+            .as_ref()
+            .map(from_row)
+            .transpose()
     }
 
     /// Makes `version` the active one (promote or roll back); the previous active version is
@@ -170,10 +202,18 @@ impl Models<'_> {
             "UPDATE models SET status = 'active', activated_at = $1 WHERE environment_id = $2 AND version = $3 \
              RETURNING {COLUMNS}"
         );
-        let row = sqlx::query(&sql).bind(now).bind(environment_id).bind(version).fetch_optional(&mut *tx).await?;
+        let row = sqlx::query(&sql)
+            .bind(now)
+            .bind(environment_id)
+            .bind(version)
+            .fetch_optional(&mut *tx)
+            .await?;
         let Some(row) = row else {
             tx.rollback().await?;
-            return Err(Error::NotFound { what: "model version", id: format!("{environment_id}/{version}") });
+            return Err(Error::NotFound {
+                what: "model version",
+                id: format!("{environment_id}/{version}"),
+            });
         };
         let model = from_row(&row)?;
         tx.commit().await?;
@@ -183,7 +223,17 @@ impl Models<'_> {
     /// Replaces a version's metrics (after evaluation).
     pub async fn set_metrics(&self, id: i64, metrics: &Value) -> Result<Model> {
         let sql = format!("UPDATE models SET metrics = $1 WHERE id = $2 RETURNING {COLUMNS}");
-        let row = sqlx::query(&sql).bind(metrics.to_string()).bind(id).fetch_optional(self.store.pool()).await?;
-        row.as_ref().map(from_row).transpose()?.ok_or(Error::NotFound { what: "model", id: id.to_string() })
+        let row = sqlx::query(&sql)
+            .bind(metrics.to_string())
+            .bind(id)
+            .fetch_optional(self.store.pool())
+            .await?;
+        row.as_ref()
+            .map(from_row)
+            .transpose()?
+            .ok_or(Error::NotFound {
+                what: "model",
+                id: id.to_string(),
+            })
     }
 }

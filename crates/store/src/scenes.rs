@@ -66,7 +66,12 @@ impl Store {
 
 impl Scenes<'_> {
     /// Records a new scene for an environment; it becomes the current one.
-    pub async fn create(&self, environment_id: i64, blob_key: &str, format: SceneFormat) -> Result<Scene> {
+    pub async fn create(
+        &self,
+        environment_id: i64,
+        blob_key: &str,
+        format: SceneFormat,
+    ) -> Result<Scene> {
         let row = sqlx::query(
             "INSERT INTO scenes (environment_id, blob_key, format, created_at) VALUES ($1, $2, $3, $4) \
              RETURNING id, environment_id, blob_key, format, created_at",
@@ -109,13 +114,18 @@ impl Scenes<'_> {
 
     /// One scene by id, or [`Error::NotFound`].
     pub async fn require(&self, id: i64) -> Result<Scene> {
-        sqlx::query("SELECT id, environment_id, blob_key, format, created_at FROM scenes WHERE id = $1")
-            .bind(id)
-            .fetch_optional(self.store.pool())
-            .await?
-            .as_ref()
-            .map(from_row)
-            .transpose()?
-            .ok_or(Error::NotFound { what: "scene", id: id.to_string() })
+        sqlx::query(
+            "SELECT id, environment_id, blob_key, format, created_at FROM scenes WHERE id = $1",
+        )
+        .bind(id)
+        .fetch_optional(self.store.pool())
+        .await?
+        .as_ref()
+        .map(from_row)
+        .transpose()?
+        .ok_or(Error::NotFound {
+            what: "scene",
+            id: id.to_string(),
+        })
     }
 }

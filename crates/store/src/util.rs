@@ -14,7 +14,8 @@ pub(crate) fn is_unique_violation(e: &sqlx::Error) -> bool {
 /// Reads a nullable JSON TEXT column.
 pub(crate) fn json_opt(row: &AnyRow, column: &'static str) -> Result<Option<Value>> {
     let s: Option<String> = row.try_get(column)?;
-    s.map(|s| serde_json::from_str(&s).map_err(|source| Error::Json { column, source })).transpose()
+    s.map(|s| serde_json::from_str(&s).map_err(|source| Error::Json { column, source }))
+        .transpose()
 }
 
 /// Reads a NOT NULL JSON TEXT column.

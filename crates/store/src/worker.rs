@@ -199,14 +199,21 @@ pub struct Worker {
 
 impl std::fmt::Debug for Worker {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Worker").field("config", &self.config).finish()
+        f.debug_struct("Worker")
+            .field("config", &self.config)
+            .finish()
     }
 }
 
 impl Worker {
     /// A worker on `store`.
     pub fn new(store: Store, config: WorkerConfig) -> Self {
-        Self { store, config, last_reclaim: None, listener: None }
+        Self {
+            store,
+            config,
+            last_reclaim: None,
+            listener: None,
+        }
     }
 
     /// Its configuration.
@@ -217,23 +224,44 @@ impl Worker {
     /// One step: reclaims expired leases when due, claims one job of `kinds`, runs `handler`
     /// while heartbeating, and records the result. Errors are database failures (the job, if
     /// one was claimed, is then finished by its lease expiring).
-    pub async fn run_once<H: JobHandler>(&mut self, kinds: &[JobKind], handler: &H) -> Result<Outcome> {
+    pub async fn run_once<H: JobHandler>(
+        &mut self,
+        kinds: &[JobKind],
+        handler: &H,
+    ) -> Result<Outcome> {
         self.step(kinds, handler, &CancellationToken::new()).await
     }
 
-    async fn step<H: JobHandler>(&mut self, kinds: &[JobKind], handler: &H, shutdown: &CancellationToken) -> Result<Outcome> {
-        let due = self.last_reclaim.is_none_or(|t| t.elapsed() >= self.config.reclaim_every);
+    async fn step<H: JobHandler>(
+        &mut self,
+        kinds: &[JobKind],
+        handler: &H,
+        shutdown: &CancellationToken,
+    ) -> Result<Outcome> {
+        let due = self
+            .last_reclaim
+            .is_none_or(|t| t.elapsed() >= self.config.reclaim_every);
         if due {
             self.store.jobs().reclaim_expired().await?;
             self.last_reclaim = Some(Instant::now());
         }
-        let Some(claimed) = self.store.jobs().claim(&self.config.worker_id, kinds, self.config.lease).await? else {
+        let Some(claimed) = self
+            .store
+            .jobs()
+            .claim(&self.config.worker_id, kinds, self.config.lease)
+            .await?
+        else {
             return Ok(Outcome::Empty);
         };
         self.process(claimed, handler, shutdown).await
     }
 
-    async fn process<H: JobHandler>(&mut self, claimed: Claimed, handler: &H, shutdown: &CancellationToken) -> Result<Outcome> {
+    async fn process<H: JobHandler>(
+        &mut self,
+        claimed: Claimed,
+        handler: &H,
+        shutdown: &CancellationToken,
+    ) -> Result<Outcome> {
         let Claimed { job, lease } = claimed;
         let job_id = job.id;
         let ctx = JobContext {
@@ -253,19 +281,32 @@ impl Worker {
                         _ = done.cancelled() => return HeartbeatEnd::HandlerDone,
                         _ = tokio::time::sleep(every) => {}
                     }
-                    let (p, msg) = ctx.progress.lock().unwrap_or_else(|e| e.into_inner()).clone();
-                    match store.jobs().heartbeat(&ctx.lease, p, msg.as_deref(), extend).await {
+                    let (p, msg) = ctx
+                        .progress
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .clone();
+                    match store
+                        .jobs()
+                        .heartbeat(&ctx.lease, p, msg.as_deref(), extend)
+                        .await
+                    {
                         Ok(Heartbeat::Continue { .. }) => {}
                         Ok(Heartbeat::Cancelled) => {
                             ctx.cancel.cancel();
                             return HeartbeatEnd::Cancelled;
                         }
                         Err(Error::LeaseLost { .. }) => {
-                            tracing::warn!(job_id = ctx.lease.job_id, "lease lost while running, abandoning job");
+                            tracing::warn!(
+                                job_id = ctx.lease.job_id,
+                                "lease lost while running, abandoning job"
+                            );
                             ctx.cancel.cancel();
                             return HeartbeatEnd::LeaseLost;
                         }
-                        Err(e) => tracing::warn!(job_id = ctx.lease.job_id, error = %e, "heartbeat failed, will retry"),
+                        Err(e) => {
+                            tracing::warn!(job_id = ctx.lease.job_id, error = %e, "heartbeat failed, will retry")
+                        }
                     }
                 }
             }
@@ -305,14 +346,19 @@ impl Worker {
         let jobs = self.store.jobs();
         let finished = match (result, hb_end) {
             (_, HeartbeatEnd::Cancelled) | (None, _) => {
-                return Ok(Outcome::Completed { job_id, status: jobs.require(job_id).await?.status });
+                return Ok(Outcome::Completed {
+                    job_id,
+                    status: jobs.require(job_id).await?.status,
+                });
             }
             (Some(Ok(Ok(value))), _) => self.retry_final(|| jobs.complete(&lease, &value)).await,
             (Some(Ok(Err(JobError::Permanent(m)))), _) => {
-                self.retry_final(|| jobs.fail(&lease, &m, Failure::Permanent)).await
+                self.retry_final(|| jobs.fail(&lease, &m, Failure::Permanent))
+                    .await
             }
             (Some(Ok(Err(JobError::Retryable(m)))), _) => {
-                self.retry_final(|| jobs.fail(&lease, &m, Failure::Retryable)).await
+                self.retry_final(|| jobs.fail(&lease, &m, Failure::Retryable))
+                    .await
             }
             (Some(Err(panic)), _) => {
                 let msg = panic
@@ -322,14 +368,21 @@ impl Worker {
                     .unwrap_or_else(|| "non-string panic".into());
                 tracing::error!(job_id, panic = %msg, "job handler panicked");
                 let msg = format!("handler panicked: {msg}");
-                self.retry_final(|| jobs.fail(&lease, &msg, Failure::Retryable)).await
+                self.retry_final(|| jobs.fail(&lease, &msg, Failure::Retryable))
+                    .await
             }
         };
         match finished {
-            Ok(job) => Ok(Outcome::Completed { job_id, status: job.status }),
+            Ok(job) => Ok(Outcome::Completed {
+                job_id,
+                status: job.status,
+            }),
             Err(Error::LeaseLost { .. }) => {
                 tracing::warn!(job_id, worker_id = %lease.worker_id, "lease lost before the result was recorded, dropping it");
-                Ok(Outcome::Completed { job_id, status: jobs.require(job_id).await?.status })
+                Ok(Outcome::Completed {
+                    job_id,
+                    status: jobs.require(job_id).await?.status,
+                })
             }
             Err(e) => Err(e),
         }
@@ -359,7 +412,12 @@ impl Worker {
     /// Runs until `shutdown` is cancelled: steps, waits for work when the queue is empty, backs
     /// off (with a log line per failure) while the database is unreachable. On shutdown the
     /// running handler may finish within `shutdown_grace`; otherwise its job is released.
-    pub async fn run<H: JobHandler>(&mut self, kinds: &[JobKind], handler: &H, shutdown: CancellationToken) {
+    pub async fn run<H: JobHandler>(
+        &mut self,
+        kinds: &[JobKind],
+        handler: &H,
+        shutdown: CancellationToken,
+    ) {
         let mut idle = self.config.poll_min;
         let mut backoff = Duration::from_millis(100);
         tracing::info!(worker_id = %self.config.worker_id, kinds = ?kinds, "worker started");

@@ -18,29 +18,61 @@ const HELLO_SHA256: &str = "b94d27b9934d3e08a52e52d7da7dabfac484efe37a5380ee9088
 
 async fn blob_suite(blobs: &BlobStore) {
     // Content addressing, checked against a digest computed elsewhere.
-    let a = blobs.put_bytes(Bytes::from_static(b"hello world")).await.unwrap();
+    let a = blobs
+        .put_bytes(Bytes::from_static(b"hello world"))
+        .await
+        .unwrap();
     assert_eq!(a.sha256, HELLO_SHA256);
     assert_eq!(a.key, format!("sha256/b9/{HELLO_SHA256}"));
     assert_eq!(a.size, 11);
-    let again = blobs.put_bytes(Bytes::from_static(b"hello world")).await.unwrap();
+    let again = blobs
+        .put_bytes(Bytes::from_static(b"hello world"))
+        .await
+        .unwrap();
     assert_eq!(again, a, "same content, same key");
-    assert_eq!(blobs.get(&a.key).await.unwrap(), Bytes::from_static(b"hello world"));
+    assert_eq!(
+        blobs.get(&a.key).await.unwrap(),
+        Bytes::from_static(b"hello world")
+    );
     assert!(blobs.exists(&a.key).await.unwrap());
     assert_eq!(blobs.size(&a.key).await.unwrap(), Some(11));
 
     // A streamed upload larger than one part (8 MiB): 20 MiB in 1 MiB chunks.
-    let data: Vec<u8> = (0..20 * 1024 * 1024u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 24) as u8).collect();
+    let data: Vec<u8> = (0..20 * 1024 * 1024u32)
+        .map(|i| (i.wrapping_mul(2_654_435_761) >> 24) as u8)
+        .collect();
     let expected = hex::encode(Sha256::digest(&data));
-    let chunks: Vec<Result<Bytes, Error>> = data.chunks(1024 * 1024).map(|c| Ok(Bytes::copy_from_slice(c))).collect();
-    let big = blobs.put_stream(futures::stream::iter(chunks)).await.unwrap();
+    let chunks: Vec<Result<Bytes, Error>> = data
+        .chunks(1024 * 1024)
+        .map(|c| Ok(Bytes::copy_from_slice(c)))
+        .collect();
+    let big = blobs
+        .put_stream(futures::stream::iter(chunks))
+        .await
+        .unwrap();
     assert_eq!(big.sha256, expected);
     assert_eq!(big.key, key_for_sha256(&expected));
     assert_eq!(big.size, data.len() as u64);
-    let back: Vec<Bytes> = blobs.get_stream(&big.key).await.unwrap().try_collect().await.unwrap();
+    let back: Vec<Bytes> = blobs
+        .get_stream(&big.key)
+        .await
+        .unwrap()
+        .try_collect()
+        .await
+        .unwrap();
     assert_eq!(back.concat(), data, "streamed download reassembles");
     // The same content streamed again is stored once.
-    let chunks: Vec<Result<Bytes, Error>> = data.chunks(3 * 1024 * 1024).map(|c| Ok(Bytes::copy_from_slice(c))).collect();
-    assert_eq!(blobs.put_stream(futures::stream::iter(chunks)).await.unwrap(), big);
+    let chunks: Vec<Result<Bytes, Error>> = data
+        .chunks(3 * 1024 * 1024)
+        .map(|c| Ok(Bytes::copy_from_slice(c)))
+        .collect();
+    assert_eq!(
+        blobs
+            .put_stream(futures::stream::iter(chunks))
+            .await
+            .unwrap(),
+        big
+    );
 
     // A stream that fails half-way leaves nothing visible: no partial object, no temp object.
     let before = blobs.list("").await.unwrap();
@@ -49,7 +81,11 @@ async fn blob_suite(blobs: &BlobStore) {
         Err(Error::Io(std::io::Error::other("client went away"))),
     ]);
     assert!(matches!(blobs.put_stream(failing).await, Err(Error::Io(_))));
-    assert_eq!(blobs.list("").await.unwrap(), before, "a failed upload leaves no trace");
+    assert_eq!(
+        blobs.list("").await.unwrap(),
+        before,
+        "a failed upload leaves no trace"
+    );
 
     // From a reader and from a file.
     let r = blobs.put_reader(&b"hello world"[..]).await.unwrap();
@@ -58,20 +94,44 @@ async fn blob_suite(blobs: &BlobStore) {
     let path = dir.path().join("mesh.obj");
     std::fs::write(&path, b"v 0 0 0\n").unwrap();
     let f = blobs.put_file(&path).await.unwrap();
-    assert_eq!(blobs.get(&f.key).await.unwrap(), Bytes::from_static(b"v 0 0 0\n"));
+    assert_eq!(
+        blobs.get(&f.key).await.unwrap(),
+        Bytes::from_static(b"v 0 0 0\n")
+    );
 
     // Named keys (job outputs) replace atomically; delete is idempotent.
-    blobs.put_at("jobs/7/model.onnx", Bytes::from_static(b"v1")).await.unwrap();
-    blobs.put_at("jobs/7/model.onnx", Bytes::from_static(b"v2")).await.unwrap();
-    assert_eq!(blobs.get("jobs/7/model.onnx").await.unwrap(), Bytes::from_static(b"v2"));
+    blobs
+        .put_at("jobs/7/model.onnx", Bytes::from_static(b"v1"))
+        .await
+        .unwrap();
+    blobs
+        .put_at("jobs/7/model.onnx", Bytes::from_static(b"v2"))
+        .await
+        .unwrap();
+    assert_eq!(
+        blobs.get("jobs/7/model.onnx").await.unwrap(),
+        Bytes::from_static(b"v2")
+    );
     assert_eq!(blobs.list("jobs").await.unwrap(), ["jobs/7/model.onnx"]);
     blobs.delete("jobs/7/model.onnx").await.unwrap();
     blobs.delete("jobs/7/model.onnx").await.unwrap();
     assert!(!blobs.exists("jobs/7/model.onnx").await.unwrap());
-    assert!(matches!(blobs.get("jobs/7/model.onnx").await, Err(Error::NotFound { .. })));
-    assert!(matches!(blobs.get_stream("sha256/00/missing").await.map(|s| s.boxed()), Err(Error::NotFound { .. })));
+    assert!(matches!(
+        blobs.get("jobs/7/model.onnx").await,
+        Err(Error::NotFound { .. })
+    ));
+    assert!(matches!(
+        blobs
+            .get_stream("sha256/00/missing")
+            .await
+            .map(|s| s.boxed()),
+        Err(Error::NotFound { .. })
+    ));
     assert_eq!(blobs.size("sha256/00/missing").await.unwrap(), None);
-    assert!(matches!(blobs.get("../etc/passwd").await, Err(Error::InvalidArgument(_))));
+    assert!(matches!(
+        blobs.get("../etc/passwd").await,
+        Err(Error::InvalidArgument(_))
+    ));
 }
 
 #[tokio::test]
@@ -83,9 +143,15 @@ async fn blob_suite_on_a_local_directory_file() {
     // The files are really on disk under their content keys, with no temp files left.
     assert!(root.join(format!("sha256/b9/{HELLO_SHA256}")).is_file());
     let prefix = format!("{}/", root.display());
-    let files: Vec<String> = walk(&root).into_iter().map(|p| p.strip_prefix(&prefix).unwrap().to_owned()).collect();
+    let files: Vec<String> = walk(&root)
+        .into_iter()
+        .map(|p| p.strip_prefix(&prefix).unwrap().to_owned())
+        .collect();
     assert_eq!(files.len(), 3, "three distinct contents remain: {files:?}");
-    let leftovers: Vec<_> = files.iter().filter(|p| !p.starts_with("sha256/") || p.contains('#')).collect();
+    let leftovers: Vec<_> = files
+        .iter()
+        .filter(|p| !p.starts_with("sha256/") || p.contains('#'))
+        .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }
 
@@ -109,9 +175,18 @@ async fn blob_suite_in_memory() {
 
 #[tokio::test]
 async fn storage_urls_are_checked() {
-    assert!(matches!(BlobStore::open("ftp://x"), Err(Error::InvalidStorageUrl { .. })));
-    assert!(matches!(BlobStore::open("s3://bucket?colour=blue"), Err(Error::InvalidStorageUrl { .. })));
-    assert!(matches!(BlobStore::open("s3://"), Err(Error::InvalidStorageUrl { .. })));
+    assert!(matches!(
+        BlobStore::open("ftp://x"),
+        Err(Error::InvalidStorageUrl { .. })
+    ));
+    assert!(matches!(
+        BlobStore::open("s3://bucket?colour=blue"),
+        Err(Error::InvalidStorageUrl { .. })
+    ));
+    assert!(matches!(
+        BlobStore::open("s3://"),
+        Err(Error::InvalidStorageUrl { .. })
+    ));
 }
 
 /// A running `moto_server`, killed on drop.
@@ -137,13 +212,24 @@ fn moto_binary() -> Option<String> {
             return Some(p);
         }
     }
-    let on_path = Command::new("moto_server").arg("--help").stdout(Stdio::null()).stderr(Stdio::null()).status();
-    on_path.ok().filter(|s| s.success()).map(|_| "moto_server".to_owned())
+    let on_path = Command::new("moto_server")
+        .arg("--help")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status();
+    on_path
+        .ok()
+        .filter(|s| s.success())
+        .map(|_| "moto_server".to_owned())
 }
 
 fn start_moto() -> Result<Moto, String> {
     let bin = moto_binary().ok_or("no moto_server found (run crates/store/tests/setup_moto.sh)")?;
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
     let child = Command::new(&bin)
         .args(["-H", "127.0.0.1", "-p", &port.to_string()])
         .stdout(Stdio::null())
@@ -172,7 +258,10 @@ fn create_bucket(port: u16, bucket: &str) {
     write!(s, "PUT /{bucket} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n").unwrap();
     let mut resp = String::new();
     s.read_to_string(&mut resp).unwrap();
-    assert!(resp.starts_with("HTTP/1.1 200") || resp.starts_with("HTTP/1.0 200"), "create bucket: {resp}");
+    assert!(
+        resp.starts_with("HTTP/1.1 200") || resp.starts_with("HTTP/1.0 200"),
+        "create bucket: {resp}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

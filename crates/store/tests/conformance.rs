@@ -43,6 +43,7 @@ both_backends! {
     eight_workers_complete_4000_jobs_exactly_once => eight_workers_complete_4000_jobs_exactly_once_sqlite, eight_workers_complete_4000_jobs_exactly_once_postgres;
     a_database_down_at_start_is_retried_until_it_comes_up => a_database_down_at_start_is_retried_until_it_comes_up_sqlite, a_database_down_at_start_is_retried_until_it_comes_up_postgres;
     an_enqueue_wakes_an_idle_worker => an_enqueue_wakes_an_idle_worker_sqlite, an_enqueue_wakes_an_idle_worker_postgres;
+    a_database_outage_mid_run_loses_no_job => a_database_outage_mid_run_loses_no_job_sqlite, a_database_outage_mid_run_loses_no_job_postgres;
 }
 
 fn clocked(store: &Store) -> (Store, ManualClock) {
@@ -61,11 +62,18 @@ async fn migrations_run_once_even_when_many_processes_start_together(db: &TestDb
         .map(|r| r.expect("task").expect("every concurrent open succeeds"))
         .collect();
     let store = &stores[0];
-    let row: (i64,) = sqlx::query_as("SELECT COUNT(*) FROM _sqlx_migrations").fetch_one(store.pool()).await.unwrap();
+    let row: (i64,) = sqlx::query_as("SELECT COUNT(*) FROM _sqlx_migrations")
+        .fetch_one(store.pool())
+        .await
+        .unwrap();
     assert_eq!(row.0, 1, "the one migration is recorded once");
     // Opening again is a no-op.
     let again = db.store().await;
-    again.environments().create("after-reopen", EnvironmentFields::default()).await.unwrap();
+    again
+        .environments()
+        .create("after-reopen", EnvironmentFields::default())
+        .await
+        .unwrap();
     assert_eq!(store.environments().list().await.unwrap().len(), 1);
 }
 
@@ -74,7 +82,9 @@ async fn environments_are_created_found_updated_and_deleted(db: &TestDb) {
     let envs = store.environments();
     let fields = EnvironmentFields {
         description: Some("campus".into()),
-        camera: Some(json!({"fx": 500.0, "fy": 500.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480})),
+        camera: Some(
+            json!({"fx": 500.0, "fy": 500.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480}),
+        ),
         geodetic_origin: Some(json!({"lat": 52.2, "lon": 0.12, "height": 10.0})),
         extent: None,
     };
@@ -82,27 +92,65 @@ async fn environments_are_created_found_updated_and_deleted(db: &TestDb) {
     assert_eq!(e.name, "kings-college");
     assert_eq!(e.camera.as_ref().unwrap()["fx"], 500.0);
     assert!(matches!(
-        envs.create("kings-college", EnvironmentFields::default()).await,
-        Err(Error::AlreadyExists { what: "environment", .. })
+        envs.create("kings-college", EnvironmentFields::default())
+            .await,
+        Err(Error::AlreadyExists {
+            what: "environment",
+            ..
+        })
     ));
-    assert!(matches!(envs.create("bad name!", EnvironmentFields::default()).await, Err(Error::InvalidArgument(_))));
-    assert_eq!(envs.get_by_name("kings-college").await.unwrap().unwrap().id, e.id);
+    assert!(matches!(
+        envs.create("bad name!", EnvironmentFields::default()).await,
+        Err(Error::InvalidArgument(_))
+    ));
+    assert_eq!(
+        envs.get_by_name("kings-college").await.unwrap().unwrap().id,
+        e.id
+    );
     let u = envs
-        .update(e.id, EnvironmentFields { description: Some("Cambridge".into()), ..Default::default() })
+        .update(
+            e.id,
+            EnvironmentFields {
+                description: Some("Cambridge".into()),
+                ..Default::default()
+            },
+        )
         .await
         .unwrap();
     assert_eq!(u.description, "Cambridge");
-    assert_eq!(u.geodetic_origin, e.geodetic_origin, "fields not given stay");
-    envs.create("a-first", EnvironmentFields::default()).await.unwrap();
-    let names: Vec<String> = envs.list().await.unwrap().into_iter().map(|e| e.name).collect();
+    assert_eq!(
+        u.geodetic_origin, e.geodetic_origin,
+        "fields not given stay"
+    );
+    envs.create("a-first", EnvironmentFields::default())
+        .await
+        .unwrap();
+    let names: Vec<String> = envs
+        .list()
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|e| e.name)
+        .collect();
     assert_eq!(names, ["a-first", "kings-college"]);
     // Deleting cascades to the environment's rows.
-    let job = store.jobs().enqueue(NewJob::new(JobKind::Train, json!({})).environment(e.id)).await.unwrap().job;
+    let job = store
+        .jobs()
+        .enqueue(NewJob::new(JobKind::Train, json!({})).environment(e.id))
+        .await
+        .unwrap()
+        .job;
     assert!(envs.delete(e.id).await.unwrap());
     assert!(!envs.delete(e.id).await.unwrap());
     assert!(envs.get(e.id).await.unwrap().is_none());
-    assert!(store.jobs().get(job.id).await.unwrap().is_none(), "jobs cascade with their environment");
-    assert!(matches!(envs.update(e.id, EnvironmentFields::default()).await, Err(Error::NotFound { .. })));
+    assert!(
+        store.jobs().get(job.id).await.unwrap().is_none(),
+        "jobs cascade with their environment"
+    );
+    assert!(matches!(
+        envs.update(e.id, EnvironmentFields::default()).await,
+        Err(Error::NotFound { .. })
+    ));
 }
 
 fn pose(x: f64) -> Value {
@@ -111,7 +159,12 @@ fn pose(x: f64) -> Value {
 
 async fn images_scenes_and_models_round_trip(db: &TestDb) {
     let store = db.store().await;
-    let env = store.environments().create("shop", EnvironmentFields::default()).await.unwrap().id;
+    let env = store
+        .environments()
+        .create("shop", EnvironmentFields::default())
+        .await
+        .unwrap()
+        .id;
     let images = store.images();
     let mut new = NewImage {
         environment_id: env,
@@ -125,66 +178,160 @@ async fn images_scenes_and_models_round_trip(db: &TestDb) {
     };
     let a = images.create(&new).await.unwrap();
     assert_eq!(a.pose["position"]["x"], 1.5);
-    assert!(matches!(images.create(&new).await, Err(Error::AlreadyExists { .. })));
-    assert_eq!(images.create_or_get(&new).await.unwrap().id, a.id, "create_or_get is idempotent");
+    assert!(matches!(
+        images.create(&new).await,
+        Err(Error::AlreadyExists { .. })
+    ));
+    assert_eq!(
+        images.create_or_get(&new).await.unwrap().id,
+        a.id,
+        "create_or_get is idempotent"
+    );
     new.name = "seq1/frame-001.png".into();
     new.split = Split::Test;
     images.create(&new).await.unwrap();
     new.name = "render/1/0.png".into();
     new.source = Source::Rendered;
-    assert!(matches!(images.create(&new).await, Err(Error::InvalidArgument(_))), "rendered never in test");
+    assert!(
+        matches!(images.create(&new).await, Err(Error::InvalidArgument(_))),
+        "rendered never in test"
+    );
     new.split = Split::Train;
     images.create(&new).await.unwrap();
     assert_eq!(images.count(env, None).await.unwrap(), 3);
     assert_eq!(images.count(env, Some(Split::Train)).await.unwrap(), 2);
-    let rendered = images.list(env, &ImageFilter { source: Some(Source::Rendered), ..Default::default() }).await.unwrap();
+    let rendered = images
+        .list(
+            env,
+            &ImageFilter {
+                source: Some(Source::Rendered),
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap();
     assert_eq!(rendered.len(), 1);
     assert_eq!(rendered[0].name, "render/1/0.png");
-    let page = images.list(env, &ImageFilter { after_id: Some(a.id), limit: Some(1), ..Default::default() }).await.unwrap();
+    let page = images
+        .list(
+            env,
+            &ImageFilter {
+                after_id: Some(a.id),
+                limit: Some(1),
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap();
     assert_eq!(page.len(), 1);
     assert!(page[0].id > a.id);
 
     let scenes = store.scenes();
     assert!(scenes.current(env).await.unwrap().is_none());
-    scenes.create(env, "sha256/11/11", SceneFormat::Obj).await.unwrap();
-    let s2 = scenes.create(env, "sha256/22/22", SceneFormat::Glb).await.unwrap();
+    scenes
+        .create(env, "sha256/11/11", SceneFormat::Obj)
+        .await
+        .unwrap();
+    let s2 = scenes
+        .create(env, "sha256/22/22", SceneFormat::Glb)
+        .await
+        .unwrap();
     assert_eq!(scenes.current(env).await.unwrap().unwrap(), s2);
     assert_eq!(scenes.list(env).await.unwrap().len(), 2);
 
     let models = store.models();
-    let job1 = store.jobs().enqueue(NewJob::new(JobKind::Train, json!({}))).await.unwrap().job.id;
-    let job2 = store.jobs().enqueue(NewJob::new(JobKind::Train, json!({}))).await.unwrap().job.id;
-    let m1 = models.create_for_job(env, "sha256/m1", &json!({"median_m": 1.2}), Some(job1)).await.unwrap();
-    let again = models.create_for_job(env, "sha256/other", &json!({}), Some(job1)).await.unwrap();
-    assert_eq!(again, m1, "a second publication by the same job returns the first");
-    let m2 = models.create_for_job(env, "sha256/m2", &json!({}), Some(job2)).await.unwrap();
+    let job1 = store
+        .jobs()
+        .enqueue(NewJob::new(JobKind::Train, json!({})))
+        .await
+        .unwrap()
+        .job
+        .id;
+    let job2 = store
+        .jobs()
+        .enqueue(NewJob::new(JobKind::Train, json!({})))
+        .await
+        .unwrap()
+        .job
+        .id;
+    let m1 = models
+        .create_for_job(env, "sha256/m1", &json!({"median_m": 1.2}), Some(job1))
+        .await
+        .unwrap();
+    let again = models
+        .create_for_job(env, "sha256/other", &json!({}), Some(job1))
+        .await
+        .unwrap();
+    assert_eq!(
+        again, m1,
+        "a second publication by the same job returns the first"
+    );
+    let m2 = models
+        .create_for_job(env, "sha256/m2", &json!({}), Some(job2))
+        .await
+        .unwrap();
     assert_eq!((m1.version, m2.version), (1, 2));
     assert_eq!(m2.status, ModelStatus::Candidate);
     models.activate(env, 1).await.unwrap();
     let active = models.activate(env, 2).await.unwrap();
     assert_eq!(active.status, ModelStatus::Active);
-    assert_eq!(models.get(m1.id).await.unwrap().unwrap().status, ModelStatus::Retired);
+    assert_eq!(
+        models.get(m1.id).await.unwrap().unwrap().status,
+        ModelStatus::Retired
+    );
     assert_eq!(models.active(env).await.unwrap().unwrap().version, 2);
     // Roll back.
     models.activate(env, 1).await.unwrap();
     assert_eq!(models.active(env).await.unwrap().unwrap().version, 1);
-    assert!(matches!(models.activate(env, 9).await, Err(Error::NotFound { .. })));
-    assert_eq!(models.active(env).await.unwrap().unwrap().version, 1, "a failed activation changes nothing");
-    let m = models.set_metrics(m2.id, &json!({"median_m": 0.4})).await.unwrap();
+    assert!(matches!(
+        models.activate(env, 9).await,
+        Err(Error::NotFound { .. })
+    ));
+    assert_eq!(
+        models.active(env).await.unwrap().unwrap().version,
+        1,
+        "a failed activation changes nothing"
+    );
+    let m = models
+        .set_metrics(m2.id, &json!({"median_m": 0.4}))
+        .await
+        .unwrap();
     assert_eq!(m.metrics["median_m"], 0.4);
-    assert_eq!(models.list(env).await.unwrap().iter().map(|m| m.version).collect::<Vec<_>>(), [2, 1]);
+    assert_eq!(
+        models
+            .list(env)
+            .await
+            .unwrap()
+            .iter()
+            .map(|m| m.version)
+            .collect::<Vec<_>>(),
+        [2, 1]
+    );
     assert_eq!(models.get_by_job(job2).await.unwrap().unwrap().id, m2.id);
 }
 
 async fn api_keys_verify_only_their_own_unrevoked_secret(db: &TestDb) {
     let store = db.store().await;
-    let env = store.environments().create("e", EnvironmentFields::default()).await.unwrap().id;
+    let env = store
+        .environments()
+        .create("e", EnvironmentFields::default())
+        .await
+        .unwrap()
+        .id;
     let keys = store.api_keys();
     let (plain, key) = keys.create(Role::Operator, Some(env), "ci").await.unwrap();
     assert!(plain.starts_with(&key.prefix));
-    let stored: (String,) = sqlx::query_as("SELECT hash FROM api_keys WHERE id = $1").bind(key.id).fetch_one(store.pool()).await.unwrap();
+    let stored: (String,) = sqlx::query_as("SELECT hash FROM api_keys WHERE id = $1")
+        .bind(key.id)
+        .fetch_one(store.pool())
+        .await
+        .unwrap();
     assert!(!stored.0.contains(&plain[16..]), "the secret is not stored");
-    let v = keys.verify(&plain).await.unwrap().expect("valid key verifies");
+    let v = keys
+        .verify(&plain)
+        .await
+        .unwrap()
+        .expect("valid key verifies");
     assert_eq!((v.role, v.environment_id), (Role::Operator, Some(env)));
     assert!(v.role.allows(Role::Reader) && !v.role.allows(Role::Admin));
     let mut wrong = plain.clone();
@@ -194,42 +341,81 @@ async fn api_keys_verify_only_their_own_unrevoked_secret(db: &TestDb) {
     assert!(keys.verify("garbage").await.unwrap().is_none());
     assert!(keys.list().await.unwrap()[0].last_used_at.is_some());
     keys.revoke(key.id).await.unwrap();
-    assert!(keys.verify(&plain).await.unwrap().is_none(), "revoked keys fail");
-    assert!(matches!(keys.revoke(999).await, Err(Error::NotFound { .. })));
+    assert!(
+        keys.verify(&plain).await.unwrap().is_none(),
+        "revoked keys fail"
+    );
+    assert!(matches!(
+        keys.revoke(999).await,
+        Err(Error::NotFound { .. })
+    ));
 }
 
 async fn audit_log_appends_and_pages_newest_first(db: &TestDb) {
     let store = db.store().await;
     let log = store.audit_log();
     for i in 0..5 {
-        let action = if i % 2 == 0 { "model.activate" } else { "environment.create" };
-        log.append("cli", action, &format!("env:{i}"), &json!({"i": i})).await.unwrap();
+        let action = if i % 2 == 0 {
+            "model.activate"
+        } else {
+            "environment.create"
+        };
+        log.append("cli", action, &format!("env:{i}"), &json!({"i": i}))
+            .await
+            .unwrap();
     }
     let all = log.list(None, None, 3).await.unwrap();
-    assert_eq!(all.iter().map(|e| e.details["i"].as_i64().unwrap()).collect::<Vec<_>>(), [4, 3, 2]);
+    assert_eq!(
+        all.iter()
+            .map(|e| e.details["i"].as_i64().unwrap())
+            .collect::<Vec<_>>(),
+        [4, 3, 2]
+    );
     let next = log.list(None, Some(all[2].id), 10).await.unwrap();
     assert_eq!(next.len(), 2);
     let act = log.list(Some("model.activate"), None, 10).await.unwrap();
     assert_eq!(act.len(), 3);
-    assert!(act.iter().all(|e| e.action == "model.activate" && e.actor == "cli"));
+    assert!(
+        act.iter()
+            .all(|e| e.action == "model.activate" && e.actor == "cli")
+    );
 }
 
 async fn the_same_idempotency_key_gives_the_same_job(db: &TestDb) {
     let store = db.store().await;
     let jobs = store.jobs();
-    let a = jobs.enqueue(NewJob::new(JobKind::Render, json!({"n": 1})).idempotency_key("upload-42")).await.unwrap();
-    let b = jobs.enqueue(NewJob::new(JobKind::Render, json!({"n": 2})).idempotency_key("upload-42")).await.unwrap();
+    let a = jobs
+        .enqueue(NewJob::new(JobKind::Render, json!({"n": 1})).idempotency_key("upload-42"))
+        .await
+        .unwrap();
+    let b = jobs
+        .enqueue(NewJob::new(JobKind::Render, json!({"n": 2})).idempotency_key("upload-42"))
+        .await
+        .unwrap();
     assert!(a.created && !b.created);
     assert_eq!(a.job.id, b.job.id);
     assert_eq!(b.job.payload, json!({"n": 1}), "the first job stands");
-    let err = jobs.enqueue(NewJob::new(JobKind::Train, json!({})).idempotency_key("upload-42")).await.unwrap_err();
-    assert!(matches!(err, Error::IdempotencyConflict { existing_job, .. } if existing_job == a.job.id));
+    let err = jobs
+        .enqueue(NewJob::new(JobKind::Train, json!({})).idempotency_key("upload-42"))
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(err, Error::IdempotencyConflict { existing_job, .. } if existing_job == a.job.id)
+    );
     // Concurrent enqueues with one key create one job.
     let tasks = (0..8).map(|i| {
         let s = store.clone();
-        tokio::spawn(async move { s.jobs().enqueue(NewJob::new(JobKind::Train, json!({"i": i})).idempotency_key("race")).await })
+        tokio::spawn(async move {
+            s.jobs()
+                .enqueue(NewJob::new(JobKind::Train, json!({"i": i})).idempotency_key("race"))
+                .await
+        })
     });
-    let results: Vec<_> = futures::future::join_all(tasks).await.into_iter().map(|r| r.unwrap().unwrap()).collect();
+    let results: Vec<_> = futures::future::join_all(tasks)
+        .await
+        .into_iter()
+        .map(|r| r.unwrap().unwrap())
+        .collect();
     assert_eq!(results.iter().filter(|e| e.created).count(), 1);
     assert!(results.iter().all(|e| e.job.id == results[0].job.id));
     assert_eq!(jobs.counts(None).await.unwrap().total(), 2);
@@ -240,24 +426,81 @@ async fn claims_follow_kinds_priority_and_run_after(db: &TestDb) {
     let (store, clock) = clocked(&base);
     let jobs = store.jobs();
     let now = store.now_ms();
-    let low = jobs.enqueue(NewJob::new(JobKind::Train, json!({}))).await.unwrap().job;
-    let high = jobs.enqueue(NewJob::new(JobKind::Train, json!({})).priority(5)).await.unwrap().job;
-    let later = jobs.enqueue(NewJob::new(JobKind::Train, json!({})).priority(9).run_after(now + 60 * SEC)).await.unwrap().job;
-    let render = jobs.enqueue(NewJob::new(JobKind::Render, json!({}))).await.unwrap().job;
+    let low = jobs
+        .enqueue(NewJob::new(JobKind::Train, json!({})))
+        .await
+        .unwrap()
+        .job;
+    let high = jobs
+        .enqueue(NewJob::new(JobKind::Train, json!({})).priority(5))
+        .await
+        .unwrap()
+        .job;
+    let later = jobs
+        .enqueue(
+            NewJob::new(JobKind::Train, json!({}))
+                .priority(9)
+                .run_after(now + 60 * SEC),
+        )
+        .await
+        .unwrap()
+        .job;
+    let render = jobs
+        .enqueue(NewJob::new(JobKind::Render, json!({})))
+        .await
+        .unwrap()
+        .job;
     let lease = Duration::from_secs(30);
-    assert!(jobs.claim("w", &[JobKind::Evaluate], lease).await.unwrap().is_none());
+    assert!(
+        jobs.claim("w", &[JobKind::Evaluate], lease)
+            .await
+            .unwrap()
+            .is_none()
+    );
     assert!(jobs.claim("w", &[], lease).await.unwrap().is_none());
-    let c = jobs.claim("w", &[JobKind::Train], lease).await.unwrap().unwrap();
-    assert_eq!(c.job.id, high.id, "highest priority first; the delayed one is not yet runnable");
+    let c = jobs
+        .claim("w", &[JobKind::Train], lease)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        c.job.id, high.id,
+        "highest priority first; the delayed one is not yet runnable"
+    );
     assert_eq!(c.job.status, JobStatus::Running);
     assert_eq!((c.job.attempts, c.lease.attempt), (1, 1));
     assert_eq!(c.lease.expires_at, now + 30 * SEC);
     assert_eq!(c.job.lease_owner.as_deref(), Some("w"));
-    assert_eq!(jobs.claim("w", &[JobKind::Train], lease).await.unwrap().unwrap().job.id, low.id);
-    assert!(jobs.claim("w", &[JobKind::Train], lease).await.unwrap().is_none());
+    assert_eq!(
+        jobs.claim("w", &[JobKind::Train], lease)
+            .await
+            .unwrap()
+            .unwrap()
+            .job
+            .id,
+        low.id
+    );
+    assert!(
+        jobs.claim("w", &[JobKind::Train], lease)
+            .await
+            .unwrap()
+            .is_none()
+    );
     clock.advance(60 * SEC);
-    assert_eq!(jobs.claim("w", &[JobKind::Train], lease).await.unwrap().unwrap().job.id, later.id);
-    let r = jobs.claim("w2", &[JobKind::Train, JobKind::Render], lease).await.unwrap().unwrap();
+    assert_eq!(
+        jobs.claim("w", &[JobKind::Train], lease)
+            .await
+            .unwrap()
+            .unwrap()
+            .job
+            .id,
+        later.id
+    );
+    let r = jobs
+        .claim("w2", &[JobKind::Train, JobKind::Render], lease)
+        .await
+        .unwrap()
+        .unwrap();
     assert_eq!(r.job.id, render.id);
 }
 
@@ -265,52 +508,121 @@ async fn heartbeats_extend_the_lease_and_record_progress(db: &TestDb) {
     let base = db.store().await;
     let (store, clock) = clocked(&base);
     let jobs = store.jobs();
-    jobs.enqueue(NewJob::new(JobKind::Train, json!({}))).await.unwrap();
-    let c = jobs.claim("w", &[JobKind::Train], Duration::from_secs(10)).await.unwrap().unwrap();
+    jobs.enqueue(NewJob::new(JobKind::Train, json!({})))
+        .await
+        .unwrap();
+    let c = jobs
+        .claim("w", &[JobKind::Train], Duration::from_secs(10))
+        .await
+        .unwrap()
+        .unwrap();
     clock.advance(5 * SEC);
-    let hb = jobs.heartbeat(&c.lease, 0.25, Some("epoch 1/4"), Duration::from_secs(10)).await.unwrap();
-    assert_eq!(hb, Heartbeat::Continue { expires_at: store.now_ms() + 10 * SEC });
+    let hb = jobs
+        .heartbeat(&c.lease, 0.25, Some("epoch 1/4"), Duration::from_secs(10))
+        .await
+        .unwrap();
+    assert_eq!(
+        hb,
+        Heartbeat::Continue {
+            expires_at: store.now_ms() + 10 * SEC
+        }
+    );
     let j = jobs.require(c.job.id).await.unwrap();
-    assert_eq!((j.progress, j.progress_message.as_deref()), (0.25, Some("epoch 1/4")));
+    assert_eq!(
+        (j.progress, j.progress_message.as_deref()),
+        (0.25, Some("epoch 1/4"))
+    );
     assert_eq!(j.lease_expires_at, Some(store.now_ms() + 10 * SEC));
-    jobs.heartbeat(&c.lease, 7.0, None, Duration::from_secs(10)).await.unwrap();
-    assert_eq!(jobs.require(c.job.id).await.unwrap().progress, 1.0, "progress is clamped to 0–1");
+    jobs.heartbeat(&c.lease, 7.0, None, Duration::from_secs(10))
+        .await
+        .unwrap();
+    assert_eq!(
+        jobs.require(c.job.id).await.unwrap().progress,
+        1.0,
+        "progress is clamped to 0–1"
+    );
     // Another worker's lease, or an older attempt's, is refused.
     let mut forged = c.lease.clone();
     forged.worker_id = "intruder".into();
-    assert!(matches!(jobs.heartbeat(&forged, 0.5, None, Duration::from_secs(10)).await, Err(Error::LeaseLost { .. })));
-    assert!(matches!(jobs.complete(&forged, &json!({})).await, Err(Error::LeaseLost { .. })));
+    assert!(matches!(
+        jobs.heartbeat(&forged, 0.5, None, Duration::from_secs(10))
+            .await,
+        Err(Error::LeaseLost { .. })
+    ));
+    assert!(matches!(
+        jobs.complete(&forged, &json!({})).await,
+        Err(Error::LeaseLost { .. })
+    ));
     let done = jobs.complete(&c.lease, &json!({"ok": true})).await.unwrap();
     assert_eq!(done.status, JobStatus::Succeeded);
     assert_eq!(done.result, Some(json!({"ok": true})));
     assert_eq!(done.lease_expires_at, None);
     // Completing again under the same lease (a lost reply) answers the stored job.
-    assert_eq!(jobs.complete(&c.lease, &json!({"ok": true})).await.unwrap().id, done.id);
-    assert!(matches!(jobs.heartbeat(&c.lease, 0.5, None, Duration::from_secs(1)).await, Err(Error::LeaseLost { .. })));
+    assert_eq!(
+        jobs.complete(&c.lease, &json!({"ok": true}))
+            .await
+            .unwrap()
+            .id,
+        done.id
+    );
+    assert!(matches!(
+        jobs.heartbeat(&c.lease, 0.5, None, Duration::from_secs(1))
+            .await,
+        Err(Error::LeaseLost { .. })
+    ));
 }
 
 async fn failures_back_off_exponentially_then_the_job_dies(db: &TestDb) {
     let base = db.store().await;
     let (store, clock) = clocked(&base);
     let jobs = store.jobs();
-    let id = jobs.enqueue(NewJob::new(JobKind::Render, json!({})).max_attempts(3)).await.unwrap().job.id;
+    let id = jobs
+        .enqueue(NewJob::new(JobKind::Render, json!({})).max_attempts(3))
+        .await
+        .unwrap()
+        .job
+        .id;
     let lease = Duration::from_secs(30);
     for attempt in 1..=2i64 {
-        let c = jobs.claim("w", &[JobKind::Render], lease).await.unwrap().expect("runnable");
+        let c = jobs
+            .claim("w", &[JobKind::Render], lease)
+            .await
+            .unwrap()
+            .expect("runnable");
         assert_eq!(c.lease.attempt, attempt);
         let now = store.now_ms();
-        let j = jobs.fail(&c.lease, "disk full", Failure::Retryable).await.unwrap();
+        let j = jobs
+            .fail(&c.lease, "disk full", Failure::Retryable)
+            .await
+            .unwrap();
         assert_eq!(j.status, JobStatus::Queued);
         let delay = j.run_after - now;
         let full = SEC << (attempt - 1); // base 1 s doubling
-        assert!(delay >= full / 2 && delay <= full, "attempt {attempt}: delay {delay} ms not in [{}, {full}]", full / 2);
+        assert!(
+            delay >= full / 2 && delay <= full,
+            "attempt {attempt}: delay {delay} ms not in [{}, {full}]",
+            full / 2
+        );
         assert_eq!(j.error.as_ref().unwrap()["message"], "disk full");
-        assert!(jobs.claim("w", &[JobKind::Render], lease).await.unwrap().is_none(), "not before run_after");
+        assert!(
+            jobs.claim("w", &[JobKind::Render], lease)
+                .await
+                .unwrap()
+                .is_none(),
+            "not before run_after"
+        );
         clock.advance(delay);
     }
-    let c = jobs.claim("w", &[JobKind::Render], lease).await.unwrap().unwrap();
+    let c = jobs
+        .claim("w", &[JobKind::Render], lease)
+        .await
+        .unwrap()
+        .unwrap();
     assert_eq!(c.lease.attempt, 3);
-    let j = jobs.fail(&c.lease, "disk full again", Failure::Retryable).await.unwrap();
+    let j = jobs
+        .fail(&c.lease, "disk full again", Failure::Retryable)
+        .await
+        .unwrap();
     assert_eq!(j.status, JobStatus::Dead, "dead after max_attempts");
     assert!(j.finished_at.is_some());
     assert_eq!(jobs.require(id).await.unwrap().attempts, 3);
@@ -320,9 +632,18 @@ async fn failures_back_off_exponentially_then_the_job_dies(db: &TestDb) {
         assert!(d >= full / 2 && d <= full, "backoff({attempt}) = {d}");
     }
     // A permanent failure is not retried.
-    jobs.enqueue(NewJob::new(JobKind::Render, json!({})).max_attempts(5)).await.unwrap();
-    let c = jobs.claim("w", &[JobKind::Render], lease).await.unwrap().unwrap();
-    let j = jobs.fail(&c.lease, "no scene", Failure::Permanent).await.unwrap();
+    jobs.enqueue(NewJob::new(JobKind::Render, json!({})).max_attempts(5))
+        .await
+        .unwrap();
+    let c = jobs
+        .claim("w", &[JobKind::Render], lease)
+        .await
+        .unwrap()
+        .unwrap();
+    let j = jobs
+        .fail(&c.lease, "no scene", Failure::Permanent)
+        .await
+        .unwrap();
     assert_eq!((j.status, j.attempts), (JobStatus::Failed, 1));
     assert_eq!(j.error.as_ref().unwrap()["retryable"], false);
 }
@@ -330,27 +651,79 @@ async fn failures_back_off_exponentially_then_the_job_dies(db: &TestDb) {
 async fn cancel_stops_a_queued_job_now_and_a_running_one_at_its_heartbeat(db: &TestDb) {
     let store = db.store().await;
     let jobs = store.jobs();
-    let queued = jobs.enqueue(NewJob::new(JobKind::Train, json!({}))).await.unwrap().job;
-    let child = jobs.enqueue(NewJob::new(JobKind::Evaluate, json!({})).parent(queued.id)).await.unwrap().job;
-    assert_eq!(jobs.cancel(queued.id).await.unwrap().status, JobStatus::Cancelled);
-    assert_eq!(jobs.require(child.id).await.unwrap().status, JobStatus::Cancelled, "children go with it");
-    assert!(jobs.claim("w", &[JobKind::Train, JobKind::Evaluate], Duration::from_secs(5)).await.unwrap().is_none());
+    let queued = jobs
+        .enqueue(NewJob::new(JobKind::Train, json!({})))
+        .await
+        .unwrap()
+        .job;
+    let child = jobs
+        .enqueue(NewJob::new(JobKind::Evaluate, json!({})).parent(queued.id))
+        .await
+        .unwrap()
+        .job;
+    assert_eq!(
+        jobs.cancel(queued.id).await.unwrap().status,
+        JobStatus::Cancelled
+    );
+    assert_eq!(
+        jobs.require(child.id).await.unwrap().status,
+        JobStatus::Cancelled,
+        "children go with it"
+    );
+    assert!(
+        jobs.claim(
+            "w",
+            &[JobKind::Train, JobKind::Evaluate],
+            Duration::from_secs(5)
+        )
+        .await
+        .unwrap()
+        .is_none()
+    );
 
-    jobs.enqueue(NewJob::new(JobKind::Train, json!({}))).await.unwrap();
-    let c = jobs.claim("w", &[JobKind::Train], Duration::from_secs(30)).await.unwrap().unwrap();
+    jobs.enqueue(NewJob::new(JobKind::Train, json!({})))
+        .await
+        .unwrap();
+    let c = jobs
+        .claim("w", &[JobKind::Train], Duration::from_secs(30))
+        .await
+        .unwrap()
+        .unwrap();
     let j = jobs.cancel(c.job.id).await.unwrap();
     assert_eq!((j.status, j.cancel_requested), (JobStatus::Running, true));
-    assert_eq!(jobs.heartbeat(&c.lease, 0.5, None, Duration::from_secs(30)).await.unwrap(), Heartbeat::Cancelled);
+    assert_eq!(
+        jobs.heartbeat(&c.lease, 0.5, None, Duration::from_secs(30))
+            .await
+            .unwrap(),
+        Heartbeat::Cancelled
+    );
     let j = jobs.require(c.job.id).await.unwrap();
     assert_eq!(j.status, JobStatus::Cancelled);
-    assert!(matches!(jobs.complete(&c.lease, &json!({})).await, Err(Error::LeaseLost { .. })));
+    assert!(matches!(
+        jobs.complete(&c.lease, &json!({})).await,
+        Err(Error::LeaseLost { .. })
+    ));
     // Cancelling a finished job changes nothing.
-    assert_eq!(jobs.cancel(c.job.id).await.unwrap().status, JobStatus::Cancelled);
-    assert!(matches!(jobs.cancel(12345).await, Err(Error::NotFound { .. })));
+    assert_eq!(
+        jobs.cancel(c.job.id).await.unwrap().status,
+        JobStatus::Cancelled
+    );
+    assert!(matches!(
+        jobs.cancel(12345).await,
+        Err(Error::NotFound { .. })
+    ));
 
     // Through the worker: the handler's result is dropped and the job stays cancelled.
-    let id = jobs.enqueue(NewJob::new(JobKind::Render, json!({}))).await.unwrap().job.id;
-    let mut worker = Worker::new(store.clone(), fast_worker("w-cancel", Duration::from_millis(600)));
+    let id = jobs
+        .enqueue(NewJob::new(JobKind::Render, json!({})))
+        .await
+        .unwrap()
+        .job
+        .id;
+    let mut worker = Worker::new(
+        store.clone(),
+        fast_worker("w-cancel", Duration::from_millis(600)),
+    );
     let s2 = store.clone();
     let handler = move |ctx: JobContext| {
         let s2 = s2.clone();
@@ -360,8 +733,20 @@ async fn cancel_stops_a_queued_job_now_and_a_running_one_at_its_heartbeat(db: &T
             Ok::<_, JobError>(json!({"should": "be dropped"}))
         }
     };
-    let out = tokio::time::timeout(Duration::from_secs(20), worker.run_once(&[JobKind::Render], &handler)).await.unwrap().unwrap();
-    assert_eq!(out, Outcome::Completed { job_id: id, status: JobStatus::Cancelled });
+    let out = tokio::time::timeout(
+        Duration::from_secs(20),
+        worker.run_once(&[JobKind::Render], &handler),
+    )
+    .await
+    .unwrap()
+    .unwrap();
+    assert_eq!(
+        out,
+        Outcome::Completed {
+            job_id: id,
+            status: JobStatus::Cancelled
+        }
+    );
     assert_eq!(jobs.require(id).await.unwrap().result, None);
 }
 
@@ -369,23 +754,49 @@ async fn expired_leases_are_reclaimed_and_the_late_worker_is_refused(db: &TestDb
     let base = db.store().await;
     let (store, clock) = clocked(&base);
     let jobs = store.jobs();
-    let id = jobs.enqueue(NewJob::new(JobKind::Train, json!({})).max_attempts(2)).await.unwrap().job.id;
-    let a = jobs.claim("a", &[JobKind::Train], Duration::from_secs(10)).await.unwrap().unwrap();
+    let id = jobs
+        .enqueue(NewJob::new(JobKind::Train, json!({})).max_attempts(2))
+        .await
+        .unwrap()
+        .job
+        .id;
+    let a = jobs
+        .claim("a", &[JobKind::Train], Duration::from_secs(10))
+        .await
+        .unwrap()
+        .unwrap();
     clock.advance(9 * SEC);
     assert_eq!(jobs.reclaim_expired().await.unwrap(), 0, "not yet expired");
     clock.advance(2 * SEC);
     assert_eq!(jobs.reclaim_expired().await.unwrap(), 1);
     let j = jobs.require(id).await.unwrap();
     assert_eq!((j.status, j.attempts), (JobStatus::Queued, 1));
-    let b = jobs.claim("b", &[JobKind::Train], Duration::from_secs(10)).await.unwrap().unwrap();
+    let b = jobs
+        .claim("b", &[JobKind::Train], Duration::from_secs(10))
+        .await
+        .unwrap()
+        .unwrap();
     assert_eq!(b.lease.attempt, 2);
-    assert!(matches!(jobs.complete(&a.lease, &json!({"from": "a"})).await, Err(Error::LeaseLost { .. })), "the late worker is refused");
-    assert!(matches!(jobs.heartbeat(&a.lease, 0.1, None, Duration::from_secs(1)).await, Err(Error::LeaseLost { .. })));
+    assert!(
+        matches!(
+            jobs.complete(&a.lease, &json!({"from": "a"})).await,
+            Err(Error::LeaseLost { .. })
+        ),
+        "the late worker is refused"
+    );
+    assert!(matches!(
+        jobs.heartbeat(&a.lease, 0.1, None, Duration::from_secs(1))
+            .await,
+        Err(Error::LeaseLost { .. })
+    ));
     // The last attempt's lease expiring kills the job.
     clock.advance(11 * SEC);
     assert_eq!(jobs.reclaim_expired().await.unwrap(), 1);
     assert_eq!(jobs.require(id).await.unwrap().status, JobStatus::Dead);
-    assert!(matches!(jobs.complete(&b.lease, &json!({})).await, Err(Error::LeaseLost { .. })));
+    assert!(matches!(
+        jobs.complete(&b.lease, &json!({})).await,
+        Err(Error::LeaseLost { .. })
+    ));
 }
 
 async fn a_child_runs_after_its_parent_succeeds_and_fails_with_it(db: &TestDb) {
@@ -393,41 +804,97 @@ async fn a_child_runs_after_its_parent_succeeds_and_fails_with_it(db: &TestDb) {
     let jobs = store.jobs();
     let lease = Duration::from_secs(30);
     let all = JobKind::ALL;
-    let parent = jobs.enqueue(NewJob::new(JobKind::Render, json!({}))).await.unwrap().job;
-    let child = jobs.enqueue(NewJob::new(JobKind::Train, json!({})).parent(parent.id)).await.unwrap().job;
-    let grandchild = jobs.enqueue(NewJob::new(JobKind::Evaluate, json!({})).parent(child.id)).await.unwrap().job;
+    let parent = jobs
+        .enqueue(NewJob::new(JobKind::Render, json!({})))
+        .await
+        .unwrap()
+        .job;
+    let child = jobs
+        .enqueue(NewJob::new(JobKind::Train, json!({})).parent(parent.id))
+        .await
+        .unwrap()
+        .job;
+    let grandchild = jobs
+        .enqueue(NewJob::new(JobKind::Evaluate, json!({})).parent(child.id))
+        .await
+        .unwrap()
+        .job;
     let c = jobs.claim("w", &all, lease).await.unwrap().unwrap();
     assert_eq!(c.job.id, parent.id);
-    assert!(jobs.claim("w", &all, lease).await.unwrap().is_none(), "the child waits for its parent");
+    assert!(
+        jobs.claim("w", &all, lease).await.unwrap().is_none(),
+        "the child waits for its parent"
+    );
     jobs.complete(&c.lease, &json!({})).await.unwrap();
     let c = jobs.claim("w", &all, lease).await.unwrap().unwrap();
     assert_eq!(c.job.id, child.id);
     assert!(jobs.claim("w", &all, lease).await.unwrap().is_none());
-    jobs.fail(&c.lease, "diverged", Failure::Permanent).await.unwrap();
+    jobs.fail(&c.lease, "diverged", Failure::Permanent)
+        .await
+        .unwrap();
     let g = jobs.require(grandchild.id).await.unwrap();
-    assert_eq!(g.status, JobStatus::Failed, "a failed parent fails its descendants");
-    assert!(g.error.unwrap()["message"].as_str().unwrap().contains(&child.id.to_string()));
+    assert_eq!(
+        g.status,
+        JobStatus::Failed,
+        "a failed parent fails its descendants"
+    );
+    assert!(
+        g.error.unwrap()["message"]
+            .as_str()
+            .unwrap()
+            .contains(&child.id.to_string())
+    );
     // A child enqueued under an already failed parent fails at once.
-    let late = jobs.enqueue(NewJob::new(JobKind::Evaluate, json!({})).parent(child.id)).await.unwrap().job;
+    let late = jobs
+        .enqueue(NewJob::new(JobKind::Evaluate, json!({})).parent(child.id))
+        .await
+        .unwrap()
+        .job;
     assert_eq!(late.status, JobStatus::Failed);
-    assert!(matches!(jobs.enqueue(NewJob::new(JobKind::Evaluate, json!({})).parent(9999)).await, Err(Error::NotFound { .. })));
-    let kids = jobs.list(&JobFilter { parent_id: Some(child.id), ..Default::default() }).await.unwrap();
+    assert!(matches!(
+        jobs.enqueue(NewJob::new(JobKind::Evaluate, json!({})).parent(9999))
+            .await,
+        Err(Error::NotFound { .. })
+    ));
+    let kids = jobs
+        .list(&JobFilter {
+            parent_id: Some(child.id),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
     assert_eq!(kids.len(), 2);
 }
 
 async fn jobs_are_listed_filtered_and_counted(db: &TestDb) {
     let store = db.store().await;
     let jobs = store.jobs();
-    let env = store.environments().create("e", EnvironmentFields::default()).await.unwrap().id;
+    let env = store
+        .environments()
+        .create("e", EnvironmentFields::default())
+        .await
+        .unwrap()
+        .id;
     for i in 0..5 {
-        jobs.enqueue(NewJob::new(JobKind::Render, json!({"i": i})).environment(env)).await.unwrap();
+        jobs.enqueue(NewJob::new(JobKind::Render, json!({"i": i})).environment(env))
+            .await
+            .unwrap();
     }
     for _ in 0..3 {
-        jobs.enqueue(NewJob::new(JobKind::Train, json!({}))).await.unwrap();
+        jobs.enqueue(NewJob::new(JobKind::Train, json!({})))
+            .await
+            .unwrap();
     }
-    let c = jobs.claim("w", &[JobKind::Train], Duration::from_secs(30)).await.unwrap().unwrap();
+    let c = jobs
+        .claim("w", &[JobKind::Train], Duration::from_secs(30))
+        .await
+        .unwrap()
+        .unwrap();
     jobs.complete(&c.lease, &json!({})).await.unwrap();
-    jobs.claim("w", &[JobKind::Render], Duration::from_secs(30)).await.unwrap().unwrap();
+    jobs.claim("w", &[JobKind::Render], Duration::from_secs(30))
+        .await
+        .unwrap()
+        .unwrap();
     let counts = jobs.counts(None).await.unwrap();
     assert_eq!(counts.total(), 8);
     assert_eq!(counts.get(JobKind::Render, JobStatus::Queued), 4);
@@ -436,28 +903,59 @@ async fn jobs_are_listed_filtered_and_counted(db: &TestDb) {
     assert_eq!(counts.by_status(JobStatus::Queued), 6);
     assert_eq!(counts.by_kind(JobKind::Train), 3);
     assert_eq!(jobs.counts(Some(env)).await.unwrap().total(), 5);
-    let renders = jobs.list(&JobFilter { kind: Some(JobKind::Render), ..Default::default() }).await.unwrap();
+    let renders = jobs
+        .list(&JobFilter {
+            kind: Some(JobKind::Render),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
     assert_eq!(renders.len(), 5);
-    assert!(renders.windows(2).all(|w| w[0].id > w[1].id), "newest first");
+    assert!(
+        renders.windows(2).all(|w| w[0].id > w[1].id),
+        "newest first"
+    );
     let queued_env = jobs
-        .list(&JobFilter { status: Some(JobStatus::Queued), environment_id: Some(env), limit: Some(2), ..Default::default() })
+        .list(&JobFilter {
+            status: Some(JobStatus::Queued),
+            environment_id: Some(env),
+            limit: Some(2),
+            ..Default::default()
+        })
         .await
         .unwrap();
     assert_eq!(queued_env.len(), 2);
     let rest = jobs
-        .list(&JobFilter { status: Some(JobStatus::Queued), environment_id: Some(env), before_id: Some(queued_env[1].id), ..Default::default() })
+        .list(&JobFilter {
+            status: Some(JobStatus::Queued),
+            environment_id: Some(env),
+            before_id: Some(queued_env[1].id),
+            ..Default::default()
+        })
         .await
         .unwrap();
     assert_eq!(rest.len(), 2);
-    assert!(rest.iter().all(|j| j.id < queued_env[1].id && j.status == JobStatus::Queued));
+    assert!(
+        rest.iter()
+            .all(|j| j.id < queued_env[1].id && j.status == JobStatus::Queued)
+    );
 }
 
 async fn unknown_kinds_and_malformed_payloads_are_rejected_without_stopping_workers(db: &TestDb) {
     let store = db.store().await;
     let jobs = store.jobs();
-    assert!(matches!(NewJob::from_json("frobnicate", "{}"), Err(Error::UnknownJobKind(k)) if k == "frobnicate"));
-    assert!(matches!(NewJob::from_json("train", "{\"epochs\": "), Err(Error::InvalidPayload(_))));
-    assert!(matches!(jobs.enqueue(NewJob::new(JobKind::Train, json!({})).max_attempts(0)).await, Err(Error::InvalidArgument(_))));
+    assert!(
+        matches!(NewJob::from_json("frobnicate", "{}"), Err(Error::UnknownJobKind(k)) if k == "frobnicate")
+    );
+    assert!(matches!(
+        NewJob::from_json("train", "{\"epochs\": "),
+        Err(Error::InvalidPayload(_))
+    ));
+    assert!(matches!(
+        jobs.enqueue(NewJob::new(JobKind::Train, json!({})).max_attempts(0))
+            .await,
+        Err(Error::InvalidArgument(_))
+    ));
     // The database itself refuses a kind it does not know.
     let raw = sqlx::query(
         "INSERT INTO jobs (kind, status, payload, max_attempts, run_after, created_at, updated_at) \
@@ -467,10 +965,29 @@ async fn unknown_kinds_and_malformed_payloads_are_rejected_without_stopping_work
     .await;
     assert!(raw.is_err(), "CHECK constraint on kind");
     // A payload corrupted in the database is failed at claim time; the next job is handed out.
-    let bad = jobs.enqueue(NewJob::new(JobKind::Train, json!({}))).await.unwrap().job.id;
-    let good = jobs.enqueue(NewJob::new(JobKind::Train, json!({"epochs": 3}))).await.unwrap().job.id;
-    let typed_bad = jobs.enqueue(NewJob::new(JobKind::Train, json!({"epochs": "ten"}))).await.unwrap().job.id;
-    sqlx::query("UPDATE jobs SET payload = '{not json' WHERE id = $1").bind(bad).execute(store.pool()).await.unwrap();
+    let bad = jobs
+        .enqueue(NewJob::new(JobKind::Train, json!({})))
+        .await
+        .unwrap()
+        .job
+        .id;
+    let good = jobs
+        .enqueue(NewJob::new(JobKind::Train, json!({"epochs": 3})))
+        .await
+        .unwrap()
+        .job
+        .id;
+    let typed_bad = jobs
+        .enqueue(NewJob::new(JobKind::Train, json!({"epochs": "ten"})))
+        .await
+        .unwrap()
+        .job
+        .id;
+    sqlx::query("UPDATE jobs SET payload = '{not json' WHERE id = $1")
+        .bind(bad)
+        .execute(store.pool())
+        .await
+        .unwrap();
     #[derive(serde::Deserialize)]
     struct TrainPayload {
         epochs: u32,
@@ -481,19 +998,46 @@ async fn unknown_kinds_and_malformed_payloads_are_rejected_without_stopping_work
     };
     let mut worker = Worker::new(store.clone(), fast_worker("w", Duration::from_secs(30)));
     let out = worker.run_once(&[JobKind::Train], &handler).await.unwrap();
-    assert_eq!(out, Outcome::Completed { job_id: good, status: JobStatus::Succeeded });
+    assert_eq!(
+        out,
+        Outcome::Completed {
+            job_id: good,
+            status: JobStatus::Succeeded
+        }
+    );
     let b = jobs.require(bad).await;
-    assert!(matches!(b, Err(Error::InvalidPayload(_))), "the row still holds the corrupt text");
-    let status: (String, String) = sqlx::query_as("SELECT status, error FROM jobs WHERE id = $1").bind(bad).fetch_one(store.pool()).await.unwrap();
+    assert!(
+        matches!(b, Err(Error::InvalidPayload(_))),
+        "the row still holds the corrupt text"
+    );
+    let status: (String, String) = sqlx::query_as("SELECT status, error FROM jobs WHERE id = $1")
+        .bind(bad)
+        .fetch_one(store.pool())
+        .await
+        .unwrap();
     assert_eq!(status.0, "failed");
     assert!(status.1.contains("malformed payload JSON"), "{}", status.1);
     // A payload that is JSON but not what the handler expects is a permanent failure.
     let out = worker.run_once(&[JobKind::Train], &handler).await.unwrap();
-    assert_eq!(out, Outcome::Completed { job_id: typed_bad, status: JobStatus::Failed });
+    assert_eq!(
+        out,
+        Outcome::Completed {
+            job_id: typed_bad,
+            status: JobStatus::Failed
+        }
+    );
     let j = jobs.require(typed_bad).await.unwrap();
     assert_eq!(j.attempts, 1, "not retried");
-    assert!(j.error.unwrap()["message"].as_str().unwrap().contains("malformed payload"));
-    assert_eq!(worker.run_once(&[JobKind::Train], &handler).await.unwrap(), Outcome::Empty);
+    assert!(
+        j.error.unwrap()["message"]
+            .as_str()
+            .unwrap()
+            .contains("malformed payload")
+    );
+    assert_eq!(
+        worker.run_once(&[JobKind::Train], &handler).await.unwrap(),
+        Outcome::Empty
+    );
 }
 
 fn fast_worker(id: &str, lease: Duration) -> WorkerConfig {
@@ -510,36 +1054,95 @@ async fn run_once_handles_one_job_then_reports_empty(db: &TestDb) {
     let store = db.store().await;
     let jobs = store.jobs();
     let mut worker = Worker::new(store.clone(), fast_worker("w", Duration::from_secs(30)));
-    let echo = |ctx: JobContext| async move { Ok::<_, JobError>(json!({"echo": ctx.job().payload.clone()})) };
-    assert_eq!(worker.run_once(&[JobKind::Evaluate], &echo).await.unwrap(), Outcome::Empty);
-    let id = jobs.enqueue(NewJob::new(JobKind::Evaluate, json!({"x": 1}))).await.unwrap().job.id;
-    assert_eq!(worker.run_once(&[JobKind::Evaluate], &echo).await.unwrap(), Outcome::Completed { job_id: id, status: JobStatus::Succeeded });
-    assert_eq!(jobs.require(id).await.unwrap().result, Some(json!({"echo": {"x": 1}})));
-    assert_eq!(worker.run_once(&[JobKind::Evaluate], &echo).await.unwrap(), Outcome::Empty);
+    let echo = |ctx: JobContext| async move {
+        Ok::<_, JobError>(json!({"echo": ctx.job().payload.clone()}))
+    };
+    assert_eq!(
+        worker.run_once(&[JobKind::Evaluate], &echo).await.unwrap(),
+        Outcome::Empty
+    );
+    let id = jobs
+        .enqueue(NewJob::new(JobKind::Evaluate, json!({"x": 1})))
+        .await
+        .unwrap()
+        .job
+        .id;
+    assert_eq!(
+        worker.run_once(&[JobKind::Evaluate], &echo).await.unwrap(),
+        Outcome::Completed {
+            job_id: id,
+            status: JobStatus::Succeeded
+        }
+    );
+    assert_eq!(
+        jobs.require(id).await.unwrap().result,
+        Some(json!({"echo": {"x": 1}}))
+    );
+    assert_eq!(
+        worker.run_once(&[JobKind::Evaluate], &echo).await.unwrap(),
+        Outcome::Empty
+    );
     // Retryable errors and panics go back to the queue with backoff.
-    let id = jobs.enqueue(NewJob::new(JobKind::Evaluate, json!({}))).await.unwrap().job.id;
+    let id = jobs
+        .enqueue(NewJob::new(JobKind::Evaluate, json!({})))
+        .await
+        .unwrap()
+        .job
+        .id;
     let flaky = |_ctx: JobContext| async move { Err::<Value, _>(JobError::retryable("gpu busy")) };
-    assert_eq!(worker.run_once(&[JobKind::Evaluate], &flaky).await.unwrap(), Outcome::Completed { job_id: id, status: JobStatus::Queued });
-    sqlx::query("UPDATE jobs SET run_after = 0 WHERE id = $1").bind(id).execute(store.pool()).await.unwrap();
+    assert_eq!(
+        worker.run_once(&[JobKind::Evaluate], &flaky).await.unwrap(),
+        Outcome::Completed {
+            job_id: id,
+            status: JobStatus::Queued
+        }
+    );
+    sqlx::query("UPDATE jobs SET run_after = 0 WHERE id = $1")
+        .bind(id)
+        .execute(store.pool())
+        .await
+        .unwrap();
     let panicky = |_ctx: JobContext| async move {
         if true {
             panic!("index out of bounds");
         }
         Ok::<Value, JobError>(json!({}))
     };
-    assert_eq!(worker.run_once(&[JobKind::Evaluate], &panicky).await.unwrap(), Outcome::Completed { job_id: id, status: JobStatus::Queued });
+    assert_eq!(
+        worker
+            .run_once(&[JobKind::Evaluate], &panicky)
+            .await
+            .unwrap(),
+        Outcome::Completed {
+            job_id: id,
+            status: JobStatus::Queued
+        }
+    );
     let j = jobs.require(id).await.unwrap();
     assert_eq!(j.attempts, 2);
-    assert!(j.error.unwrap()["message"].as_str().unwrap().contains("handler panicked: index out of bounds"));
+    assert!(
+        j.error.unwrap()["message"]
+            .as_str()
+            .unwrap()
+            .contains("handler panicked: index out of bounds")
+    );
 }
 
 async fn the_worker_loop_heartbeats_while_a_long_handler_runs(db: &TestDb) {
     let store = db.store().await;
     let jobs = store.jobs();
-    let id = jobs.enqueue(NewJob::new(JobKind::Train, json!({}))).await.unwrap().job.id;
+    let id = jobs
+        .enqueue(NewJob::new(JobKind::Train, json!({})))
+        .await
+        .unwrap()
+        .job
+        .id;
     // Lease 600 ms, heartbeats every 200 ms, the handler takes 2 s: without heartbeats the lease
     // would expire and the second worker would take the job.
-    let mut worker = Worker::new(store.clone(), fast_worker("slow", Duration::from_millis(600)));
+    let mut worker = Worker::new(
+        store.clone(),
+        fast_worker("slow", Duration::from_millis(600)),
+    );
     let seen_progress = Arc::new(Mutex::new(Vec::new()));
     let s2 = store.clone();
     let seen = seen_progress.clone();
@@ -565,7 +1168,13 @@ async fn the_worker_loop_heartbeats_while_a_long_handler_runs(db: &TestDb) {
             let mut w = Worker::new(store, fast_worker("thief", Duration::from_secs(5)));
             let mut stolen = 0;
             for _ in 0..20 {
-                if let Outcome::Completed { .. } = w.run_once(&[JobKind::Train], &|_c: JobContext| async { Ok::<_, JobError>(json!({})) }).await.unwrap() {
+                if let Outcome::Completed { .. } = w
+                    .run_once(&[JobKind::Train], &|_c: JobContext| async {
+                        Ok::<_, JobError>(json!({}))
+                    })
+                    .await
+                    .unwrap()
+                {
                     stolen += 1;
                 }
                 tokio::time::sleep(Duration::from_millis(100)).await;
@@ -574,25 +1183,51 @@ async fn the_worker_loop_heartbeats_while_a_long_handler_runs(db: &TestDb) {
         })
     };
     let out = worker.run_once(&[JobKind::Train], &handler).await.unwrap();
-    assert_eq!(out, Outcome::Completed { job_id: id, status: JobStatus::Succeeded });
-    assert_eq!(thief.await.unwrap(), 0, "the lease never expired while heartbeats ran");
+    assert_eq!(
+        out,
+        Outcome::Completed {
+            job_id: id,
+            status: JobStatus::Succeeded
+        }
+    );
+    assert_eq!(
+        thief.await.unwrap(),
+        0,
+        "the lease never expired while heartbeats ran"
+    );
     let j = jobs.require(id).await.unwrap();
     assert_eq!((j.attempts, j.result), (1, Some(json!({"steps": 10}))));
     let seen = seen_progress.lock().unwrap().clone();
-    assert!(seen.iter().any(|p| *p > 0.0 && *p < 1.0), "heartbeats carried progress: {seen:?}");
+    assert!(
+        seen.iter().any(|p| *p > 0.0 && *p < 1.0),
+        "heartbeats carried progress: {seen:?}"
+    );
 }
 
 async fn shutdown_lets_a_quick_job_finish_and_releases_a_slow_one(db: &TestDb) {
     let store = db.store().await;
     let jobs = store.jobs();
-    let quick = jobs.enqueue(NewJob::new(JobKind::Render, json!({"ms": 100}))).await.unwrap().job.id;
-    let slow = jobs.enqueue(NewJob::new(JobKind::Train, json!({"ms": 60_000}))).await.unwrap().job.id;
+    let quick = jobs
+        .enqueue(NewJob::new(JobKind::Render, json!({"ms": 100})))
+        .await
+        .unwrap()
+        .job
+        .id;
+    let slow = jobs
+        .enqueue(NewJob::new(JobKind::Train, json!({"ms": 60_000})))
+        .await
+        .unwrap()
+        .job
+        .id;
     let handler = |ctx: JobContext| async move {
         let ms = ctx.job().payload["ms"].as_u64().unwrap();
         tokio::time::sleep(Duration::from_millis(ms)).await;
         Ok::<_, JobError>(json!({"slept": ms}))
     };
-    for (kind, id, expect) in [(JobKind::Render, quick, JobStatus::Succeeded), (JobKind::Train, slow, JobStatus::Queued)] {
+    for (kind, id, expect) in [
+        (JobKind::Render, quick, JobStatus::Succeeded),
+        (JobKind::Train, slow, JobStatus::Queued),
+    ] {
         let shutdown = CancellationToken::new();
         let mut worker = Worker::new(store.clone(), fast_worker("w", Duration::from_secs(30)));
         let s = shutdown.clone();
@@ -600,7 +1235,12 @@ async fn shutdown_lets_a_quick_job_finish_and_releases_a_slow_one(db: &TestDb) {
             tokio::time::sleep(Duration::from_millis(50)).await;
             s.cancel();
         });
-        tokio::time::timeout(Duration::from_secs(20), worker.run(&[kind], &handler, shutdown)).await.expect("the loop stops");
+        tokio::time::timeout(
+            Duration::from_secs(20),
+            worker.run(&[kind], &handler, shutdown),
+        )
+        .await
+        .expect("the loop stops");
         stopper.await.unwrap();
         let j = jobs.require(id).await.unwrap();
         assert_eq!(j.status, expect, "job {id}");
@@ -619,7 +1259,10 @@ async fn eight_workers_complete_4000_jobs_exactly_once(db: &TestDb) {
     let mut ids = Vec::with_capacity(JOBS);
     let t = Instant::now();
     for chunk in (0..JOBS).collect::<Vec<_>>().chunks(500) {
-        let batch: Vec<NewJob> = chunk.iter().map(|i| NewJob::new(JobKind::Render, json!({"i": i}))).collect();
+        let batch: Vec<NewJob> = chunk
+            .iter()
+            .map(|i| NewJob::new(JobKind::Render, json!({"i": i})))
+            .collect();
         for e in jobs.enqueue_many(batch).await.unwrap() {
             ids.push(e.job.id);
         }
@@ -631,7 +1274,10 @@ async fn eight_workers_complete_4000_jobs_exactly_once(db: &TestDb) {
         let store = store.clone();
         let effects = effects.clone();
         tokio::spawn(async move {
-            let mut worker = Worker::new(store, fast_worker(&format!("w{w}"), Duration::from_secs(60)));
+            let mut worker = Worker::new(
+                store,
+                fast_worker(&format!("w{w}"), Duration::from_secs(60)),
+            );
             let handler = |ctx: JobContext| {
                 let effects = effects.clone();
                 async move {
@@ -652,7 +1298,11 @@ async fn eight_workers_complete_4000_jobs_exactly_once(db: &TestDb) {
             }
         })
     });
-    let per_worker: Vec<usize> = futures::future::join_all(tasks).await.into_iter().map(|r| r.unwrap()).collect();
+    let per_worker: Vec<usize> = futures::future::join_all(tasks)
+        .await
+        .into_iter()
+        .map(|r| r.unwrap())
+        .collect();
     let secs = t.elapsed().as_secs_f64();
     eprintln!(
         "[{:?}] {JOBS} jobs enqueued in {enqueue_s:.2}s; {WORKERS} workers claimed+completed them in {secs:.2}s = {:.0} claims/s (per worker: {per_worker:?})",
@@ -660,12 +1310,21 @@ async fn eight_workers_complete_4000_jobs_exactly_once(db: &TestDb) {
         JOBS as f64 / secs
     );
     assert_eq!(per_worker.iter().sum::<usize>(), JOBS);
-    let effects = effects.lock().unwrap();
+    let effects = effects.lock().unwrap().clone();
     assert_eq!(effects.len(), JOBS);
-    assert!(effects.values().all(|&n| n == 1), "every job ran exactly once");
+    assert!(
+        effects.values().all(|&n| n == 1),
+        "every job ran exactly once"
+    );
     let counts = jobs.counts(None).await.unwrap();
-    assert_eq!(counts.get(JobKind::Render, JobStatus::Succeeded), JOBS as i64);
-    let multi: (i64,) = sqlx::query_as("SELECT COUNT(*) FROM jobs WHERE attempts <> 1").fetch_one(store.pool()).await.unwrap();
+    assert_eq!(
+        counts.get(JobKind::Render, JobStatus::Succeeded),
+        JOBS as i64
+    );
+    let multi: (i64,) = sqlx::query_as("SELECT COUNT(*) FROM jobs WHERE attempts <> 1")
+        .fetch_one(store.pool())
+        .await
+        .unwrap();
     assert_eq!(multi.0, 0, "every job was claimed exactly once");
 }
 
@@ -679,12 +1338,24 @@ async fn a_database_down_at_start_is_retried_until_it_comes_up(db: &TestDb) {
             let path = db.url.strip_prefix("sqlite://").unwrap().to_owned();
             let (locked_tx, locked_rx) = std::sync::mpsc::channel();
             let holder = std::thread::spawn(move || {
-                let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+                let rt = tokio::runtime::Builder::new_current_thread()
+                    .enable_all()
+                    .build()
+                    .unwrap();
                 rt.block_on(async {
                     use sqlx::Connection;
-                    let mut c = sqlx::sqlite::SqliteConnection::connect(&format!("sqlite://{path}")).await.unwrap();
-                    sqlx::query("PRAGMA locking_mode = EXCLUSIVE").execute(&mut c).await.unwrap();
-                    sqlx::query("BEGIN EXCLUSIVE").execute(&mut c).await.unwrap();
+                    let mut c =
+                        sqlx::sqlite::SqliteConnection::connect(&format!("sqlite://{path}"))
+                            .await
+                            .unwrap();
+                    sqlx::query("PRAGMA locking_mode = EXCLUSIVE")
+                        .execute(&mut c)
+                        .await
+                        .unwrap();
+                    sqlx::query("BEGIN EXCLUSIVE")
+                        .execute(&mut c)
+                        .await
+                        .unwrap();
                     locked_tx.send(()).unwrap();
                     tokio::time::sleep(Duration::from_millis(1500)).await;
                     sqlx::query("COMMIT").execute(&mut c).await.unwrap();
@@ -697,9 +1368,18 @@ async fn a_database_down_at_start_is_retried_until_it_comes_up(db: &TestDb) {
             cfg.connect_retry.max_attempts = Some(30);
             cfg.connect_retry.max_delay = Duration::from_millis(300);
             let t = Instant::now();
-            let store = Store::open(cfg).await.expect("opens once the lock is released");
-            assert!(t.elapsed() >= Duration::from_millis(1000), "it had to wait for the lock");
-            store.jobs().enqueue(NewJob::new(JobKind::Train, json!({}))).await.unwrap();
+            let store = Store::open(cfg)
+                .await
+                .expect("opens once the lock is released");
+            assert!(
+                t.elapsed() >= Duration::from_millis(1000),
+                "it had to wait for the lock"
+            );
+            store
+                .jobs()
+                .enqueue(NewJob::new(JobKind::Train, json!({})))
+                .await
+                .unwrap();
             holder.join().unwrap();
             // Giving up is an error, not a hang.
             let mut cfg = db.config();
@@ -713,12 +1393,18 @@ async fn a_database_down_at_start_is_retried_until_it_comes_up(db: &TestDb) {
             let port = listener.local_addr().unwrap().port();
             drop(listener);
             let upstream = url::Url::parse(&db.url).unwrap();
-            let upstream_addr = format!("{}:{}", upstream.host_str().unwrap(), upstream.port().unwrap_or(5432));
+            let upstream_addr = format!(
+                "{}:{}",
+                upstream.host_str().unwrap(),
+                upstream.port().unwrap_or(5432)
+            );
             let mut proxied = upstream.clone();
             proxied.set_port(Some(port)).unwrap();
             let proxy = tokio::spawn(async move {
                 tokio::time::sleep(Duration::from_millis(1200)).await;
-                let l = tokio::net::TcpListener::bind(("127.0.0.1", port)).await.unwrap();
+                let l = tokio::net::TcpListener::bind(("127.0.0.1", port))
+                    .await
+                    .unwrap();
                 loop {
                     let (mut client, _) = l.accept().await.unwrap();
                     let addr = upstream_addr.clone();
@@ -735,7 +1421,11 @@ async fn a_database_down_at_start_is_retried_until_it_comes_up(db: &TestDb) {
             let t = Instant::now();
             let store = Store::open(cfg).await.expect("opens once the server is up");
             assert!(t.elapsed() >= Duration::from_millis(1000));
-            store.jobs().enqueue(NewJob::new(JobKind::Train, json!({}))).await.unwrap();
+            store
+                .jobs()
+                .enqueue(NewJob::new(JobKind::Train, json!({})))
+                .await
+                .unwrap();
             store.close().await;
             proxy.abort();
             // A server that never comes up: a clear error after the configured attempts.
@@ -752,7 +1442,11 @@ async fn an_enqueue_wakes_an_idle_worker(db: &TestDb) {
     // The idle worker polls only every 30 s: it can only see the job quickly through a wake-up
     // (LISTEN/NOTIFY from another pool on PostgreSQL; the in-process signal on SQLite).
     let store = db.store().await;
-    let producer = if db.kind == Kind::Postgres { db.store().await } else { store.clone() };
+    let producer = if db.kind == Kind::Postgres {
+        db.store().await
+    } else {
+        store.clone()
+    };
     let mut cfg = fast_worker("idle", Duration::from_secs(30));
     cfg.poll_min = Duration::from_secs(30);
     cfg.poll_max = Duration::from_secs(30);
@@ -773,8 +1467,122 @@ async fn an_enqueue_wakes_an_idle_worker(db: &TestDb) {
         })
     };
     tokio::time::sleep(Duration::from_millis(700)).await; // the worker is now idle, listening
-    producer.jobs().enqueue(NewJob::new(JobKind::Render, json!({}))).await.unwrap();
-    tokio::time::timeout(Duration::from_secs(10), done.notified()).await.expect("woken well before the 30 s poll");
+    producer
+        .jobs()
+        .enqueue(NewJob::new(JobKind::Render, json!({})))
+        .await
+        .unwrap();
+    tokio::time::timeout(Duration::from_secs(10), done.notified())
+        .await
+        .expect("woken well before the 30 s poll");
     shutdown.cancel();
     worker.await.unwrap();
+}
+
+/// Workers run loops over 300 jobs while the database goes away under them: on PostgreSQL every
+/// connection of the test database is killed (`pg_terminate_backend`) again and again; on
+/// SQLite another process holds the file's exclusive lock for a second, twice. The workers log,
+/// back off, reconnect, and every job ends `succeeded`.
+async fn a_database_outage_mid_run_loses_no_job(db: &TestDb) {
+    const JOBS: usize = 300;
+    let mut cfg = db.config();
+    cfg.sqlite_busy_timeout = Duration::from_millis(50);
+    cfg.acquire_timeout = Duration::from_secs(2);
+    let store = Store::open(cfg).await.unwrap();
+    let batch = (0..JOBS)
+        .map(|i| NewJob::new(JobKind::Render, json!({"i": i})).max_attempts(10))
+        .collect();
+    store.jobs().enqueue_many(batch).await.unwrap();
+    let effects: Arc<Mutex<HashMap<i64, u32>>> = Arc::new(Mutex::new(HashMap::new()));
+    let shutdown = CancellationToken::new();
+    let workers: Vec<_> = (0..4)
+        .map(|w| {
+            let (store, effects, shutdown) = (store.clone(), effects.clone(), shutdown.clone());
+            tokio::spawn(async move {
+                let mut worker =
+                    Worker::new(store, fast_worker(&format!("w{w}"), Duration::from_secs(3)));
+                let handler = |ctx: JobContext| {
+                    let effects = effects.clone();
+                    async move {
+                        tokio::time::sleep(Duration::from_millis(5)).await;
+                        *effects.lock().unwrap().entry(ctx.job().id).or_default() += 1;
+                        Ok::<_, JobError>(json!({}))
+                    }
+                };
+                worker.run(&[JobKind::Render], &handler, shutdown).await;
+            })
+        })
+        .collect();
+    let outages = match db.kind {
+        Kind::Postgres => {
+            use sqlx::Connection;
+            let mut admin = sqlx::postgres::PgConnection::connect(db.pg_server().unwrap())
+                .await
+                .unwrap();
+            let mut killed = 0i64;
+            for _ in 0..8 {
+                tokio::time::sleep(Duration::from_millis(150)).await;
+                let rows: Vec<(bool,)> = sqlx::query_as(
+                    "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = $1 AND pid <> pg_backend_pid()",
+                )
+                .bind(db.pg_database().unwrap())
+                .fetch_all(&mut admin)
+                .await
+                .unwrap();
+                killed += rows.iter().filter(|r| r.0).count() as i64;
+            }
+            killed
+        }
+        Kind::Sqlite => {
+            let path = db.url.strip_prefix("sqlite://").unwrap().to_owned();
+            let mut held = 0;
+            for _ in 0..2 {
+                tokio::time::sleep(Duration::from_millis(150)).await;
+                use sqlx::Connection;
+                let mut c = sqlx::sqlite::SqliteConnection::connect(&format!("sqlite://{path}"))
+                    .await
+                    .unwrap();
+                sqlx::query("PRAGMA busy_timeout = 5000")
+                    .execute(&mut c)
+                    .await
+                    .unwrap();
+                sqlx::query("BEGIN EXCLUSIVE")
+                    .execute(&mut c)
+                    .await
+                    .unwrap();
+                tokio::time::sleep(Duration::from_millis(1000)).await;
+                sqlx::query("COMMIT").execute(&mut c).await.unwrap();
+                c.close().await.unwrap();
+                held += 1;
+            }
+            held
+        }
+    };
+    assert!(outages > 0, "the outage really happened");
+    let t = Instant::now();
+    loop {
+        let counts = store.jobs().counts(None).await;
+        if let Ok(c) = counts
+            && c.get(JobKind::Render, JobStatus::Succeeded) == JOBS as i64
+        {
+            break;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "jobs still unfinished after the outage: {:?}",
+            store.jobs().counts(None).await
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    shutdown.cancel();
+    for w in workers {
+        w.await.unwrap();
+    }
+    let effects = effects.lock().unwrap().clone();
+    assert_eq!(effects.len(), JOBS, "every job ran");
+    let reruns = effects.values().filter(|&&n| n > 1).count();
+    eprintln!(
+        "[{:?}] outage: {outages} connections killed / locks held; {reruns} of {JOBS} jobs re-run (at-least-once)",
+        db.kind
+    );
 }

@@ -26,7 +26,11 @@ async fn a_worker_killed_mid_job_is_finished_by_another_without_duplicate_effect
     if child_mode().await {
         return;
     }
-    crash_scenario(TestDb::sqlite(), "a_worker_killed_mid_job_is_finished_by_another_without_duplicate_effects_sqlite").await;
+    crash_scenario(
+        TestDb::sqlite(),
+        "a_worker_killed_mid_job_is_finished_by_another_without_duplicate_effects_sqlite",
+    )
+    .await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -35,7 +39,9 @@ async fn a_worker_killed_mid_job_is_finished_by_another_without_duplicate_effect
         return;
     }
     let name = "a_worker_killed_mid_job_is_finished_by_another_without_duplicate_effects_postgres";
-    let Some(db) = TestDb::postgres(name).await else { return };
+    let Some(db) = TestDb::postgres(name).await else {
+        return;
+    };
     crash_scenario(db, name).await;
 }
 
@@ -44,11 +50,21 @@ async fn a_worker_killed_mid_job_is_finished_by_another_without_duplicate_effect
 async fn publish(store: &Store, blobs: &BlobStore, ctx: &JobContext) -> Result<Value, JobError> {
     let job = ctx.job();
     let key = format!("jobs/{}/model.onnx", job.id);
-    blobs.put_at(&key, Bytes::from(format!("weights of job {}", job.id))).await.map_err(JobError::retryable)?;
-    let env = job.environment_id.ok_or_else(|| JobError::permanent("no environment"))?;
+    blobs
+        .put_at(&key, Bytes::from(format!("weights of job {}", job.id)))
+        .await
+        .map_err(JobError::retryable)?;
+    let env = job
+        .environment_id
+        .ok_or_else(|| JobError::permanent("no environment"))?;
     let model = store
         .models()
-        .create_for_job(env, &key, &json!({"attempt": ctx.lease().attempt}), Some(job.id))
+        .create_for_job(
+            env,
+            &key,
+            &json!({"attempt": ctx.lease().attempt}),
+            Some(job.id),
+        )
         .await
         .map_err(JobError::retryable)?;
     Ok(json!({"model_id": model.id, "version": model.version}))
@@ -65,7 +81,9 @@ fn worker_config(id: &str) -> WorkerConfig {
 /// In the child process: claim the job, publish its effects, say so, then hang (heartbeating)
 /// until killed.
 async fn child_mode() -> bool {
-    let Ok(url) = std::env::var(CHILD_URL) else { return false };
+    let Ok(url) = std::env::var(CHILD_URL) else {
+        return false;
+    };
     let blobs = BlobStore::open(&std::env::var(CHILD_BLOBS).unwrap()).unwrap();
     let marker = std::env::var(CHILD_MARKER).unwrap();
     let store = Store::open(StoreConfig::new(url)).await.unwrap();
@@ -88,8 +106,19 @@ async fn crash_scenario(db: TestDb, test_name: &str) {
     let dir = tempfile::tempdir().unwrap();
     let blob_url = format!("file://{}/blobs", dir.path().display());
     let blobs = BlobStore::open(&blob_url).unwrap();
-    let env = store.environments().create("crash", EnvironmentFields::default()).await.unwrap().id;
-    let job_id = store.jobs().enqueue(NewJob::new(JobKind::Train, json!({"epochs": 1})).environment(env)).await.unwrap().job.id;
+    let env = store
+        .environments()
+        .create("crash", EnvironmentFields::default())
+        .await
+        .unwrap()
+        .id;
+    let job_id = store
+        .jobs()
+        .enqueue(NewJob::new(JobKind::Train, json!({"epochs": 1})).environment(env))
+        .await
+        .unwrap()
+        .job
+        .id;
 
     let marker = dir.path().join("effects-published");
     let mut child = Command::new(std::env::current_exe().unwrap())
@@ -103,15 +132,25 @@ async fn crash_scenario(db: TestDb, test_name: &str) {
         .unwrap();
     let t = Instant::now();
     while !marker.exists() {
-        assert!(t.elapsed() < Duration::from_secs(60), "the child never got to the middle of its job");
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "the child never got to the middle of its job"
+        );
         if let Some(status) = child.try_wait().unwrap() {
             panic!("the child exited early: {status}");
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     let mid = store.jobs().require(job_id).await.unwrap();
-    assert_eq!((mid.status, mid.lease_owner.as_deref(), mid.attempts), (JobStatus::Running, Some("child-worker"), 1));
-    assert_eq!(store.models().list(env).await.unwrap().len(), 1, "the child published before dying");
+    assert_eq!(
+        (mid.status, mid.lease_owner.as_deref(), mid.attempts),
+        (JobStatus::Running, Some("child-worker"), 1)
+    );
+    assert_eq!(
+        store.models().list(env).await.unwrap().len(),
+        1,
+        "the child published before dying"
+    );
 
     child.kill().unwrap(); // SIGKILL
     let status = child.wait().unwrap();
@@ -131,7 +170,10 @@ async fn crash_scenario(db: TestDb, test_name: &str) {
                 break;
             }
             Outcome::Empty => {
-                assert!(t.elapsed() < Duration::from_secs(30), "the job was never reclaimed");
+                assert!(
+                    t.elapsed() < Duration::from_secs(30),
+                    "the job was never reclaimed"
+                );
                 tokio::time::sleep(Duration::from_millis(50)).await;
             }
             Outcome::Released { .. } => unreachable!(),
@@ -141,8 +183,15 @@ async fn crash_scenario(db: TestDb, test_name: &str) {
     assert_eq!(done.attempts, 2, "one crashed attempt, one that finished");
     assert_eq!(done.lease_owner.as_deref(), Some("rescuer"));
     let models = store.models().list(env).await.unwrap();
-    assert_eq!(models.len(), 1, "the re-run did not publish a second model: {models:?}");
+    assert_eq!(
+        models.len(),
+        1,
+        "the re-run did not publish a second model: {models:?}"
+    );
     assert_eq!(models[0].trained_by_job, Some(job_id));
     assert_eq!(done.result.unwrap()["model_id"], models[0].id);
-    assert_eq!(blobs.list(&format!("jobs/{job_id}")).await.unwrap(), [format!("jobs/{job_id}/model.onnx")]);
+    assert_eq!(
+        blobs.list(&format!("jobs/{job_id}")).await.unwrap(),
+        [format!("jobs/{job_id}/model.onnx")]
+    );
 }

@@ -17,7 +17,10 @@ pub fn init_tracing() {
     ONCE.call_once(|| {
         let filter = tracing_subscriber::EnvFilter::try_from_default_env()
             .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("off"));
-        let _ = tracing_subscriber::fmt().with_env_filter(filter).with_test_writer().try_init();
+        let _ = tracing_subscriber::fmt()
+            .with_env_filter(filter)
+            .with_test_writer()
+            .try_init();
     });
 }
 
@@ -49,7 +52,12 @@ impl TestDb {
         init_tracing();
         let dir = tempfile::tempdir().expect("temp dir");
         let url = format!("sqlite://{}/squeezepose.db", dir.path().display());
-        TestDb { kind: Kind::Sqlite, url, pg: None, _dir: Some(dir) }
+        TestDb {
+            kind: Kind::Sqlite,
+            url,
+            pg: None,
+            _dir: Some(dir),
+        }
     }
 
     /// A fresh PostgreSQL database, or `None` (after a loud SKIP line on stderr) when
@@ -71,11 +79,21 @@ impl TestDb {
         );
         let mut admin = sqlx::postgres::PgConnection::connect(&server)
             .await
-            .unwrap_or_else(|e| panic!("{PG_ENV}={server} is set but the server is unreachable: {e}"));
-        sqlx::query(&format!("CREATE DATABASE {name}")).execute(&mut admin).await.expect("create database");
+            .unwrap_or_else(|e| {
+                panic!("{PG_ENV}={server} is set but the server is unreachable: {e}")
+            });
+        sqlx::query(&format!("CREATE DATABASE {name}"))
+            .execute(&mut admin)
+            .await
+            .expect("create database");
         admin.close().await.ok();
         let url = with_database(&server, &name);
-        Some(TestDb { kind: Kind::Postgres, url, pg: Some((server, name)), _dir: None })
+        Some(TestDb {
+            kind: Kind::Postgres,
+            url,
+            pg: Some((server, name)),
+            _dir: None,
+        })
     }
 
     /// A fresh database of the given kind; `None` when that backend is skipped.
@@ -116,10 +134,16 @@ impl Drop for TestDb {
         if let Some((server, name)) = self.pg.take() {
             // Drop runs outside any runtime we may block: use a thread with its own.
             let _ = std::thread::spawn(move || {
-                let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime");
+                let rt = tokio::runtime::Builder::new_current_thread()
+                    .enable_all()
+                    .build()
+                    .expect("runtime");
                 rt.block_on(async {
                     if let Ok(mut c) = sqlx::postgres::PgConnection::connect(&server).await {
-                        let _ = sqlx::query(&format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)")).execute(&mut c).await;
+                        let _ =
+                            sqlx::query(&format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"))
+                                .execute(&mut c)
+                                .await;
                         let _ = c.close().await;
                     }
                 });
