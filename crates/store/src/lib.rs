@@ -38,5 +38,10 @@ mod util;
 pub mod worker;
 
 pub use clock::{Clock, ManualClock, SystemClock};
+
+/// The embedded default database (DESIGN §7).
+pub const DEFAULT_DATABASE_URL: &str = "sqlite://squeezepose-data/squeezepose.db";
+/// The default blob store: a local directory (DESIGN §7).
+pub const DEFAULT_STORAGE_URL: &str = "file://squeezepose-data/blobs";
 pub use db::{Backend, ConnectRetry, Store, StoreConfig, redact_url};
 pub use error::{Error, Result};

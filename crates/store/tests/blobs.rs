@@ -272,7 +272,11 @@ async fn blob_suite_on_a_local_s3_server_s3() {
             panic!("SQUEEZEPOSE_REQUIRE_S3=1 but the S3 server could not start: {why}")
         }
         Err(why) => {
-            eprintln!("\n*** SKIP blob_suite_on_a_local_s3_server_s3: {why} ***\n");
+            // Straight to the stderr stream, not eprintln!: the test harness would swallow that.
+            let _ = writeln!(
+                std::io::stderr(),
+                "\n*** SKIP blob_suite_on_a_local_s3_server_s3: {why} ***\n"
+            );
             return;
         }
     };

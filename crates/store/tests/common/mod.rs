@@ -65,7 +65,10 @@ impl TestDb {
     pub async fn postgres(test: &str) -> Option<TestDb> {
         init_tracing();
         let Ok(server) = std::env::var(PG_ENV) else {
-            eprintln!(
+            // Straight to the stderr stream, not eprintln!: the test harness would swallow that.
+            use std::io::Write;
+            let _ = writeln!(
+                std::io::stderr(),
                 "\n*** SKIP {test}: {PG_ENV} is not set; set it (e.g. postgres://postgres@127.0.0.1:5432/postgres) \
                  to run the PostgreSQL tests ***\n"
             );
