@@ -135,6 +135,14 @@ impl PhotometricParams {
         }
     }
 
+    /// Draws the parameters of view `index` of a run seeded with `seed`: each view has its own
+    /// random stream, so the result depends on neither the order nor the thread that asks.
+    pub fn for_view(config: &PhotometricConfig, seed: u64, index: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(index.wrapping_add(1));
+        Self::sample(config, &mut rng)
+    }
+
     /// Applies the parameters: exposure and white balance (gains on the 0..1 values, clipped), gamma,
     /// blur, noise, quantization to 8 bits, then JPEG re-encoding. Same size, same geometry.
     pub fn apply(&self, image: &RgbImage) -> RgbImage {
@@ -151,7 +159,13 @@ impl PhotometricParams {
         let mut values: Vec<f32> = image
             .as_raw()
             .chunks_exact(3)
-            .flat_map(|p| [lut[0][p[0] as usize], lut[1][p[1] as usize], lut[2][p[2] as usize]])
+            .flat_map(|p| {
+                [
+                    lut[0][p[0] as usize],
+                    lut[1][p[1] as usize],
+                    lut[2][p[2] as usize],
+                ]
+            })
             .collect();
         if self.blur_sigma > 0.05 && w > 0 && h > 0 {
             values = gaussian_blur(&values, w, h, self.blur_sigma);
@@ -175,7 +189,10 @@ impl PhotometricParams {
                 *v += g * self.noise_sigma;
             }
         }
-        let raw: Vec<u8> = values.iter().map(|v| v.round().clamp(0.0, 255.0) as u8).collect();
+        let raw: Vec<u8> = values
+            .iter()
+            .map(|v| v.round().clamp(0.0, 255.0) as u8)
+            .collect();
         let out = RgbImage::from_raw(w as u32, h as u32, raw).expect("same size");
         match self.jpeg_quality {
             Some(q) => jpeg_round_trip(&out, q).unwrap_or(out),
@@ -267,10 +284,22 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         assert_eq!(augment(&img, &PhotometricConfig::none(), &mut rng), img);
         assert_eq!(PhotometricParams::identity().apply(&img), img);
-        let a = augment(&img, &PhotometricConfig::default(), &mut ChaCha8Rng::seed_from_u64(5));
-        let b = augment(&img, &PhotometricConfig::default(), &mut ChaCha8Rng::seed_from_u64(5));
+        let a = augment(
+            &img,
+            &PhotometricConfig::default(),
+            &mut ChaCha8Rng::seed_from_u64(5),
+        );
+        let b = augment(
+            &img,
+            &PhotometricConfig::default(),
+            &mut ChaCha8Rng::seed_from_u64(5),
+        );
         assert_eq!(a, b);
-        let c = augment(&img, &PhotometricConfig::default(), &mut ChaCha8Rng::seed_from_u64(6));
+        let c = augment(
+            &img,
+            &PhotometricConfig::default(),
+            &mut ChaCha8Rng::seed_from_u64(6),
+        );
         assert_ne!(a, c);
     }
 
@@ -312,7 +341,10 @@ mod tests {
             (sx / n, sy / n)
         };
         let (a, b) = (centroid(&img), centroid(&out));
-        assert!((a.0 - b.0).abs() < 0.5 && (a.1 - b.1).abs() < 0.5, "{a:?} vs {b:?}");
+        assert!(
+            (a.0 - b.0).abs() < 0.5 && (a.1 - b.1).abs() < 0.5,
+            "{a:?} vs {b:?}"
+        );
         // Noise and blur preserve the mean closely.
         let (ma, mb) = (mean(&img), mean(&out));
         for c in 0..3 {
@@ -326,7 +358,11 @@ mod tests {
             ..PhotometricParams::identity()
         }
         .apply(&flat);
-        let var: f64 = noisy.as_raw().iter().map(|&v| (v as f64 - 128.0).powi(2)).sum::<f64>()
+        let var: f64 = noisy
+            .as_raw()
+            .iter()
+            .map(|&v| (v as f64 - 128.0).powi(2))
+            .sum::<f64>()
             / noisy.as_raw().len() as f64;
         assert!((var.sqrt() - 5.0).abs() < 0.3, "σ = {}", var.sqrt());
     }

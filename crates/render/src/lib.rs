@@ -54,7 +54,36 @@ pub use load::{LoadOptions, load_scene};
 pub use raster::{Coverage, RenderOptions, Renderer, render};
 pub use scene::{LoadStats, Material, MeshBuilder, Scene, Texture};
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+
+/// Writes `img` to `path`, as JPEG (with `jpeg_quality`, 1–100) when the extension is `.jpg` or
+/// `.jpeg`, else as PNG when it is `.png`; any other extension is an error.
+pub fn save_image(img: &RgbImage, path: &Path, jpeg_quality: u8) -> Result<(), RenderError> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .unwrap_or_default();
+    let encode = |message: String| RenderError::Encode {
+        path: path.to_owned(),
+        message,
+    };
+    let file = std::fs::File::create(path).map_err(|e| encode(e.to_string()))?;
+    let mut out = std::io::BufWriter::new(file);
+    match ext.as_str() {
+        "jpg" | "jpeg" => {
+            let encoder = image::codecs::jpeg::JpegEncoder::new_with_quality(
+                &mut out,
+                jpeg_quality.clamp(1, 100),
+            );
+            img.write_with_encoder(encoder)
+        }
+        "png" => img.write_with_encoder(image::codecs::png::PngEncoder::new(&mut out)),
+        _ => return Err(encode("the extension must be .png, .jpg or .jpeg".into())),
+    }
+    .map_err(|e| encode(e.to_string()))?;
+    std::io::Write::flush(&mut out).map_err(|e| encode(e.to_string()))
+}
 
 /// What can go wrong when loading a scene or sampling views.
 #[derive(Debug, thiserror::Error)]
@@ -100,6 +129,14 @@ pub enum RenderError {
         path: PathBuf,
         /// What was read and skipped.
         stats: LoadStats,
+    },
+    /// An image could not be encoded or written.
+    #[error("cannot write image {path}: {message}")]
+    Encode {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        message: String,
     },
     /// A sampler could not produce the requested poses.
     #[error("sampler: {0}")]

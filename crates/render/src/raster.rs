@@ -118,7 +118,7 @@ impl<'a> Renderer<'a> {
         camera
             .validate()
             .map_err(|e| RenderError::Sampler(format!("camera: {e}")))?;
-        if !(options.near > 0.0 && options.near.is_finite()) {
+        if options.near.is_nan() || options.near <= 0.0 || options.near.is_infinite() {
             return Err(RenderError::Sampler(format!(
                 "near plane must be positive, got {}",
                 options.near
@@ -135,7 +135,10 @@ impl<'a> Renderer<'a> {
         let (cx, cy) = sampled.principal_point();
         let (grid, rays) = if sampled.has_distortion() {
             let mut rays = Vec::with_capacity(width * height);
-            let (mut lo, mut hi) = (Vector2::repeat(f64::INFINITY), Vector2::repeat(f64::NEG_INFINITY));
+            let (mut lo, mut hi) = (
+                Vector2::repeat(f64::INFINITY),
+                Vector2::repeat(f64::NEG_INFINITY),
+            );
             for row in 0..height {
                 for col in 0..width {
                     let n = sampled.unproject(&Point2::new(col as f64 + 0.5, row as f64 + 0.5));
@@ -150,8 +153,18 @@ impl<'a> Renderer<'a> {
                 }
             }
             // The pinhole raster covers every undistorted sample, at most 4× the size per axis.
-            let (x0, x1) = clamp_span(lo.x, hi.x, (cx - 2.0 * width as f64) / fx, (cx + 2.0 * width as f64) / fx);
-            let (y0, y1) = clamp_span(lo.y, hi.y, (cy - 2.0 * height as f64) / fy, (cy + 2.0 * height as f64) / fy);
+            let (x0, x1) = clamp_span(
+                lo.x,
+                hi.x,
+                (cx - 2.0 * width as f64) / fx,
+                (cx + 2.0 * width as f64) / fx,
+            );
+            let (y0, y1) = clamp_span(
+                lo.y,
+                hi.y,
+                (cy - 2.0 * height as f64) / fy,
+                (cy + 2.0 * height as f64) / fy,
+            );
             let gw = ((x1 - x0) * fx).ceil() as usize + 2;
             let gh = ((y1 - y0) * fy).ceil() as usize + 2;
             let grid = Grid {
@@ -201,6 +214,19 @@ impl<'a> Renderer<'a> {
     /// Renders views in parallel (rayon), in the order of `poses`.
     pub fn render_all(&self, poses: &[Pose]) -> Vec<RgbImage> {
         poses.par_iter().map(|p| self.render(p)).collect()
+    }
+
+    /// Renders views in parallel (rayon) and hands each to `sink` with its index as soon as it is
+    /// done (in no particular order); stops at the first error `sink` returns.
+    pub fn render_each<E: Send>(
+        &self,
+        poses: &[Pose],
+        sink: impl Fn(usize, RgbImage) -> Result<(), E> + Sync,
+    ) -> Result<(), E> {
+        poses
+            .par_iter()
+            .enumerate()
+            .try_for_each(|(i, p)| sink(i, self.render(p)))
     }
 
     /// Renders one view and says how much of it the mesh covers.
@@ -399,7 +425,12 @@ impl<'a> Renderer<'a> {
     }
 
     /// The ray steps to the right and lower neighbouring samples.
-    fn neighbour_steps(&self, col: usize, row: usize, ray: &[f32; 2]) -> (Vector3<f32>, Vector3<f32>) {
+    fn neighbour_steps(
+        &self,
+        col: usize,
+        row: usize,
+        ray: &[f32; 2],
+    ) -> (Vector3<f32>, Vector3<f32>) {
         match &self.rays {
             None => (
                 Vector3::new((1.0 / self.grid.fx) as f32, 0.0, 0.0),
@@ -410,7 +441,11 @@ impl<'a> Renderer<'a> {
                 let step = |other: usize, sign: f32| -> Vector3<f32> {
                     let r = rays[other];
                     let v = Vector3::new((r[0] - ray[0]) * sign, (r[1] - ray[1]) * sign, 0.0);
-                    if v.iter().all(|c| c.is_finite()) { v } else { Vector3::zeros() }
+                    if v.iter().all(|c| c.is_finite()) {
+                        v
+                    } else {
+                        Vector3::zeros()
+                    }
                 };
                 let dx = if col + 1 < w {
                     step(row * w + col + 1, 1.0)
@@ -489,11 +524,11 @@ impl Raster<'_> {
         let x1 = (max_x - 0.5).floor().min(self.width as f64 - 1.0);
         let y0 = (min_y - 0.5).ceil().max(0.0);
         let y1 = (max_y - 0.5).floor().min(self.height as f64 - 1.0);
-        if !(x0 <= x1 && y0 <= y1) {
+        if x0.is_nan() || y0.is_nan() || x1.is_nan() || y1.is_nan() || x0 > x1 || y0 > y1 {
             return; // off-screen, covers no sample centre, or NaN
         }
         let area = (v1[0] - v0[0]) * (v2[1] - v0[1]) - (v1[1] - v0[1]) * (v2[0] - v0[0]);
-        if !(area.abs() > 1e-12) {
+        if area.is_nan() || area.abs() <= 1e-12 {
             return;
         }
         let inv = 1.0 / area;
@@ -566,7 +601,11 @@ mod tests {
         assert_eq!(cov.covered, 50 * 50);
         for (x, y, p) in img.enumerate_pixels() {
             let inside = (25..75).contains(&x) && (15..65).contains(&y);
-            assert_eq!(p.0, if inside { [255, 0, 0] } else { [0, 0, 0] }, "pixel {x},{y}");
+            assert_eq!(
+                p.0,
+                if inside { [255, 0, 0] } else { [0, 0, 0] },
+                "pixel {x},{y}"
+            );
         }
         // Winding: corners counter-clockwise around +z seen from the camera at z < 4 looking along
         // +z means the camera sees the side the normal points away from: back faces.
@@ -579,7 +618,11 @@ mod tests {
             let mut b = MeshBuilder::new();
             let red = b.add_material(Material::colored("r", [1.0, 0.0, 0.0]));
             let blue = b.add_material(Material::colored("b", [0.0, 0.0, 1.0]));
-            let order = if near_first { [(2.0, red), (5.0, blue)] } else { [(5.0, blue), (2.0, red)] };
+            let order = if near_first {
+                [(2.0, red), (5.0, blue)]
+            } else {
+                [(5.0, blue), (2.0, red)]
+            };
             for (z, m) in order {
                 let v: Vec<u32> = [(-9.0, -9.0), (9.0, -9.0), (0.0, 9.0)]
                     .iter()
@@ -589,7 +632,13 @@ mod tests {
             }
             let scene = b.build("<memory>").unwrap();
             let camera = Camera::pinhole(20.0, 20.0, 10.0, 10.0, 20, 20);
-            let img = render(&scene, &camera, &Pose::identity(), &RenderOptions::default()).unwrap();
+            let img = render(
+                &scene,
+                &camera,
+                &Pose::identity(),
+                &RenderOptions::default(),
+            )
+            .unwrap();
             assert_eq!(img.get_pixel(10, 10).0, [255, 0, 0]);
         }
     }

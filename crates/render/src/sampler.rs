@@ -10,9 +10,9 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use squeezepose_geom::{Camera, Pose};
 
+use crate::RenderError;
 use crate::raster::{RenderOptions, Renderer};
 use crate::scene::Scene;
-use crate::RenderError;
 
 /// Jitter of [`perturb`].
 #[derive(Clone, Debug, PartialEq)]
@@ -42,10 +42,14 @@ pub fn perturb(
     seed: u64,
 ) -> Result<Vec<Pose>, RenderError> {
     if poses.is_empty() {
-        return Err(RenderError::Sampler("perturb needs at least one pose".into()));
+        return Err(RenderError::Sampler(
+            "perturb needs at least one pose".into(),
+        ));
     }
     if !(config.sigma_position >= 0.0 && config.sigma_angle_deg >= 0.0) {
-        return Err(RenderError::Sampler("perturb sigmas must be non-negative".into()));
+        return Err(RenderError::Sampler(
+            "perturb sigmas must be non-negative".into(),
+        ));
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let sa = config.sigma_angle_deg.to_radians();
@@ -135,8 +139,14 @@ impl VolumeConfig {
             if finite.is_empty() {
                 (hi.z + 0.05 * extent, hi.z + 0.5 * extent)
             } else {
-                let zmin = finite.iter().map(|p| p.position.z).fold(f64::INFINITY, f64::min);
-                let zmax = finite.iter().map(|p| p.position.z).fold(f64::NEG_INFINITY, f64::max);
+                let zmin = finite
+                    .iter()
+                    .map(|p| p.position.z)
+                    .fold(f64::INFINITY, f64::min);
+                let zmax = finite
+                    .iter()
+                    .map(|p| p.position.z)
+                    .fold(f64::NEG_INFINITY, f64::max);
                 (zmin, zmax + (0.5 * (zmax - zmin)).max(0.25 * extent))
             }
         });
@@ -267,7 +277,10 @@ mod tests {
 
     #[test]
     fn perturb_is_seeded_and_has_the_requested_spread() {
-        let base = [Pose::identity(), Pose::new(Vector3::new(10.0, 0.0, 0.0), UnitQuaternion::identity())];
+        let base = [
+            Pose::identity(),
+            Pose::new(Vector3::new(10.0, 0.0, 0.0), UnitQuaternion::identity()),
+        ];
         let cfg = PerturbConfig {
             sigma_position: 0.3,
             sigma_angle_deg: 2.0,
@@ -281,7 +294,9 @@ mod tests {
         for (i, p) in a.iter().enumerate() {
             let b = &base[i % 2];
             sq += (p.position - b.position).norm_squared();
-            ang += (b.orientation.inverse() * p.orientation).scaled_axis().norm_squared();
+            ang += (b.orientation.inverse() * p.orientation)
+                .scaled_axis()
+                .norm_squared();
         }
         let sigma_pos = (sq / (3.0 * a.len() as f64)).sqrt();
         let sigma_ang = (ang / (3.0 * a.len() as f64)).sqrt().to_degrees();

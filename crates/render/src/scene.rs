@@ -133,7 +133,11 @@ impl Texture {
     /// resolution, fractional levels blend two levels). Returns RGB in 0..255.
     pub fn sample(&self, u: f32, v: f32, lod: f32) -> [f32; 3] {
         let max = (self.levels.len() - 1) as f32;
-        let lod = if lod.is_finite() { lod.clamp(0.0, max) } else { 0.0 };
+        let lod = if lod.is_finite() {
+            lod.clamp(0.0, max)
+        } else {
+            0.0
+        };
         let l0 = lod.floor();
         let t = lod - l0;
         let a = bilinear(&self.levels[l0 as usize], u, v);
@@ -272,7 +276,9 @@ impl Scene {
             .area_cdf
             .partition_point(|&c| c < target)
             .min(self.triangles.len() - 1);
-        let [a, b, c] = self.triangles[i].vertices.map(|v| self.positions[v as usize]);
+        let [a, b, c] = self.triangles[i]
+            .vertices
+            .map(|v| self.positions[v as usize]);
         let (mut s, mut t) = (rng.random::<f64>(), rng.random::<f64>());
         if s + t > 1.0 {
             (s, t) = (1.0 - s, 1.0 - t);
@@ -465,7 +471,12 @@ mod tests {
         let scene = b.build("<memory>").unwrap();
         let s = scene.stats();
         assert_eq!(
-            (s.triangles_read, s.triangles, s.skipped_degenerate, s.skipped_non_finite),
+            (
+                s.triangles_read,
+                s.triangles,
+                s.skipped_degenerate,
+                s.skipped_non_finite
+            ),
             (4, 1, 2, 1)
         );
         assert_eq!(s.vertices, 3);

@@ -15,9 +15,18 @@ fn look_at(eye: [f64; 3], target: [f64; 3]) -> Pose {
 }
 
 /// A textured square `[-s, s]²` on the plane z = 0, `vt` repeating `reps` times across it.
-fn write_plane_obj(dir: &std::path::Path, s: f64, reps: f64, texture: &RgbImage) -> std::path::PathBuf {
+fn write_plane_obj(
+    dir: &std::path::Path,
+    s: f64,
+    reps: f64,
+    texture: &RgbImage,
+) -> std::path::PathBuf {
     write_png(dir, "plane.png", texture);
-    std::fs::write(dir.join("plane.mtl"), "newmtl tex\nKd 1 1 1\nmap_Kd plane.png\n").unwrap();
+    std::fs::write(
+        dir.join("plane.mtl"),
+        "newmtl tex\nKd 1 1 1\nmap_Kd plane.png\n",
+    )
+    .unwrap();
     let obj = format!(
         "mtllib plane.mtl\nv {m} {m} 0\nv {s} {m} 0\nv {s} {s} 0\nv {m} {s} 0\n\
          vt 0 0\nvt {r} 0\nvt {r} {r}\nvt 0 {r}\nusemtl tex\nf 1/1 2/2 3/3\nf 1/1 3/3 4/4\n",
@@ -41,7 +50,8 @@ fn homography_reference(
 ) -> RgbImage {
     let r_cw = pose.rotation_matrix().transpose();
     let t = -(r_cw * pose.position);
-    let h = intrinsic_matrix(camera) * Matrix3::from_columns(&[r_cw.column(0).into(), r_cw.column(1).into(), t]);
+    let h = intrinsic_matrix(camera)
+        * Matrix3::from_columns(&[r_cw.column(0).into(), r_cw.column(1).into(), t]);
     let h_inv = h.try_inverse().unwrap();
     RgbImage::from_fn(camera.width, camera.height, |col, row| {
         let q = h_inv * Vector3::new(col as f64 + 0.5, row as f64 + 0.5, 1.0);
@@ -175,28 +185,39 @@ fn write_glb(path: &std::path::Path, texture: &RgbImage, parent: &Matrix4<f64>, 
     texture
         .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
         .unwrap();
-    let positions: [[f32; 3]; 4] = [[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]];
+    let positions: [[f32; 3]; 4] = [
+        [-1.0, -1.0, 0.0],
+        [1.0, -1.0, 0.0],
+        [1.0, 1.0, 0.0],
+        [-1.0, 1.0, 0.0],
+    ];
     let uvs: [[f32; 2]; 4] = positions.map(|p| [(p[0] + 1.0) / 2.0, (1.0 - p[1]) / 2.0]);
     let indices: [u16; 6] = [0, 1, 2, 0, 2, 3];
     let mut bin: Vec<u8> = Vec::new();
     for p in positions {
-        p.iter().for_each(|v| bin.extend_from_slice(&v.to_le_bytes()));
+        p.iter()
+            .for_each(|v| bin.extend_from_slice(&v.to_le_bytes()));
     }
     let uv_offset = bin.len();
     for t in uvs {
-        t.iter().for_each(|v| bin.extend_from_slice(&v.to_le_bytes()));
+        t.iter()
+            .for_each(|v| bin.extend_from_slice(&v.to_le_bytes()));
     }
     let idx_offset = bin.len();
-    indices.iter().for_each(|v| bin.extend_from_slice(&v.to_le_bytes()));
-    while bin.len() % 4 != 0 {
+    indices
+        .iter()
+        .for_each(|v| bin.extend_from_slice(&v.to_le_bytes()));
+    while !bin.len().is_multiple_of(4) {
         bin.push(0);
     }
     let png_offset = bin.len();
     bin.extend_from_slice(&png);
-    while bin.len() % 4 != 0 {
+    while !bin.len().is_multiple_of(4) {
         bin.push(0);
     }
-    let m: Vec<String> = (0..16).map(|i| format!("{}", parent[(i % 4, i / 4)])).collect();
+    let m: Vec<String> = (0..16)
+        .map(|i| format!("{}", parent[(i % 4, i / 4)]))
+        .collect();
     let json = format!(
         r#"{{"asset":{{"version":"2.0"}},"scene":0,"scenes":[{{"nodes":[0]}}],
         "nodes":[{{"matrix":[{m}],"children":[1]}},{{"mesh":0,"rotation":[0,0,0.25881904510252074,0.9659258262890683]}}],
@@ -241,7 +262,11 @@ fn write_glb(path: &std::path::Path, texture: &RgbImage, parent: &Matrix4<f64>, 
 }
 
 fn srgb(v: f64) -> f64 {
-    if v <= 0.0031308 { 12.92 * v } else { 1.055 * v.powf(1.0 / 2.4) - 0.055 }
+    if v <= 0.0031308 {
+        12.92 * v
+    } else {
+        1.055 * v.powf(1.0 / 2.4) - 0.055
+    }
 }
 
 #[test]
@@ -249,8 +274,10 @@ fn a_glb_with_node_transforms_and_a_colour_factor_matches_ray_plane_intersection
     let dir = tempfile::tempdir().unwrap();
     let texture = smooth_texture(128, 128, 0.5);
     // Parent: scale 1.5, then translate to (0.4, -0.2, 0.3). Child: 30° about z.
-    let parent = Matrix4::new_translation(&Vector3::new(0.4, -0.2, 0.3)) * Matrix4::new_scaling(1.5);
-    let child = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 30f64.to_radians()).to_homogeneous();
+    let parent =
+        Matrix4::new_translation(&Vector3::new(0.4, -0.2, 0.3)) * Matrix4::new_scaling(1.5);
+    let child =
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 30f64.to_radians()).to_homogeneous();
     let world = parent * child;
     let factor = [1.0, 0.5, 1.0, 1.0];
     let path = dir.path().join("plane.glb");
@@ -264,7 +291,10 @@ fn a_glb_with_node_transforms_and_a_colour_factor_matches_ray_plane_intersection
     let renderer = Renderer::new(&scene, &camera, &options).unwrap();
     let inverse = world.try_inverse().unwrap();
     let mut psnrs = Vec::new();
-    for (eye, target) in [([0.0, -4.0, 3.5], [0.4, -0.2, 0.3]), ([3.0, 2.0, 2.5], [0.2, 0.0, 0.3])] {
+    for (eye, target) in [
+        ([0.0, -4.0, 3.5], [0.4, -0.2, 0.3]),
+        ([3.0, 2.0, 2.5], [0.2, 0.0, 0.3]),
+    ] {
         let pose = look_at(eye, target);
         let got = renderer.render(&pose);
         let want = RgbImage::from_fn(camera.width, camera.height, |col, row| {
@@ -308,7 +338,8 @@ fn ply_vertex_colours_interpolate_perspective_correctly_ascii_and_binary() {
     std::fs::write(dir.path().join("a.ply"), ascii).unwrap();
     let mut binary = header("binary_little_endian").into_bytes();
     for (p, c) in corners.iter().zip(&colors) {
-        p.iter().for_each(|v| binary.extend_from_slice(&v.to_le_bytes()));
+        p.iter()
+            .for_each(|v| binary.extend_from_slice(&v.to_le_bytes()));
         binary.extend_from_slice(c);
     }
     binary.push(3);
@@ -319,24 +350,40 @@ fn ply_vertex_colours_interpolate_perspective_correctly_ascii_and_binary() {
 
     let camera = Camera::pinhole(120.0, 120.0, 64.0, 48.0, 128, 96);
     let pose = look_at([1.0, -2.5, 2.0], [0.1, 0.0, 0.0]);
-    let p: Vec<Vector3<f64>> = corners.iter().map(|c| Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64)).collect();
+    let p: Vec<Vector3<f64>> = corners
+        .iter()
+        .map(|c| Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64))
+        .collect();
     let normal = (p[1] - p[0]).cross(&(p[2] - p[0]));
     let want = RgbImage::from_fn(camera.width, camera.height, |col, row| {
         let d = pinhole_ray(&camera, &pose, col, row);
         let t = normal.dot(&(p[0] - pose.position)) / normal.dot(&d);
         let x = pose.position + d * t;
         // Barycentric coordinates by sub-triangle areas.
-        let area = |a: &Vector3<f64>, b: &Vector3<f64>, c: &Vector3<f64>| (b - a).cross(&(c - a)).dot(&normal);
+        let area = |a: &Vector3<f64>, b: &Vector3<f64>, c: &Vector3<f64>| {
+            (b - a).cross(&(c - a)).dot(&normal)
+        };
         let total = area(&p[0], &p[1], &p[2]);
-        let l = [area(&x, &p[1], &p[2]) / total, area(&p[0], &x, &p[2]) / total, area(&p[0], &p[1], &x) / total];
+        let l = [
+            area(&x, &p[1], &p[2]) / total,
+            area(&p[0], &x, &p[2]) / total,
+            area(&p[0], &p[1], &x) / total,
+        ];
         if t <= 0.0 || l.iter().any(|&v| v < 0.0) {
             return Rgb([0, 0, 0]);
         }
-        Rgb([0, 1, 2].map(|ch| (0..3).map(|k| l[k] * colors[k][ch] as f64).sum::<f64>().round() as u8))
+        Rgb([0, 1, 2].map(|ch| {
+            (0..3)
+                .map(|k| l[k] * colors[k][ch] as f64)
+                .sum::<f64>()
+                .round() as u8
+        }))
     });
     for name in ["a.ply", "b.ply"] {
         let scene = load_scene(&dir.path().join(name), &LoadOptions::default()).unwrap();
-        let got = Renderer::new(&scene, &camera, &RenderOptions::default()).unwrap().render(&pose);
+        let got = Renderer::new(&scene, &camera, &RenderOptions::default())
+            .unwrap()
+            .render(&pose);
         let q = psnr(&got, &want);
         println!("{name}: PSNR {q:.1} dB");
         assert!(q >= 35.0, "{name}: {q:.1} dB");
@@ -349,7 +396,13 @@ fn a_nadir_camera_sees_the_top_left_texel_at_the_predicted_pixel() {
     // row (v = 1) lies at y = 1 (north). A camera 1 m above (0.5, 0.5) looking straight down with
     // image-up north (camera x = world +x, camera y = world −y, z = world −z).
     let dir = tempfile::tempdir().unwrap();
-    let texture = RgbImage::from_fn(4, 4, |x, y| Rgb([(x * 60 + 20) as u8, (y * 60 + 20) as u8, ((x + y) * 25) as u8]));
+    let texture = RgbImage::from_fn(4, 4, |x, y| {
+        Rgb([
+            (x * 60 + 20) as u8,
+            (y * 60 + 20) as u8,
+            ((x + y) * 25) as u8,
+        ])
+    });
     write_png(dir.path(), "grid.png", &texture);
     std::fs::write(dir.path().join("m.mtl"), "newmtl g\nmap_Kd grid.png\n").unwrap();
     std::fs::write(
@@ -365,10 +418,17 @@ fn a_nadir_camera_sees_the_top_left_texel_at_the_predicted_pixel() {
         UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r)),
     );
     // Pose::look_at agrees about what "nadir, image-up north" means.
-    let la = Pose::look_at(Vector3::new(0.5, 0.5, 1.0), Vector3::new(0.5, 0.5, 0.0), Vector3::z()).unwrap();
+    let la = Pose::look_at(
+        Vector3::new(0.5, 0.5, 1.0),
+        Vector3::new(0.5, 0.5, 0.0),
+        Vector3::z(),
+    )
+    .unwrap();
     assert!(la.orientation.angle_to(&pose.orientation) < 1e-9);
     let camera = Camera::pinhole(200.0, 200.0, 100.0, 100.0, 200, 200);
-    let img = Renderer::new(&scene, &camera, &RenderOptions::default()).unwrap().render(&pose);
+    let img = Renderer::new(&scene, &camera, &RenderOptions::default())
+        .unwrap()
+        .render(&pose);
     // Texel (col i, row j) of the image file has its centre at world x = (i + 0.5)/4,
     // y = 1 − (j + 0.5)/4; the camera maps world (x, y) to pixel u = 100 + 200 (x − 0.5),
     // v = 100 − 200 (y − 0.5), i.e. pixel (col, row) = (u − 0.5, v − 0.5).
@@ -380,7 +440,10 @@ fn a_nadir_camera_sees_the_top_left_texel_at_the_predicted_pixel() {
         let got = img.get_pixel(col, row).0;
         let want = texture.get_pixel(i, j).0;
         for c in 0..3 {
-            assert!((got[c] as i32 - want[c] as i32).abs() <= 2, "texel ({i},{j}) at pixel ({col},{row}): {got:?} vs {want:?}");
+            assert!(
+                (got[c] as i32 - want[c] as i32).abs() <= 2,
+                "texel ({i},{j}) at pixel ({col},{row}): {got:?} vs {want:?}"
+            );
         }
     }
     // And the geometry: pixel (0, 0)'s centre looks at world (0.0025, 0.9975), inside the square.
@@ -403,7 +466,9 @@ fn a_distorted_camera_matches_per_pixel_unprojection() {
     )
     .unwrap();
     let pose = look_at([0.0, -2.0, 4.0], [0.3, 0.5, 0.0]);
-    let got = Renderer::new(&scene, &camera, &RenderOptions::default()).unwrap().render(&pose);
+    let got = Renderer::new(&scene, &camera, &RenderOptions::default())
+        .unwrap()
+        .render(&pose);
     let want = RgbImage::from_fn(camera.width, camera.height, |col, row| {
         let ray = camera.unproject(&Point2::new(col as f64 + 0.5, row as f64 + 0.5));
         let d = pose.rotation_matrix() * ray;
@@ -419,7 +484,9 @@ fn a_distorted_camera_matches_per_pixel_unprojection() {
     println!("distorted PSNR {q:.1} dB");
     assert!(q >= 30.0, "{q:.1} dB");
     // The distortion matters: the pinhole part alone is far off.
-    let pinhole = Renderer::new(&scene, &camera.pinhole_part(), &RenderOptions::default()).unwrap().render(&pose);
+    let pinhole = Renderer::new(&scene, &camera.pinhole_part(), &RenderOptions::default())
+        .unwrap()
+        .render(&pose);
     assert!(psnr(&pinhole, &want) < q - 5.0);
     let _ = Vector2::<f64>::zeros();
 }
@@ -428,27 +495,58 @@ fn a_distorted_camera_matches_per_pixel_unprojection() {
 fn mip_mapping_removes_the_aliasing_of_a_minified_checkerboard() {
     let dir = tempfile::tempdir().unwrap();
     // 1-texel checkerboard, 512² texels on a 2 m square seen from 6 m: ~8 texels per pixel.
-    let texture = RgbImage::from_fn(512, 512, |x, y| if (x + y) % 2 == 0 { Rgb([255; 3]) } else { Rgb([0; 3]) });
+    let texture = RgbImage::from_fn(512, 512, |x, y| {
+        if (x + y) % 2 == 0 {
+            Rgb([255; 3])
+        } else {
+            Rgb([0; 3])
+        }
+    });
     let path = write_plane_obj(dir.path(), 1.0, 1.0, &texture);
     let scene = load_scene(&path, &LoadOptions::default()).unwrap();
     let camera = Camera::pinhole(100.0, 100.0, 50.0, 50.0, 100, 100);
     let pose = look_at([0.3, -4.0, 4.5], [0.0, 0.0, 0.0]);
     let stats = |mipmaps: bool| {
-        let img = Renderer::new(&scene, &camera, &RenderOptions { mipmaps, ..RenderOptions::default() })
-            .unwrap()
-            .render(&pose);
+        let img = Renderer::new(
+            &scene,
+            &camera,
+            &RenderOptions {
+                mipmaps,
+                ..RenderOptions::default()
+            },
+        )
+        .unwrap()
+        .render(&pose);
         // The central 20×20 pixels lie on the plane.
-        let v: Vec<f64> = (40..60).flat_map(|y| (40..60).map(move |x| (x, y))).map(|(x, y)| img.get_pixel(x, y)[0] as f64).collect();
+        let v: Vec<f64> = (40..60)
+            .flat_map(|y| (40..60).map(move |x| (x, y)))
+            .map(|(x, y)| img.get_pixel(x, y)[0] as f64)
+            .collect();
         let mean = v.iter().sum::<f64>() / v.len() as f64;
         let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
         (mean, sd)
     };
     let (mean, sd) = stats(true);
-    assert!((mean - 127.5).abs() < 8.0 && sd < 8.0, "mip-mapped: mean {mean:.1}, sd {sd:.1}");
+    assert!(
+        (mean - 127.5).abs() < 8.0 && sd < 8.0,
+        "mip-mapped: mean {mean:.1}, sd {sd:.1}"
+    );
     let (_, sd_aliased) = stats(false);
-    assert!(sd_aliased > 40.0, "without mip-mapping the checkerboard aliases: sd {sd_aliased:.1}");
+    assert!(
+        sd_aliased > 40.0,
+        "without mip-mapping the checkerboard aliases: sd {sd_aliased:.1}"
+    );
     // Supersampling also renders it grey.
-    let ss = Renderer::new(&scene, &camera, &RenderOptions { supersample: 3, ..RenderOptions::default() }).unwrap().render(&pose);
+    let ss = Renderer::new(
+        &scene,
+        &camera,
+        &RenderOptions {
+            supersample: 3,
+            ..RenderOptions::default()
+        },
+    )
+    .unwrap()
+    .render(&pose);
     let c = ss.get_pixel(50, 50)[0] as f64;
     assert!((c - 127.5).abs() < 15.0, "supersampled centre {c}");
 }

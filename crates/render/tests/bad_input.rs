@@ -21,36 +21,70 @@ fn top_down() -> (Camera, Pose) {
 #[test]
 fn a_missing_texture_is_a_clear_error_or_grey_when_allowed() {
     let dir = tempfile::tempdir().unwrap();
-    std::fs::write(dir.path().join("m.mtl"), "newmtl t\nKd 1 0 0\nmap_Kd textures/missing.png\n").unwrap();
+    std::fs::write(
+        dir.path().join("m.mtl"),
+        "newmtl t\nKd 1 0 0\nmap_Kd textures/missing.png\n",
+    )
+    .unwrap();
     let path = dir.path().join("m.obj");
-    std::fs::write(&path, format!("mtllib m.mtl\n{QUAD}usemtl t\nf 1/1 2/2 3/3\nf 1/1 3/3 4/4\n")).unwrap();
+    std::fs::write(
+        &path,
+        format!("mtllib m.mtl\n{QUAD}usemtl t\nf 1/1 2/2 3/3\nf 1/1 3/3 4/4\n"),
+    )
+    .unwrap();
     let err = load_scene(&path, &LoadOptions::default()).unwrap_err();
     assert!(matches!(err, RenderError::MissingTexture { .. }), "{err:?}");
     let message = err.to_string();
-    assert!(message.contains("missing.png") && message.contains("allow-missing-textures"), "{message}");
+    assert!(
+        message.contains("missing.png") && message.contains("allow-missing-textures"),
+        "{message}"
+    );
 
-    let scene = load_scene(&path, &LoadOptions { allow_missing_textures: true }).unwrap();
+    let scene = load_scene(
+        &path,
+        &LoadOptions {
+            allow_missing_textures: true,
+        },
+    )
+    .unwrap();
     assert_eq!(scene.stats().missing_textures, 1);
     let (camera, pose) = top_down();
-    let img = Renderer::new(&scene, &camera, &RenderOptions::default()).unwrap().render(&pose);
+    let img = Renderer::new(&scene, &camera, &RenderOptions::default())
+        .unwrap()
+        .render(&pose);
     assert_eq!(img.get_pixel(32, 32).0, [128, 128, 128]);
 
     // An undecodable texture counts as missing too.
     std::fs::create_dir(dir.path().join("textures")).unwrap();
     std::fs::write(dir.path().join("textures/missing.png"), b"not a png").unwrap();
-    assert!(matches!(load_scene(&path, &LoadOptions::default()), Err(RenderError::MissingTexture { .. })));
+    assert!(matches!(
+        load_scene(&path, &LoadOptions::default()),
+        Err(RenderError::MissingTexture { .. })
+    ));
 }
 
 #[test]
 fn a_missing_material_library_is_an_error_or_grey_when_allowed() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("m.obj");
-    std::fs::write(&path, format!("mtllib nowhere.mtl\n{QUAD}usemtl t\nf 1/1 2/2 3/3\nf 1/1 3/3 4/4\n")).unwrap();
+    std::fs::write(
+        &path,
+        format!("mtllib nowhere.mtl\n{QUAD}usemtl t\nf 1/1 2/2 3/3\nf 1/1 3/3 4/4\n"),
+    )
+    .unwrap();
     let err = load_scene(&path, &LoadOptions::default()).unwrap_err();
     assert!(err.to_string().contains("nowhere.mtl"), "{err}");
-    let scene = load_scene(&path, &LoadOptions { allow_missing_textures: true }).unwrap();
+    let scene = load_scene(
+        &path,
+        &LoadOptions {
+            allow_missing_textures: true,
+        },
+    )
+    .unwrap();
     let (camera, pose) = top_down();
-    let img = Renderer::new(&scene, &camera, &RenderOptions::default()).unwrap().render(&pose);
+    let img = Renderer::new(&scene, &camera, &RenderOptions::default())
+        .unwrap()
+        .render(&pose);
     assert_eq!(img.get_pixel(32, 32).0, [128, 128, 128]);
 }
 
@@ -72,7 +106,9 @@ fn degenerate_and_nan_triangles_are_skipped_and_counted() {
     assert_eq!((s.skipped_degenerate, s.skipped_non_finite), (2, 2), "{s}");
     // The rest renders: grey (no material library, no texture coordinates).
     let (camera, pose) = top_down();
-    let img = Renderer::new(&scene, &camera, &RenderOptions::default()).unwrap().render(&pose);
+    let img = Renderer::new(&scene, &camera, &RenderOptions::default())
+        .unwrap()
+        .render(&pose);
     assert_eq!(img.get_pixel(32, 32).0, [128, 128, 128]);
     assert_eq!(img.get_pixel(1, 1).0, [0, 0, 0]);
 }
@@ -94,7 +130,9 @@ fn a_mesh_without_texture_coordinates_uses_vertex_colours_or_grey() {
     let scene = load_scene(&path, &LoadOptions::default()).unwrap();
     assert_eq!(scene.stats().untextured_triangles, 2);
     let (camera, pose) = top_down();
-    let img = Renderer::new(&scene, &camera, &RenderOptions::default()).unwrap().render(&pose);
+    let img = Renderer::new(&scene, &camera, &RenderOptions::default())
+        .unwrap()
+        .render(&pose);
     assert_eq!(img.get_pixel(32, 32).0, [255, 128, 0]);
 
     // PLY without colours or texture coordinates: grey.
@@ -108,7 +146,9 @@ fn a_mesh_without_texture_coordinates_uses_vertex_colours_or_grey() {
     .unwrap();
     let scene = load_scene(&ply, &LoadOptions::default()).unwrap();
     assert_eq!(scene.stats().triangles, 2);
-    let img = Renderer::new(&scene, &camera, &RenderOptions::default()).unwrap().render(&pose);
+    let img = Renderer::new(&scene, &camera, &RenderOptions::default())
+        .unwrap()
+        .render(&pose);
     assert_eq!(img.get_pixel(32, 32).0, [128, 128, 128]);
 }
 
@@ -117,7 +157,10 @@ fn empty_meshes_and_malformed_files_are_errors() {
     let dir = tempfile::tempdir().unwrap();
     let empty = dir.path().join("empty.obj");
     std::fs::write(&empty, "# nothing\nv 0 0 0\n").unwrap();
-    assert!(matches!(load_scene(&empty, &LoadOptions::default()), Err(RenderError::EmptyMesh { .. })));
+    assert!(matches!(
+        load_scene(&empty, &LoadOptions::default()),
+        Err(RenderError::EmptyMesh { .. })
+    ));
     let flat = dir.path().join("flat.obj");
     std::fs::write(&flat, "v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n").unwrap();
     let err = load_scene(&flat, &LoadOptions::default()).unwrap_err();
@@ -125,8 +168,15 @@ fn empty_meshes_and_malformed_files_are_errors() {
     assert!(err.to_string().contains("1 degenerate"), "{err}");
 
     let ply = dir.path().join("bad.ply");
-    std::fs::write(&ply, "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nend_header\n1\n").unwrap();
-    assert!(matches!(load_scene(&ply, &LoadOptions::default()), Err(RenderError::InvalidMesh { .. })));
+    std::fs::write(
+        &ply,
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nend_header\n1\n",
+    )
+    .unwrap();
+    assert!(matches!(
+        load_scene(&ply, &LoadOptions::default()),
+        Err(RenderError::InvalidMesh { .. })
+    ));
     let ply = dir.path().join("range.ply");
     std::fs::write(
         &ply,
@@ -138,10 +188,16 @@ fn empty_meshes_and_malformed_files_are_errors() {
     assert!(err.to_string().contains("out of range"), "{err}");
     let glb = dir.path().join("bad.glb");
     std::fs::write(&glb, b"glTF garbage").unwrap();
-    assert!(matches!(load_scene(&glb, &LoadOptions::default()), Err(RenderError::InvalidMesh { .. })));
+    assert!(matches!(
+        load_scene(&glb, &LoadOptions::default()),
+        Err(RenderError::InvalidMesh { .. })
+    ));
     let stl = dir.path().join("x.stl");
     std::fs::write(&stl, b"solid").unwrap();
-    assert!(matches!(load_scene(&stl, &LoadOptions::default()), Err(RenderError::UnsupportedFormat { .. })));
+    assert!(matches!(
+        load_scene(&stl, &LoadOptions::default()),
+        Err(RenderError::UnsupportedFormat { .. })
+    ));
     assert!(matches!(
         load_scene(&dir.path().join("absent.obj"), &LoadOptions::default()),
         Err(RenderError::Io { .. })
@@ -163,13 +219,23 @@ fn a_camera_inside_a_closed_mesh_sees_nothing_and_the_sampler_rejects_it() {
     let renderer = Renderer::new(&scene, &camera, &RenderOptions::default()).unwrap();
     let config = VolumeConfig::default();
 
-    let inside = Pose::look_at(Vector3::new(0.0, 0.0, 1.5), Vector3::new(1.0, 0.5, 1.0), Vector3::z()).unwrap();
+    let inside = Pose::look_at(
+        Vector3::new(0.0, 0.0, 1.5),
+        Vector3::new(1.0, 0.5, 1.0),
+        Vector3::z(),
+    )
+    .unwrap();
     let c = renderer.coverage(&inside);
     // Every pixel sees a wall, but only its inside (back faces): nothing of the mesh's surface.
     assert_eq!(c.covered, c.pixels);
     assert_eq!(c.front, 0);
     assert!(!sampler::accepts(&renderer, &inside, &config));
-    let outside = Pose::look_at(Vector3::new(3.2, -2.8, 2.8), Vector3::new(0.0, 0.0, 1.5), Vector3::z()).unwrap();
+    let outside = Pose::look_at(
+        Vector3::new(3.2, -2.8, 2.8),
+        Vector3::new(0.0, 0.0, 1.5),
+        Vector3::z(),
+    )
+    .unwrap();
     let c = renderer.coverage(&outside);
     // From outside every visible face is a front face.
     assert_eq!(c.front, c.covered);

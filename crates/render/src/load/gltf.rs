@@ -101,7 +101,15 @@ pub(super) fn load(path: &Path, options: &LoadOptions) -> Result<MeshBuilder, Re
                     Some(i) => materials[i],
                     None => default_material,
                 };
-                add_primitive(path, &mut builder, &buffers, &primitive, &world, material, set)?;
+                add_primitive(
+                    path,
+                    &mut builder,
+                    &buffers,
+                    &primitive,
+                    &world,
+                    material,
+                    set,
+                )?;
             }
         }
         for child in node.children() {
@@ -121,7 +129,10 @@ fn add_primitive(
     set: u32,
 ) -> Result<(), RenderError> {
     let mode = primitive.mode();
-    if !matches!(mode, Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan) {
+    if !matches!(
+        mode,
+        Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan
+    ) {
         tracing::warn!(mesh = %path.display(), ?mode, "skipping a non-triangle glTF primitive");
         return Ok(());
     }
@@ -171,7 +182,10 @@ fn add_primitive(
     }
     for t in triangles {
         if let Some(&bad) = t.iter().find(|&&i| i as usize >= n) {
-            return Err(invalid(path, format!("vertex index {bad} out of range ({n} vertices)")));
+            return Err(invalid(
+                path,
+                format!("vertex index {bad} out of range ({n} vertices)"),
+            ));
         }
         let t = if mirrored { [t[0], t[2], t[1]] } else { t };
         builder.add_triangle(t.map(|i| base + i), material);

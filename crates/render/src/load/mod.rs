@@ -8,8 +8,8 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use crate::scene::{MeshBuilder, Scene, Texture};
 use crate::RenderError;
+use crate::scene::{MeshBuilder, Scene, Texture};
 
 /// How meshes are loaded.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
@@ -170,9 +170,18 @@ mod tests {
     #[test]
     fn texture_names_resolve_beside_the_mesh() {
         let mesh = Path::new("/data/scene/mesh.obj");
-        assert_eq!(texture_path(mesh, "tex.png"), Path::new("/data/scene/tex.png"));
-        assert_eq!(texture_path(mesh, "maps\\a.jpg"), Path::new("/data/scene/maps/a.jpg"));
-        assert_eq!(texture_path(mesh, "-bm 0.5 b.png"), Path::new("/data/scene/b.png"));
+        assert_eq!(
+            texture_path(mesh, "tex.png"),
+            Path::new("/data/scene/tex.png")
+        );
+        assert_eq!(
+            texture_path(mesh, "maps\\a.jpg"),
+            Path::new("/data/scene/maps/a.jpg")
+        );
+        assert_eq!(
+            texture_path(mesh, "-bm 0.5 b.png"),
+            Path::new("/data/scene/b.png")
+        );
     }
 
     #[test]

@@ -24,16 +24,15 @@ pub(super) fn load(path: &Path, options: &LoadOptions) -> Result<MeshBuilder, Re
         ignore_points: true,
         ignore_lines: true,
     };
-    let (models, materials) =
-        tobj::load_obj_buf(&mut BufReader::new(file), &load_options, |mtl| {
-            let full = path.parent().unwrap_or(Path::new(".")).join(mtl);
-            let result = tobj::load_mtl(&full);
-            if result.is_err() {
-                failed_libraries.borrow_mut().push(full);
-            }
-            result
-        })
-        .map_err(|e| invalid(path, format!("OBJ: {e}")))?;
+    let (models, materials) = tobj::load_obj_buf(&mut BufReader::new(file), &load_options, |mtl| {
+        let full = path.parent().unwrap_or(Path::new(".")).join(mtl);
+        let result = tobj::load_mtl(&full);
+        if result.is_err() {
+            failed_libraries.borrow_mut().push(full);
+        }
+        result
+    })
+    .map_err(|e| invalid(path, format!("OBJ: {e}")))?;
 
     let mut builder = MeshBuilder::new();
     let mut textures = TextureCache::new(path, options);

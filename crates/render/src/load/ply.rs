@@ -153,7 +153,9 @@ pub(super) fn load(path: &Path, options: &LoadOptions) -> Result<MeshBuilder, Re
         let Some(end) = bytes[pos..].iter().position(|&b| b == b'\n') else {
             return Err(bad("no end_header line".into()));
         };
-        let line = String::from_utf8_lossy(&bytes[pos..pos + end]).trim().to_string();
+        let line = String::from_utf8_lossy(&bytes[pos..pos + end])
+            .trim()
+            .to_string();
         pos += end + 1;
         if line == "end_header" {
             break;
@@ -246,7 +248,10 @@ pub(super) fn load(path: &Path, options: &LoadOptions) -> Result<MeshBuilder, Re
                             .value(*count_ty)
                             .map_err(|e| bad(format!("{} {row}: {e}", element.name)))?;
                         if !(0.0..=1e6).contains(&n) {
-                            return Err(bad(format!("{} {row}: bad list length {n}", element.name)));
+                            return Err(bad(format!(
+                                "{} {row}: bad list length {n}",
+                                element.name
+                            )));
                         }
                         for _ in 0..n as usize {
                             let v = body
@@ -309,7 +314,9 @@ pub(super) fn load(path: &Path, options: &LoadOptions) -> Result<MeshBuilder, Re
     }
     for (row, (corners, texcoords)) in faces.iter().enumerate() {
         if let Some(&bad_index) = corners.iter().find(|&&i| i as usize >= n) {
-            return Err(bad(format!("face {row}: vertex index {bad_index} out of range ({n} vertices)")));
+            return Err(bad(format!(
+                "face {row}: vertex index {bad_index} out of range ({n} vertices)"
+            )));
         }
         // Per-corner texture coordinates: give this face its own vertices.
         let corners: Vec<u32> = if texcoords.len() == 2 * corners.len() && !corners.is_empty() {

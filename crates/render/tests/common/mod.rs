@@ -33,10 +33,16 @@ pub fn bilinear(img: &RgbImage, u: f64, v: f64) -> [f64; 3] {
         [p[0] as f64, p[1] as f64, p[2] as f64]
     };
     let (x0, y0) = (x0 as i64, y0 as i64);
-    let (a, b, c, d) = (px(x0, y0), px(x0 + 1, y0), px(x0, y0 + 1), px(x0 + 1, y0 + 1));
+    let (a, b, c, d) = (
+        px(x0, y0),
+        px(x0 + 1, y0),
+        px(x0, y0 + 1),
+        px(x0 + 1, y0 + 1),
+    );
     let mut out = [0.0; 3];
     for i in 0..3 {
-        out[i] = (a[i] * (1.0 - tx) + b[i] * tx) * (1.0 - ty) + (c[i] * (1.0 - tx) + d[i] * tx) * ty;
+        out[i] =
+            (a[i] * (1.0 - tx) + b[i] * tx) * (1.0 - ty) + (c[i] * (1.0 - tx) + d[i] * tx) * ty;
     }
     out
 }
@@ -51,14 +57,22 @@ pub fn psnr(a: &RgbImage, b: &RgbImage) -> f64 {
         .map(|(&x, &y)| (x as f64 - y as f64).powi(2))
         .sum::<f64>()
         / a.as_raw().len() as f64;
-    if mse == 0.0 { f64::INFINITY } else { 10.0 * (255.0f64 * 255.0 / mse).log10() }
+    if mse == 0.0 {
+        f64::INFINITY
+    } else {
+        10.0 * (255.0f64 * 255.0 / mse).log10()
+    }
 }
 
 /// The world-space ray direction through the centre of pixel (col, row) of a pinhole camera.
 pub fn pinhole_ray(camera: &Camera, pose: &Pose, col: u32, row: u32) -> Vector3<f64> {
     let (fx, fy) = camera.focal();
     let (cx, cy) = camera.principal_point();
-    let d = Vector3::new((col as f64 + 0.5 - cx) / fx, (row as f64 + 0.5 - cy) / fy, 1.0);
+    let d = Vector3::new(
+        (col as f64 + 0.5 - cx) / fx,
+        (row as f64 + 0.5 - cy) / fy,
+        1.0,
+    );
     pose.rotation_matrix() * d
 }
 
@@ -87,7 +101,7 @@ impl BoxFaces {
     /// Corners (world) and their (u, v) for face `f`, counter-clockwise around the outward normal.
     pub fn face(&self, f: usize) -> [(Vector3<f64>, [f64; 2]); 4] {
         let a = f / 2;
-        let positive = f % 2 == 0;
+        let positive = f.is_multiple_of(2);
         let (b, c) = ((a + 1) % 3, (a + 2) % 3);
         let mut corners = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]];
         if !positive {
@@ -103,7 +117,11 @@ impl BoxFaces {
     }
 
     /// The nearest face hit by the ray `origin + t·dir`, t > 0: `(face, u, v)` (OBJ texture coords).
-    pub fn intersect(&self, origin: &Vector3<f64>, dir: &Vector3<f64>) -> Option<(usize, f64, f64)> {
+    pub fn intersect(
+        &self,
+        origin: &Vector3<f64>,
+        dir: &Vector3<f64>,
+    ) -> Option<(usize, f64, f64)> {
         let mut best: Option<(f64, usize, f64, f64)> = None;
         for f in 0..6 {
             let a = f / 2;
@@ -119,7 +137,8 @@ impl BoxFaces {
             let (b, c) = ((a + 1) % 3, (a + 2) % 3);
             let u = (p[b] - self.lo[b]) / (self.hi[b] - self.lo[b]);
             let v = (p[c] - self.lo[c]) / (self.hi[c] - self.lo[c]);
-            if (0.0..=1.0).contains(&u) && (0.0..=1.0).contains(&v) && best.is_none_or(|b| t < b.0) {
+            if (0.0..=1.0).contains(&u) && (0.0..=1.0).contains(&v) && best.is_none_or(|b| t < b.0)
+            {
                 best = Some((t, f, u, v));
             }
         }
@@ -135,9 +154,9 @@ impl BoxFaces {
                 writeln!(s, "vt {u} {v}").unwrap();
             }
         }
-        for f in 0..6 {
+        for (f, material) in materials.iter().enumerate() {
             let b = 4 * f + 1;
-            writeln!(s, "usemtl {}", materials[f]).unwrap();
+            writeln!(s, "usemtl {material}").unwrap();
             writeln!(s, "f {0}/{0} {1}/{1} {2}/{2}", b, b + 1, b + 2).unwrap();
             writeln!(s, "f {0}/{0} {1}/{1} {2}/{2}", b, b + 2, b + 3).unwrap();
         }
