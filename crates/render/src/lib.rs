@@ -32,13 +32,13 @@
 //!
 //! ```no_run
 //! use squeezepose_geom::{Camera, Pose, Vector3};
-//! use squeezepose_render::{LoadOptions, RenderOptions, load_scene, render};
+//! use squeezepose_render::{LoadOptions, RenderOptions, load_scene, render, save_image};
 //!
 //! let scene = load_scene("scene.obj".as_ref(), &LoadOptions::default())?;
 //! let camera = Camera::pinhole(300.0, 300.0, 160.0, 120.0, 320, 240);
 //! let pose = Pose::look_at(Vector3::new(0.0, -5.0, 3.0), Vector3::zeros(), Vector3::z())?;
-//! let image = render(&scene, &camera, &pose, &RenderOptions::default());
-//! image.save("view.png")?;
+//! let image = render(&scene, &camera, &pose, &RenderOptions::default())?;
+//! save_image(&image, "view.jpg".as_ref(), 90)?;
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
