@@ -78,7 +78,7 @@ impl BlobStore {
     /// Opens the blob store a URL names (see the module docs); a local directory is created
     /// when missing.
     pub fn open(url: &str) -> Result<Self> {
-        let inner: Arc<dyn ObjectStore> = if let Some(rest) = url.strip_prefix("s3://") {
+        let inner: Arc<dyn ObjectStore> = if url.starts_with("s3://") {
             let parsed = url::Url::parse(url).map_err(|e| invalid(url, e.to_string()))?;
             let bucket = parsed
                 .host_str()
@@ -100,7 +100,6 @@ impl BlobStore {
             }
             let s3 = b.build().map_err(|e| invalid(url, e.to_string()))?;
             let prefix = parsed.path().trim_matches('/');
-            let _ = rest;
             if prefix.is_empty() {
                 Arc::new(s3)
             } else {

@@ -23,6 +23,15 @@
 //! # Ok(()) }
 //! ```
 
+//! ## Tests
+//!
+//! `cargo test -p squeezepose-store` runs the conformance suite on SQLite always, and on
+//! PostgreSQL when `SQUEEZEPOSE_TEST_POSTGRES=postgres://postgres@127.0.0.1:5432/postgres` names a
+//! server (each test creates and drops its own database; without the variable those tests print
+//! a `*** SKIP` line). The S3 blob test starts `moto_server` (install it with
+//! `bash crates/store/tests/setup_moto.sh`) on a free loopback port and skips loudly without it,
+//! or fails when `SQUEEZEPOSE_REQUIRE_S3=1`.
+
 pub mod audit;
 pub mod blobs;
 mod clock;

@@ -69,6 +69,19 @@ impl WorkerConfig {
         }
     }
 
+    /// A worker id unique to this process: `PREFIX:HOST:PID:N`, N counting the ids made here.
+    pub fn unique_id(prefix: &str) -> String {
+        static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let host = std::env::var("HOSTNAME")
+            .ok()
+            .or_else(|| std::fs::read_to_string("/etc/hostname").ok())
+            .map(|h| h.trim().to_owned())
+            .filter(|h| !h.is_empty())
+            .unwrap_or_else(|| "localhost".into());
+        let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        format!("{prefix}:{host}:{}:{n}", std::process::id())
+    }
+
     /// Sets the lease and a heartbeat interval of a third of it.
     pub fn lease(mut self, lease: Duration) -> Self {
         self.lease = lease;
@@ -402,7 +415,8 @@ impl Worker {
                 Err(e) if e.is_transient() && Instant::now() + delay < deadline => {
                     tracing::warn!(error = %e, retry_in_ms = delay.as_millis() as u64, "recording job result failed, retrying");
                     tokio::time::sleep(jitter(delay)).await;
-                    delay = (delay * 2).min(Duration::from_secs(2));
+                    // Short steps: the whole budget is one lease, and the outage may end any moment.
+                    delay = (delay * 2).min(Duration::from_millis(500));
                 }
                 other => return other,
             }
