@@ -636,6 +636,20 @@ impl Jobs<'_> {
         Ok(out)
     }
 
+    /// Enqueues a pipeline: each job becomes the child of the one before it (render → train →
+    /// evaluate), so each runs only after the previous succeeded and a failure fails the rest.
+    /// A `parent_id` already set on the first job is kept.
+    pub async fn enqueue_chain(&self, chain: Vec<NewJob>) -> Result<Vec<Enqueued>> {
+        let mut out: Vec<Enqueued> = Vec::with_capacity(chain.len());
+        for mut new in chain {
+            if let Some(prev) = out.last() {
+                new.parent_id = Some(prev.job.id);
+            }
+            out.push(self.enqueue(new).await?);
+        }
+        Ok(out)
+    }
+
     /// One job by id.
     pub async fn get(&self, id: i64) -> Result<Option<Job>> {
         let sql = format!("SELECT {COLUMNS} FROM jobs WHERE id = $1");

@@ -519,3 +519,23 @@ impl Worker {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unique_ids_differ_and_name_the_process() {
+        let a = WorkerConfig::unique_id("render");
+        let b = WorkerConfig::unique_id("render");
+        assert_ne!(a, b);
+        assert!(a.starts_with("render:"));
+        assert!(a.contains(&format!(":{}:", std::process::id())));
+    }
+
+    #[test]
+    fn a_payload_of_the_wrong_shape_is_a_permanent_error() {
+        let e: JobError = serde_json::from_str::<u32>("\"ten\"").unwrap_err().into();
+        assert!(matches!(e, JobError::Permanent(m) if m.starts_with("malformed payload")));
+    }
+}

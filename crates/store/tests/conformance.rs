@@ -864,6 +864,24 @@ async fn a_child_runs_after_its_parent_succeeds_and_fails_with_it(db: &TestDb) {
         .await
         .unwrap();
     assert_eq!(kids.len(), 2);
+    // A chain: each link waits for the one before it.
+    let chain = jobs
+        .enqueue_chain(vec![
+            NewJob::new(JobKind::Render, json!({})),
+            NewJob::new(JobKind::Train, json!({})),
+            NewJob::new(JobKind::Evaluate, json!({})),
+        ])
+        .await
+        .unwrap();
+    assert_eq!(chain[0].job.parent_id, None);
+    assert_eq!(chain[1].job.parent_id, Some(chain[0].job.id));
+    assert_eq!(chain[2].job.parent_id, Some(chain[1].job.id));
+    for link in &chain {
+        let c = jobs.claim("w", &all, lease).await.unwrap().unwrap();
+        assert_eq!(c.job.id, link.job.id, "links run in order");
+        assert!(jobs.claim("w", &all, lease).await.unwrap().is_none());
+        jobs.complete(&c.lease, &json!({})).await.unwrap();
+    }
 }
 
 async fn jobs_are_listed_filtered_and_counted(db: &TestDb) {
