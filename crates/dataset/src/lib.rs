@@ -247,3 +247,61 @@ mod tests {
         assert!(!is_safe_relative_name(""));
     }
 }
+
+/// Reads a `--camera` argument: either `fx,fy,cx,cy,width,height` or a dataset whose first camera is
+/// taken.
+pub fn camera_from_arg(arg: &str) -> Result<Camera, DatasetError> {
+    if !Path::new(arg).exists() && arg.contains(',') {
+        return Camera::parse_intrinsics(arg)
+            .map_err(|e| DatasetError::invalid(Path::new(arg), e.to_string()));
+    }
+    let opts = LoadOptions {
+        require_images: false,
+        ..LoadOptions::default()
+    };
+    let dataset = load(Path::new(arg), &opts)?;
+    dataset.cameras.values().next().copied().ok_or_else(|| {
+        DatasetError::invalid(Path::new(arg), "the dataset has no camera intrinsics")
+    })
+}
+
+/// Summary statistics of a dataset, as `dataset info` prints them.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct Summary {
+    /// Number of images.
+    pub images: usize,
+    /// Number of cameras.
+    pub cameras: usize,
+    /// Per-axis minimum of the camera centres.
+    pub position_min: [f64; 3],
+    /// Per-axis maximum of the camera centres.
+    pub position_max: [f64; 3],
+    /// Lowest and highest camera (world z).
+    pub altitude_range: [f64; 2],
+    /// Smallest and largest pitch of the optical axis below the horizon, degrees (90 = nadir).
+    pub pitch_range_deg: [f64; 2],
+}
+
+impl Dataset {
+    /// Extent, altitude and pitch ranges of the cameras; `None` when there are no images.
+    pub fn summary(&self) -> Option<Summary> {
+        let first = self.images.first()?;
+        let mut min = first.pose.position;
+        let mut max = first.pose.position;
+        let mut pitch = [f64::INFINITY, f64::NEG_INFINITY];
+        for image in &self.images {
+            min = min.inf(&image.pose.position);
+            max = max.sup(&image.pose.position);
+            let p = image.pose.pitch_below_horizon_deg();
+            pitch = [pitch[0].min(p), pitch[1].max(p)];
+        }
+        Some(Summary {
+            images: self.images.len(),
+            cameras: self.cameras.len(),
+            position_min: min.into(),
+            position_max: max.into(),
+            altitude_range: [min.z, max.z],
+            pitch_range_deg: pitch,
+        })
+    }
+}
