@@ -6,7 +6,7 @@ use std::time::Duration;
 use rand::Rng;
 use sqlx::any::{AnyPoolOptions, install_default_drivers};
 use sqlx::migrate::Migrator;
-use sqlx::{AnyPool, Executor};
+use sqlx::{AnyConnection, AnyPool, Connection, Executor};
 use tokio::sync::Notify;
 
 use crate::clock::{Clock, SystemClock};
@@ -71,6 +71,9 @@ pub struct StoreConfig {
     pub max_connections: u32,
     /// How long a query waits for a pooled connection before failing.
     pub acquire_timeout: Duration,
+    /// How long one start-up connection attempt may take (each failure is logged and retried
+    /// per `connect_retry`).
+    pub connect_timeout: Duration,
     /// SQLite only: how long a writer waits for the database lock.
     pub sqlite_busy_timeout: Duration,
     /// Retries when the database is down at start-up.
@@ -90,6 +93,7 @@ impl StoreConfig {
             url: url.into(),
             max_connections: 10,
             acquire_timeout: Duration::from_secs(10),
+            connect_timeout: Duration::from_secs(5),
             sqlite_busy_timeout: Duration::from_secs(10),
             connect_retry: ConnectRetry::default(),
             backoff_base: Duration::from_secs(2),
@@ -174,6 +178,12 @@ impl Store {
             Backend::Sqlite => prepare_sqlite_url(&config.url)?,
             Backend::Postgres => config.url.clone(),
         };
+        // One plain connection first: the pool would retry a refused connection silently until
+        // its acquire timeout, and start-up wants one log line per failed attempt instead.
+        let probe = tokio::time::timeout(config.connect_timeout, AnyConnection::connect(&url))
+            .await
+            .map_err(|_| Error::ConnectTimeout(config.connect_timeout))??;
+        let _ = probe.close().await;
         let busy_ms = config.sqlite_busy_timeout.as_millis();
         let pool = AnyPoolOptions::new()
             .max_connections(config.max_connections)

@@ -75,6 +75,9 @@ pub enum Error {
         #[source]
         source: serde_json::Error,
     },
+    /// Connecting to the database took longer than the configured timeout.
+    #[error("timed out connecting to the database after {0:?}")]
+    ConnectTimeout(std::time::Duration),
     /// The database failed.
     #[error("database error: {0}")]
     Database(#[from] sqlx::Error),
@@ -96,7 +99,7 @@ impl Error {
         match self {
             Error::Database(e) => is_transient_sqlx(e),
             Error::Migrate(sqlx::migrate::MigrateError::Execute(e)) => is_transient_sqlx(e),
-            Error::Blob(_) | Error::Io(_) => true,
+            Error::Blob(_) | Error::Io(_) | Error::ConnectTimeout(_) => true,
             _ => false,
         }
     }

@@ -1349,10 +1349,10 @@ async fn eight_workers_complete_4000_jobs_exactly_once(db: &TestDb) {
 async fn a_database_down_at_start_is_retried_until_it_comes_up(db: &TestDb) {
     match db.kind {
         Kind::Sqlite => {
-            // Another process holds the database's write lock: start-up fails on a busy
-            // database, retries with backoff, and gets through once the lock is gone.
-            let first = db.store().await;
-            first.close().await;
+            // Another process holds an exclusive lock on the (new) database file: start-up waits
+            // (busy timeout, then retries with backoff) and gets through once the lock is gone.
+            // Then a database that can never open (an unwritable path) is retried and given up
+            // with an error instead of a hang.
             let path = db.url.strip_prefix("sqlite://").unwrap().to_owned();
             let (locked_tx, locked_rx) = std::sync::mpsc::channel();
             let holder = std::thread::spawn(move || {
@@ -1362,14 +1362,11 @@ async fn a_database_down_at_start_is_retried_until_it_comes_up(db: &TestDb) {
                     .unwrap();
                 rt.block_on(async {
                     use sqlx::Connection;
-                    let mut c =
-                        sqlx::sqlite::SqliteConnection::connect(&format!("sqlite://{path}"))
-                            .await
-                            .unwrap();
-                    sqlx::query("PRAGMA locking_mode = EXCLUSIVE")
-                        .execute(&mut c)
-                        .await
-                        .unwrap();
+                    let mut c = sqlx::sqlite::SqliteConnection::connect(&format!(
+                        "sqlite://{path}?mode=rwc"
+                    ))
+                    .await
+                    .unwrap();
                     sqlx::query("BEGIN EXCLUSIVE")
                         .execute(&mut c)
                         .await

@@ -110,6 +110,8 @@ impl TestDb {
     pub fn config(&self) -> StoreConfig {
         let mut c = StoreConfig::new(self.url.clone());
         c.max_connections = 12;
+        c.connect_timeout = Duration::from_secs(2);
+        c.acquire_timeout = Duration::from_secs(5);
         c.connect_retry = ConnectRetry {
             initial_delay: Duration::from_millis(50),
             max_delay: Duration::from_millis(500),
