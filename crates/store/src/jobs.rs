@@ -846,16 +846,18 @@ impl Jobs<'_> {
 
     /// Records a failure of the current attempt. [`Failure::Retryable`]: queued again after
     /// [`Jobs::backoff_ms`] while attempts remain, else `dead`. [`Failure::Permanent`]: `failed`.
-    /// A job that ends here fails its queued descendants.
+    /// A job whose cancel is pending ends `cancelled` instead. A job that ends here fails (or
+    /// cancels) its queued descendants.
     pub async fn fail(&self, lease: &Lease, message: &str, failure: Failure) -> Result<Job> {
         let now = self.store.now_ms();
         let retryable = i64::from(failure == Failure::Retryable);
         let retry_at = now.saturating_add(self.backoff_ms(lease.attempt));
         let sql = format!(
             "UPDATE jobs SET \
-             status = CASE WHEN $1 = 1 AND attempts < max_attempts THEN 'queued' WHEN $1 = 1 THEN 'dead' ELSE 'failed' END, \
-             run_after = CASE WHEN $1 = 1 AND attempts < max_attempts THEN $2 ELSE run_after END, \
-             finished_at = CASE WHEN $1 = 1 AND attempts < max_attempts THEN NULL ELSE $3 END, \
+             status = CASE WHEN cancel_requested = 1 THEN 'cancelled' \
+                 WHEN $1 = 1 AND attempts < max_attempts THEN 'queued' WHEN $1 = 1 THEN 'dead' ELSE 'failed' END, \
+             run_after = CASE WHEN cancel_requested = 0 AND $1 = 1 AND attempts < max_attempts THEN $2 ELSE run_after END, \
+             finished_at = CASE WHEN cancel_requested = 0 AND $1 = 1 AND attempts < max_attempts THEN NULL ELSE $3 END, \
              error = $4, lease_expires_at = NULL, updated_at = $3 \
              WHERE id = $5 AND status = 'running' AND lease_owner = $6 AND attempts = $7 RETURNING {COLUMNS}"
         );
@@ -885,11 +887,13 @@ impl Jobs<'_> {
     }
 
     /// Gives a claimed job back without counting the attempt (a worker shutting down): queued,
-    /// runnable at once.
+    /// runnable at once (or `cancelled` when a cancel is pending).
     pub async fn release(&self, lease: &Lease) -> Result<Job> {
         let now = self.store.now_ms();
         let sql = format!(
-            "UPDATE jobs SET status = 'queued', attempts = attempts - 1, lease_expires_at = NULL, run_after = $1, \
+            "UPDATE jobs SET status = CASE WHEN cancel_requested = 1 THEN 'cancelled' ELSE 'queued' END, \
+             finished_at = CASE WHEN cancel_requested = 1 THEN $1 ELSE NULL END, \
+             attempts = attempts - 1, lease_expires_at = NULL, run_after = $1, \
              updated_at = $1 WHERE id = $2 AND status = 'running' AND lease_owner = $3 AND attempts = $4 \
              RETURNING {COLUMNS}"
         );
@@ -904,7 +908,10 @@ impl Jobs<'_> {
             return Err(self.lease_lost(lease));
         };
         let job = job_from_row(&row)?;
-        tracing::info!(job_id = job.id, worker_id = %lease.worker_id, "job released");
+        if job.status == JobStatus::Cancelled {
+            self.cascade(job.id, JobStatus::Cancelled).await?;
+        }
+        tracing::info!(job_id = job.id, worker_id = %lease.worker_id, status = %job.status, "job released");
         self.store.wake_workers(job.kind.as_str()).await;
         Ok(job)
     }

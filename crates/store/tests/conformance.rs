@@ -703,6 +703,21 @@ async fn cancel_stops_a_queued_job_now_and_a_running_one_at_its_heartbeat(db: &T
         jobs.complete(&c.lease, &json!({})).await,
         Err(Error::LeaseLost { .. })
     ));
+    // A running job whose cancel is pending is cancelled, not retried, when its attempt fails.
+    jobs.enqueue(NewJob::new(JobKind::Train, json!({})))
+        .await
+        .unwrap();
+    let c2 = jobs
+        .claim("w", &[JobKind::Train], Duration::from_secs(30))
+        .await
+        .unwrap()
+        .unwrap();
+    jobs.cancel(c2.job.id).await.unwrap();
+    let failed = jobs
+        .fail(&c2.lease, "oom", Failure::Retryable)
+        .await
+        .unwrap();
+    assert_eq!(failed.status, JobStatus::Cancelled);
     // Cancelling a finished job changes nothing.
     assert_eq!(
         jobs.cancel(c.job.id).await.unwrap().status,
