@@ -4,15 +4,25 @@
 //! behind one trait ([`engine`]: tract by default, onnxruntime when its shared library is available).
 //!
 //! ```no_run
-//! use squeezepose_model::{ModelSpec, Weights};
+//! use squeezepose_model::{ModelMeta, ModelSpec, Weights, read_model, write_onnx};
 //! let spec = ModelSpec::squeezenet11(224, 224);
 //! let weights = Weights::kaiming(&spec, 42);
-//! weights.validate(&spec).unwrap();
+//! let bytes = write_onnx(&spec, &weights, &ModelMeta::default()).unwrap();
+//! let back = read_model(&bytes).unwrap();
+//! assert_eq!(back.weights, weights);
 //! ```
 
+pub mod engine;
+pub mod onnx;
+pub mod preprocess;
 pub mod spec;
 pub mod weights;
 
+pub use engine::{
+    Engine, EngineError, EngineKind, EngineOptions, PoseModel, Prediction, load_engine,
+};
+pub use onnx::{LoadedModel, TrunkImport, read_model, read_squeezenet_trunk, write_onnx};
+pub use preprocess::{ImageError, Preprocessor, RgbImage, preprocess};
 
 pub use spec::{
     ConvLayer, FcLayer, FireLayer, IMAGENET_MEAN, IMAGENET_STD, Layer, MaxPoolLayer, ModelSpec,

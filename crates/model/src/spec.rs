@@ -76,7 +76,11 @@ impl MaxPoolLayer {
     pub fn output_size(&self, size: usize) -> usize {
         let out = (size - self.kernel).div_ceil(self.stride) + 1;
         // PyTorch rule: the last window must start inside the input.
-        if (out - 1) * self.stride >= size { out - 1 } else { out }
+        if (out - 1) * self.stride >= size {
+            out - 1
+        } else {
+            out
+        }
     }
 
     /// Extra `-inf` padding at the end of an axis of `size` pixels that makes a floor-mode pool give
@@ -140,7 +144,11 @@ impl FireLayer {
 
     /// The three convolutions in parameter order: squeeze, expand1x1, expand3x3.
     pub fn convs(&self) -> [ConvLayer; 3] {
-        [self.squeeze_conv(), self.expand1x1_conv(), self.expand3x3_conv()]
+        [
+            self.squeeze_conv(),
+            self.expand1x1_conv(),
+            self.expand3x3_conv(),
+        ]
     }
 
     /// Output channels (`2 * expand`).
@@ -483,9 +491,13 @@ impl ModelSpec {
             match layer {
                 Layer::Conv(c) => {
                     if flat || c.in_channels != channels {
-                        return Err(format!("{}: expects {} channels, gets {channels}", c.name, c.in_channels));
+                        return Err(format!(
+                            "{}: expects {} channels, gets {channels}",
+                            c.name, c.in_channels
+                        ));
                     }
-                    if hw[0] + 2 * c.pad < c.kernel || hw[1] + 2 * c.pad < c.kernel || c.stride == 0 {
+                    if hw[0] + 2 * c.pad < c.kernel || hw[1] + 2 * c.pad < c.kernel || c.stride == 0
+                    {
                         return Err(format!("{}: input too small", c.name));
                     }
                     channels = c.out_channels;
@@ -499,14 +511,20 @@ impl ModelSpec {
                 }
                 Layer::Fire(f) => {
                     if flat || f.in_channels != channels {
-                        return Err(format!("{}: expects {} channels, gets {channels}", f.name, f.in_channels));
+                        return Err(format!(
+                            "{}: expects {} channels, gets {channels}",
+                            f.name, f.in_channels
+                        ));
                     }
                     channels = f.out_channels();
                 }
                 Layer::GlobalAvgPool => flat = true,
                 Layer::Fc(f) => {
                     if !flat || f.in_features != channels {
-                        return Err(format!("{}: expects {} features, gets {channels}", f.name, f.in_features));
+                        return Err(format!(
+                            "{}: expects {} features, gets {channels}",
+                            f.name, f.in_features
+                        ));
                     }
                     channels = f.out_features;
                 }
@@ -573,7 +591,12 @@ mod tests {
         let spec = ModelSpec::default_224();
         // SqueezeNet 1.1 has 1 235 496 parameters with its 1000-class classifier (512 * 1000 + 1000
         // of them); our heads and BN replace that.
-        let trunk: usize = spec.params().iter().filter(|p| p.is_trunk()).map(|p| p.numel()).sum();
+        let trunk: usize = spec
+            .params()
+            .iter()
+            .filter(|p| p.is_trunk())
+            .map(|p| p.numel())
+            .sum();
         let conv_only: usize = spec
             .params()
             .iter()
@@ -589,7 +612,11 @@ mod tests {
 
     #[test]
     fn ceil_mode_pooling_matches_pytorch() {
-        let p = MaxPoolLayer { name: "p".into(), kernel: 3, stride: 2 };
+        let p = MaxPoolLayer {
+            name: "p".into(),
+            kernel: 3,
+            stride: 2,
+        };
         // PyTorch: floor((L - 3 + 1) / 2) + 1 with ceil -> ceil((L - 3) / 2) + 1.
         assert_eq!(p.output_size(111), 55);
         assert_eq!(p.pad_end(111), 0);

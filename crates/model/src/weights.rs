@@ -160,7 +160,10 @@ impl Weights {
             )));
         }
         if p.kind == ParamKind::BnVar && t.data.iter().any(|v| *v < 0.0) {
-            return Err(ModelError::Shape(format!("{} has a negative variance", p.name)));
+            return Err(ModelError::Shape(format!(
+                "{} has a negative variance",
+                p.name
+            )));
         }
         Ok(())
     }
@@ -246,9 +249,8 @@ impl ModelMeta {
                 self.position_scale
             )));
         }
-        serde_json::from_str::<serde_json::Value>(&self.training_summary).map_err(|e| {
-            ModelError::Metadata(format!("training summary is not JSON: {e}"))
-        })?;
+        serde_json::from_str::<serde_json::Value>(&self.training_summary)
+            .map_err(|e| ModelError::Metadata(format!("training summary is not JSON: {e}")))?;
         Ok(())
     }
 }
@@ -274,8 +276,17 @@ mod tests {
         let expect = (2.0f64 / 1.01).sqrt() / 24.0;
         assert!(mean.abs() < 0.01 * expect * 10.0, "{mean}");
         assert!((std / expect - 1.0).abs() < 0.02, "{std} vs {expect}");
-        assert_eq!(a.get("rotation.bias").unwrap().data, vec![1.0, 0.0, 0.0, 0.0]);
-        assert!(a.get("conv1.bn.var").unwrap().data.iter().all(|&v| v == 1.0));
+        assert_eq!(
+            a.get("rotation.bias").unwrap().data,
+            vec![1.0, 0.0, 0.0, 0.0]
+        );
+        assert!(
+            a.get("conv1.bn.var")
+                .unwrap()
+                .data
+                .iter()
+                .all(|&v| v == 1.0)
+        );
     }
 
     #[test]
@@ -284,7 +295,12 @@ mod tests {
         let good = Weights::kaiming(&spec, 1);
         let mut w = good.clone();
         w.tensors.remove("fc.bias");
-        assert!(w.validate(&spec).unwrap_err().to_string().contains("fc.bias"));
+        assert!(
+            w.validate(&spec)
+                .unwrap_err()
+                .to_string()
+                .contains("fc.bias")
+        );
         let mut w = good.clone();
         w.insert("fc.bias", Tensor::full(vec![499], 0.0));
         assert!(w.validate(&spec).is_err());

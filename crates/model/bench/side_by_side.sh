@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Side-by-side latency of squeezepose's engines and preprocessing against the anchors, in one run:
+#   squeezepose bench infer (tract, ort)  vs  ../shared/bench/ort_bench.py   (same ONNX file)
+#   squeezepose bench preprocess          vs  opencv_preprocess.py (IMREAD_REDUCED_COLOR_8 + resize)
+# Usage: eval "$(/work/shared/bench/setup.sh)"; BIN=target/release/squeezepose crates/model/bench/side_by_side.sh IMAGE.jpg...
+# Prints one JSON line per measurement. Rounds are interleaved (ROUNDS, default 2) so that machine
+# noise hits all contenders alike; compare ratios within a round.
+set -euo pipefail
+here=$(cd "$(dirname "$0")" && pwd)
+BIN=${BIN:-target/release/squeezepose}
+BENCH_DIR=${BENCH_DIR:-$here/../../../../shared/bench}
+ROUNDS=${ROUNDS:-2}
+ITERS=${ITERS:-50}
+: "${BENCH_PY:?run eval \"\$(/work/shared/bench/setup.sh)\" first}"
+tmp=$(mktemp -d)
+model=$tmp/squeezeposenet-224.onnx
+"$BIN" model init --out "$model" --seed 1 >/dev/null
+ort_lib=${ORT_DYLIB_PATH:-$("$BENCH_PY" -c 'import onnxruntime, os, glob; print(sorted(glob.glob(os.path.join(os.path.dirname(onnxruntime.__file__), "capi", "libonnxruntime.so*")))[-1])')}
+for round in $(seq "$ROUNDS"); do
+  for t in 1 2; do
+    echo "{\"round\":$round,\"threads\":$t}"
+    "$BIN" bench infer --model "$model" --engine tract --threads "$t" --iters "$ITERS" 2>/dev/null | tail -1
+    ORT_DYLIB_PATH=$ort_lib "$BIN" bench infer --model "$model" --engine ort --threads "$t" --iters "$ITERS" 2>/dev/null | tail -1
+    "$BENCH_PY" "$BENCH_DIR/ort_bench.py" "$model" --threads "$t" --iters "$ITERS"
+  done
+  for img in "$@"; do
+    taskset -c 0 "$BIN" bench preprocess "$img" 2>/dev/null | tail -1
+    taskset -c 0 "$BENCH_PY" "$here/opencv_preprocess.py" "$img"
+  done
+done
+rm -rf "$tmp"

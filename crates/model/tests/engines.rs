@@ -1,0 +1,229 @@
+//! Engines: tract against an independent forward pass, against onnxruntime (Python, via the bench
+//! environment) and against the `ort` engine; batches and threads give the same numbers.
+
+mod common;
+
+use std::process::Command;
+
+use squeezepose_model::engine::{EngineKind, EngineOptions, TractEngine};
+use squeezepose_model::{ModelSpec, Prediction, load_engine, write_onnx};
+
+const TOL: f64 = 1e-4;
+
+fn close(a: &[f32], b: &[f64], what: &str) {
+    for (i, (&x, &y)) in a.iter().zip(b).enumerate() {
+        let tol = TOL * (1.0 + y.abs());
+        assert!((x as f64 - y).abs() <= tol, "{what}[{i}]: {x} vs {y}");
+    }
+}
+
+fn same(a: &[Prediction], b: &[Prediction], what: &str) {
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(b) {
+        close(&x.position, &y.position.map(f64::from), what);
+        close(&x.orientation, &y.orientation.map(f64::from), what);
+    }
+}
+
+fn tract(threads: usize, workers: usize) -> EngineOptions {
+    EngineOptions {
+        kind: EngineKind::Tract,
+        threads,
+        workers,
+        ort_library: None,
+    }
+}
+
+#[test]
+fn tract_matches_an_independent_forward_pass() {
+    // Odd sizes exercise the ceil-mode pooling pads: 75 -> 37 -> 18 -> 9 -> 4, 67 -> 33 -> 16 -> 8 -> 4.
+    let spec = ModelSpec::squeezenet11(75, 67);
+    let weights = common::busy_weights(&spec, 11);
+    let meta = common::test_meta();
+    let bytes = write_onnx(&spec, &weights, &meta).unwrap();
+    let engine = load_engine(&bytes, &tract(1, 1)).unwrap();
+    let input = common::random_input(2, &spec, 5);
+    let out = engine.infer(&input, 2).unwrap();
+    let len = input.len() / 2;
+    for (i, p) in out.iter().enumerate() {
+        let (pos, q) =
+            common::reference_forward(&spec, &weights, &meta, &input[i * len..(i + 1) * len]);
+        close(&p.position, &pos, "position");
+        close(&p.orientation, &q, "orientation");
+        let norm: f32 = p.orientation.iter().map(|v| v * v).sum();
+        assert!((norm - 1.0).abs() < 1e-5);
+    }
+    // The two images differ, so do their outputs (the test would catch a broadcast bug).
+    assert_ne!(out[0].position, out[1].position);
+}
+
+#[test]
+fn batches_and_threads_give_the_same_numbers() {
+    let spec = ModelSpec::squeezenet11(96, 96);
+    let bytes = write_onnx(&spec, &common::busy_weights(&spec, 4), &common::test_meta()).unwrap();
+    let input = common::random_input(3, &spec, 8);
+    let single = TractEngine::load(&bytes, (96, 96), &tract(1, 1)).unwrap();
+    let one_by_one: Vec<Prediction> = input
+        .chunks(input.len() / 3)
+        .map(|img| single.infer_one(img))
+        .collect();
+    let batched = single.infer_batch(&input, 3);
+    same(&batched, &one_by_one, "batch");
+    let multi = TractEngine::load(&bytes, (96, 96), &tract(2, 2)).unwrap();
+    same(
+        &multi.infer_batch(&input, 3),
+        &one_by_one,
+        "2 threads, batch",
+    );
+    same(
+        &multi.infer_batch(&input[..input.len() / 3], 1),
+        &one_by_one[..1],
+        "2 threads, one image",
+    );
+    // Concurrent callers share the pool without mixing results.
+    std::thread::scope(|s| {
+        for k in 0..4 {
+            let (multi, input, expect) = (&multi, &input, &one_by_one);
+            s.spawn(move || {
+                let len = input.len() / 3;
+                let i = k % 3;
+                let got = multi.infer_batch(&input[i * len..(i + 1) * len], 1);
+                same(&got, &expect[i..i + 1], "concurrent");
+            });
+        }
+    });
+    // Wrong input length is an error, not a panic.
+    use squeezepose_model::Engine;
+    assert!(single.infer(&input[1..], 3).is_err());
+    assert!(single.infer(&[], 0).is_err());
+}
+
+trait InferExt {
+    fn infer_one(&self, img: &[f32]) -> Prediction;
+    fn infer_batch(&self, input: &[f32], n: usize) -> Vec<Prediction>;
+}
+
+impl<E: squeezepose_model::Engine> InferExt for E {
+    fn infer_one(&self, img: &[f32]) -> Prediction {
+        self.infer(img, 1).unwrap()[0]
+    }
+    fn infer_batch(&self, input: &[f32], n: usize) -> Vec<Prediction> {
+        self.infer(input, n).unwrap()
+    }
+}
+
+/// onnxruntime (Python) on the same file and tensors, via `../shared/bench/ort_predict.py`.
+fn python_ort(
+    py: &std::path::Path,
+    model: &std::path::Path,
+    npy: &std::path::Path,
+) -> Vec<Prediction> {
+    let out = Command::new(py)
+        .arg(common::bench_dir().join("ort_predict.py"))
+        .arg(model)
+        .arg(npy)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "ort_predict.py: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rows = |k: &str| -> Vec<Vec<f32>> {
+        v[k].as_array()
+            .unwrap()
+            .iter()
+            .map(|r| {
+                r.as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap() as f32)
+                    .collect()
+            })
+            .collect()
+    };
+    rows("position")
+        .into_iter()
+        .zip(rows("orientation"))
+        .map(|(p, q)| Prediction {
+            position: [p[0], p[1], p[2]],
+            orientation: [q[0], q[1], q[2], q[3]],
+        })
+        .collect()
+}
+
+#[test]
+fn every_engine_agrees_with_onnxruntime() {
+    let Some(py) = common::bench_py("every_engine_agrees_with_onnxruntime") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    for (w, h) in [(224, 224), (160, 120)] {
+        let spec = ModelSpec::squeezenet11(w, h);
+        let bytes = write_onnx(
+            &spec,
+            &common::busy_weights(&spec, 21),
+            &common::test_meta(),
+        )
+        .unwrap();
+        let model = dir.path().join("m.onnx");
+        std::fs::write(&model, &bytes).unwrap();
+        let n = 2;
+        let input = common::random_input(n, &spec, 13);
+        let npy = dir.path().join("x.npy");
+        common::write_npy(&npy, &[n, 3, h, w], &input);
+        let reference = python_ort(&py, &model, &npy);
+        assert_eq!(reference.len(), n);
+        let t = load_engine(&bytes, &tract(1, 1)).unwrap();
+        let from_tract = t.infer(&input, n).unwrap();
+        same(&from_tract, &reference, "tract vs onnxruntime");
+        match common::ort_library(Some(&py)) {
+            Some(lib) => {
+                let opts = EngineOptions {
+                    kind: EngineKind::Ort,
+                    threads: 1,
+                    workers: 1,
+                    ort_library: Some(lib.clone()),
+                };
+                let o = load_engine(&bytes, &opts).unwrap();
+                assert_eq!(o.name(), "onnxruntime");
+                let from_ort = o.infer(&input, n).unwrap();
+                same(&from_ort, &reference, "ort crate vs onnxruntime");
+                same(&from_ort, &from_tract, "ort crate vs tract");
+                let auto = EngineOptions {
+                    kind: EngineKind::Auto,
+                    ort_library: Some(lib),
+                    ..opts
+                };
+                assert_eq!(load_engine(&bytes, &auto).unwrap().name(), "onnxruntime");
+            }
+            None => eprintln!("SKIP ort crate engine: no libonnxruntime.so in the bench venv"),
+        }
+    }
+}
+
+#[test]
+fn auto_falls_back_to_tract_and_ort_without_a_library_is_a_clear_error() {
+    let spec = ModelSpec::squeezenet11(64, 64);
+    let bytes = write_onnx(&spec, &common::busy_weights(&spec, 1), &common::test_meta()).unwrap();
+    let missing = Some(std::path::PathBuf::from("/nonexistent/libonnxruntime.so"));
+    let auto = EngineOptions {
+        kind: EngineKind::Auto,
+        threads: 1,
+        workers: 1,
+        ort_library: missing.clone(),
+    };
+    assert_eq!(load_engine(&bytes, &auto).unwrap().name(), "tract");
+    let ort = EngineOptions {
+        kind: EngineKind::Ort,
+        ..auto
+    };
+    let err = load_engine(&bytes, &ort).err().expect("no library");
+    assert!(
+        err.to_string().contains("onnxruntime is not available"),
+        "{err}"
+    );
+    // Not a model at all.
+    assert!(load_engine(b"\x00\x01garbage", &tract(1, 1)).is_err());
+}
