@@ -107,6 +107,8 @@ pub(crate) struct Inner {
     pub(crate) backend: Backend,
     pub(crate) url: String,
     pub(crate) wake: Notify,
+    /// PostgreSQL: bumped on every `NOTIFY` by one shared `LISTEN` task (started on first use).
+    pub(crate) pg_wake: std::sync::OnceLock<tokio::sync::watch::Receiver<u64>>,
     pub(crate) backoff_base_ms: i64,
     pub(crate) backoff_max_ms: i64,
 }
@@ -229,6 +231,7 @@ impl Store {
                 backend,
                 url,
                 wake: Notify::new(),
+                pg_wake: std::sync::OnceLock::new(),
                 backoff_base_ms: config.backoff_base.as_millis() as i64,
                 backoff_max_ms: config.backoff_max.as_millis() as i64,
             }),
@@ -289,6 +292,70 @@ impl Store {
             if let Err(e) = r {
                 // Only a wake-up is lost: idle workers also poll.
                 tracing::debug!(error = %e, "pg_notify failed");
+            }
+        }
+    }
+}
+
+impl Store {
+    /// PostgreSQL only: a receiver that changes whenever a job notification arrives. One
+    /// `LISTEN` connection per store serves all its workers; it reconnects by itself and ends
+    /// when the store and every receiver are gone.
+    pub(crate) fn pg_wakeups(&self) -> Option<tokio::sync::watch::Receiver<u64>> {
+        if self.inner.backend != Backend::Postgres {
+            return None;
+        }
+        let rx = self.inner.pg_wake.get_or_init(|| {
+            let (tx, rx) = tokio::sync::watch::channel(0u64);
+            tokio::spawn(listen_loop(self.inner.url.clone(), tx));
+            rx
+        });
+        Some(rx.clone())
+    }
+}
+
+async fn listen_loop(url: String, tx: tokio::sync::watch::Sender<u64>) {
+    let bump = |tx: &tokio::sync::watch::Sender<u64>| tx.send_modify(|n| *n = n.wrapping_add(1));
+    let mut delay = Duration::from_millis(100);
+    loop {
+        let connect = async {
+            let mut l = sqlx::postgres::PgListener::connect(&url).await?;
+            l.listen(JOBS_CHANNEL).await?;
+            Ok::<_, sqlx::Error>(l)
+        };
+        let listener = tokio::select! {
+            r = connect => r,
+            _ = tx.closed() => return,
+        };
+        match listener {
+            Ok(mut l) => {
+                delay = Duration::from_millis(100);
+                // Notifications sent while we were not listening are lost: look once anyway.
+                bump(&tx);
+                loop {
+                    tokio::select! {
+                        r = l.recv() => match r {
+                            Ok(_) => {
+                                // A burst of enqueues is one wake-up.
+                                while l.next_buffered().is_some() {}
+                                bump(&tx);
+                            }
+                            Err(e) => {
+                                tracing::debug!(error = %e, "job listener lost its connection, reconnecting");
+                                break;
+                            }
+                        },
+                        _ = tx.closed() => return,
+                    }
+                }
+            }
+            Err(e) => {
+                tracing::debug!(error = %e, retry_in_ms = delay.as_millis() as u64, "job listener cannot connect, workers poll meanwhile");
+                tokio::select! {
+                    _ = tokio::time::sleep(jitter(delay)) => {}
+                    _ = tx.closed() => return,
+                }
+                delay = (delay * 2).min(Duration::from_secs(5));
             }
         }
     }

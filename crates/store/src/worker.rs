@@ -24,10 +24,9 @@ use std::time::{Duration, Instant};
 
 use futures::FutureExt;
 use serde_json::Value;
-use sqlx::postgres::PgListener;
 use tokio_util::sync::CancellationToken;
 
-use crate::db::{Backend, JOBS_CHANNEL, Store, jitter};
+use crate::db::{Store, jitter};
 use crate::error::{Error, Result};
 use crate::jobs::{Claimed, Failure, Heartbeat, Job, JobKind, JobStatus, Lease};
 
@@ -207,7 +206,6 @@ pub struct Worker {
     store: Store,
     config: WorkerConfig,
     last_reclaim: Option<Instant>,
-    listener: Option<PgListener>,
 }
 
 impl std::fmt::Debug for Worker {
@@ -225,7 +223,6 @@ impl Worker {
             store,
             config,
             last_reclaim: None,
-            listener: None,
         }
     }
 
@@ -441,6 +438,10 @@ impl Worker {
             let wake = self.store.clone();
             let mut local = std::pin::pin!(wake.inner.wake.notified());
             local.as_mut().enable();
+            let mut pg = self.store.pg_wakeups();
+            if let Some(rx) = pg.as_mut() {
+                rx.mark_unchanged();
+            }
             match self.step(kinds, handler, &shutdown).await {
                 Ok(Outcome::Completed { .. }) => {
                     idle = self.config.poll_min;
@@ -449,7 +450,7 @@ impl Worker {
                 Ok(Outcome::Released { .. }) => break,
                 Ok(Outcome::Empty) => {
                     backoff = Duration::from_millis(100);
-                    self.wait_for_work(idle, local, &shutdown).await;
+                    self.wait_for_work(idle, local, pg, &shutdown).await;
                     idle = (idle * 2).min(self.config.poll_max);
                 }
                 Err(e) => {
@@ -477,45 +478,24 @@ impl Worker {
         &mut self,
         max: Duration,
         local: std::pin::Pin<&mut tokio::sync::futures::Notified<'_>>,
+        pg: Option<tokio::sync::watch::Receiver<u64>>,
         shutdown: &CancellationToken,
     ) {
-        if self.store.backend() == Backend::Postgres && self.listener.is_none() {
-            match PgListener::connect(self.store.url()).await {
-                Ok(mut l) => match l.listen(JOBS_CHANNEL).await {
-                    Ok(()) => self.listener = Some(l),
-                    Err(e) => tracing::debug!(error = %e, "listen failed, polling"),
-                },
-                Err(e) => tracing::debug!(error = %e, "pg listener connect failed, polling"),
-            }
-        }
-        let sleep = tokio::time::sleep(max);
-        match self.listener.as_mut() {
-            Some(listener) => {
-                let got = tokio::select! {
-                    n = listener.recv() => Some(n),
-                    _ = local => None,
-                    _ = sleep => None,
-                    _ = shutdown.cancelled() => None,
-                };
-                match got {
-                    Some(Ok(_)) => {
-                        // Many enqueues may have queued many notifications: one wake-up is enough.
-                        while listener.next_buffered().is_some() {}
+        let notified = async move {
+            match pg {
+                Some(mut rx) => {
+                    if rx.changed().await.is_err() {
+                        std::future::pending::<()>().await;
                     }
-                    Some(Err(e)) => {
-                        tracing::debug!(error = %e, "pg listener failed, reconnecting later");
-                        self.listener = None;
-                    }
-                    None => {}
                 }
+                None => std::future::pending::<()>().await,
             }
-            None => {
-                tokio::select! {
-                    _ = local => {}
-                    _ = sleep => {}
-                    _ = shutdown.cancelled() => {}
-                }
-            }
+        };
+        tokio::select! {
+            _ = local => {}
+            _ = notified => {}
+            _ = tokio::time::sleep(max) => {}
+            _ = shutdown.cancelled() => {}
         }
     }
 }
