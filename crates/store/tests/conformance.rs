@@ -1507,6 +1507,40 @@ async fn an_enqueue_wakes_an_idle_worker(db: &TestDb) {
         .expect("woken well before the 30 s poll");
     shutdown.cancel();
     worker.await.unwrap();
+
+    // Without a wake-up (another process on SQLite, where there is no NOTIFY), an idle worker
+    // still finds new work by polling with backoff.
+    let other_process = db.store().await;
+    let mut cfg = fast_worker("poller", Duration::from_secs(30));
+    cfg.poll_min = Duration::from_millis(20);
+    cfg.poll_max = Duration::from_millis(300);
+    let shutdown = CancellationToken::new();
+    let poller = {
+        let (store, shutdown) = (other_process.clone(), shutdown.clone());
+        tokio::spawn(async move {
+            let mut w = Worker::new(store, cfg);
+            let h = |_c: JobContext| async { Ok::<_, JobError>(json!({"polled": true})) };
+            w.run(&[JobKind::Evaluate], &h, shutdown).await;
+        })
+    };
+    tokio::time::sleep(Duration::from_millis(500)).await; // idle long enough to back off
+    let id = store
+        .jobs()
+        .enqueue(NewJob::new(JobKind::Evaluate, json!({})))
+        .await
+        .unwrap()
+        .job
+        .id;
+    let t = Instant::now();
+    while store.jobs().require(id).await.unwrap().status != JobStatus::Succeeded {
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "the polling worker never took the job"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    shutdown.cancel();
+    poller.await.unwrap();
 }
 
 /// Workers run loops over 300 jobs while the database goes away under them: on PostgreSQL every
