@@ -266,6 +266,26 @@ impl BlobStore {
         }
     }
 
+    /// Deletes temporary upload objects (`tmp/…`) older than `older_than`: what a process that
+    /// died in the middle of a streaming upload leaves behind. Answers how many were removed.
+    pub async fn remove_stale_uploads(&self, older_than: std::time::Duration) -> Result<usize> {
+        use crate::clock::{Clock, SystemClock};
+        let cutoff =
+            SystemClock.now_ms() - i64::try_from(older_than.as_millis()).unwrap_or(i64::MAX);
+        let prefix = Path::from("tmp");
+        let metas: Vec<_> = self.inner.list(Some(&prefix)).try_collect().await?;
+        let mut removed = 0;
+        for m in metas {
+            if m.last_modified.timestamp_millis() <= cutoff {
+                match self.inner.delete(&m.location).await {
+                    Ok(()) | Err(object_store::Error::NotFound { .. }) => removed += 1,
+                    Err(e) => return Err(e.into()),
+                }
+            }
+        }
+        Ok(removed)
+    }
+
     /// Keys under a prefix (`""` for all), for maintenance and tests.
     pub async fn list(&self, prefix: &str) -> Result<Vec<String>> {
         let prefix = if prefix.is_empty() {

@@ -132,6 +132,21 @@ async fn blob_suite(blobs: &BlobStore) {
         blobs.get("../etc/passwd").await,
         Err(Error::InvalidArgument(_))
     ));
+
+    // What a crashed upload leaves under tmp/ is swept; fresh ones are kept.
+    blobs
+        .put_at("tmp/orphan", Bytes::from_static(b"partial"))
+        .await
+        .unwrap();
+    assert_eq!(
+        blobs
+            .remove_stale_uploads(Duration::from_secs(3600))
+            .await
+            .unwrap(),
+        0
+    );
+    assert_eq!(blobs.remove_stale_uploads(Duration::ZERO).await.unwrap(), 1);
+    assert!(!blobs.exists("tmp/orphan").await.unwrap());
 }
 
 #[tokio::test]
