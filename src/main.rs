@@ -26,6 +26,8 @@ enum Command {
     /// Inspect and convert posed-image datasets (COLMAP, Cambridge, 7-Scenes).
     #[command(subcommand)]
     Dataset(cli::dataset::DatasetCommand),
+    /// Render views of a textured mesh at given or sampled poses (images + a COLMAP model).
+    Render(cli::render::RenderArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -34,6 +36,7 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Demo(args) => cli::demo::run(args),
         Command::Dataset(cmd) => cli::dataset::run(cmd),
+        Command::Render(args) => cli::render::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

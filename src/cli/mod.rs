@@ -3,3 +3,4 @@
 
 pub(crate) mod dataset;
 pub(crate) mod demo;
+pub(crate) mod render;

@@ -50,6 +50,17 @@ fn terrain() -> Scene {
     b.build("<bench terrain>").expect("terrain")
 }
 
+/// CPU time (user + system) of this process so far, from /proc (Linux); `None` elsewhere. The
+/// shared machines the bench runs on are often busy, so CPU time says more than wall-clock time.
+fn cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let after = &stat[stat.rfind(')')? + 2..];
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    let utime: f64 = fields.get(11)?.parse().ok()?;
+    let stime: f64 = fields.get(12)?.parse().ok()?;
+    Some((utime + stime) / 100.0) // clock ticks (USER_HZ = 100 on Linux)
+}
+
 fn main() {
     let views: usize = std::env::var("SQUEEZEPOSE_BENCH_VIEWS")
         .ok()
@@ -71,6 +82,15 @@ fn main() {
         .map(|p| renderer.coverage(p).fraction())
         .sum::<f64>()
         / poses.len() as f64;
+    let start = Instant::now();
+    let n = poses.len() * 4;
+    for p in poses.iter().cycle().take(n) {
+        std::hint::black_box(renderer.coverage(p));
+    }
+    println!(
+        "coverage only (visibility pass), 1 thread: {:.1} views/s",
+        n as f64 / start.elapsed().as_secs_f64()
+    );
     println!(
         "render bench: {} triangles, texture 1024x1024, 320x240, {} views per run, mean coverage {:.0} %",
         scene.triangle_count(),
@@ -84,17 +104,26 @@ fn main() {
             .expect("pool");
         pool.install(|| renderer.render_all(&batch[..views.min(16)])); // warm-up
         let mut best = f64::INFINITY;
+        let mut best_cpu = f64::INFINITY;
         for _ in 0..3 {
+            let cpu0 = cpu_seconds();
             let start = Instant::now();
             let images = pool.install(|| renderer.render_all(&batch));
             let secs = start.elapsed().as_secs_f64();
+            let cpu = cpu_seconds().map(|c| c - cpu0.unwrap_or(0.0));
             assert_eq!(images.len(), views);
             best = best.min(secs);
+            if let Some(c) = cpu {
+                best_cpu = best_cpu.min(c);
+            }
         }
         println!(
-            "render/320x240/100k-triangles/{threads}-thread: {:.1} views/s ({:.2} ms per view per thread)",
+            "render/320x240/100k-triangles/{threads}-thread: {:.1} views/s wall-clock ({:.2} ms per view per thread); \
+             CPU time {:.2} ms per view, i.e. {:.1} views/s on {threads} idle core(s)",
             views as f64 / best,
-            best * 1000.0 * threads as f64 / views as f64
+            best * 1000.0 * threads as f64 / views as f64,
+            best_cpu * 1000.0 / views as f64,
+            views as f64 * threads as f64 / best_cpu
         );
     }
 }

@@ -409,7 +409,7 @@ impl<'a> Renderer<'a> {
                         let (tw, th) = (tw as f32, th as f32);
                         let gx = ((sx[0] - s0[0]) * tw).powi(2) + ((sx[1] - s0[1]) * th).powi(2);
                         let gy = ((sy[0] - s0[0]) * tw).powi(2) + ((sy[1] - s0[1]) * th).powi(2);
-                        0.5 * gx.max(gy).log2()
+                        0.5 * fast_log2(gx.max(gy))
                     } else {
                         0.0
                     };
@@ -483,7 +483,7 @@ impl<'a> Renderer<'a> {
                     }
                 }
             }
-            px.0 = acc.map(|v| (v * norm).round().clamp(0.0, 255.0) as u8);
+            px.0 = acc.map(|v| (v * norm + 0.5).clamp(0.0, 255.0) as u8);
         }
         img
     }
@@ -495,6 +495,38 @@ fn clamp_span(lo: f64, hi: f64, min: f64, max: f64) -> (f64, f64) {
     } else {
         (0.0, 0.0)
     }
+}
+
+/// `floor` without a libm call (saturating).
+#[inline]
+fn floor_i64(x: f64) -> i64 {
+    let i = x as i64;
+    i - ((i as f64) > x) as i64
+}
+
+/// `ceil` without a libm call (saturating).
+#[inline]
+fn ceil_i64(x: f64) -> i64 {
+    let i = x as i64;
+    i + ((i as f64) < x) as i64
+}
+
+/// log2 to about ±0.005 (plenty for a mip level), without a libm call; −∞ for 0, NaN stays NaN.
+#[inline]
+fn fast_log2(x: f32) -> f32 {
+    if x.is_nan() || x <= 0.0 || x.is_infinite() {
+        return if x > 0.0 {
+            f32::INFINITY
+        } else if x == 0.0 {
+            f32::NEG_INFINITY
+        } else {
+            f32::NAN
+        };
+    }
+    let bits = x.to_bits();
+    let exponent = ((bits >> 23) & 0xff) as i32 - 127;
+    let m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000); // mantissa in [1, 2)
+    exponent as f32 + (-0.344_848_43 * m + 2.024_665_8) * m - 1.674_877_6
 }
 
 #[inline]
@@ -520,12 +552,15 @@ impl Raster<'_> {
         let max_x = v0[0].max(v1[0]).max(v2[0]);
         let min_y = v0[1].min(v1[1]).min(v2[1]);
         let max_y = v0[1].max(v1[1]).max(v2[1]);
-        let x0 = (min_x - 0.5).ceil().max(0.0);
-        let x1 = (max_x - 0.5).floor().min(self.width as f64 - 1.0);
-        let y0 = (min_y - 0.5).ceil().max(0.0);
-        let y1 = (max_y - 0.5).floor().min(self.height as f64 - 1.0);
-        if x0.is_nan() || y0.is_nan() || x1.is_nan() || y1.is_nan() || x0 > x1 || y0 > y1 {
-            return; // off-screen, covers no sample centre, or NaN
+        if (min_x + max_x + min_y + max_y).is_nan() {
+            return;
+        }
+        let x0 = ceil_i64(min_x - 0.5).max(0);
+        let x1 = floor_i64(max_x - 0.5).min(self.width as i64 - 1);
+        let y0 = ceil_i64(min_y - 0.5).max(0);
+        let y1 = floor_i64(max_y - 0.5).min(self.height as i64 - 1);
+        if x0 > x1 || y0 > y1 {
+            return; // off-screen, or covers no sample centre
         }
         let area = (v1[0] - v0[0]) * (v2[1] - v0[1]) - (v1[1] - v0[1]) * (v2[0] - v0[0]);
         if area.is_nan() || area.abs() <= 1e-12 {
@@ -577,6 +612,24 @@ impl Raster<'_> {
 mod tests {
     use super::*;
     use crate::scene::{Material, MeshBuilder};
+
+    #[test]
+    fn fast_rounding_helpers_match_std() {
+        for &x in &[-2.5f64, -1.0, -0.3, 0.0, 0.3, 1.0, 2.7, 1e9] {
+            assert_eq!(floor_i64(x), x.floor() as i64, "{x}");
+            assert_eq!(ceil_i64(x), x.ceil() as i64, "{x}");
+        }
+        for &x in &[1e-6f32, 0.3, 1.0, 1.5, 2.0, 3.7, 1000.0, 1e7] {
+            assert!(
+                (fast_log2(x) - x.log2()).abs() < 0.006,
+                "{x}: {} vs {}",
+                fast_log2(x),
+                x.log2()
+            );
+        }
+        assert_eq!(fast_log2(0.0), f32::NEG_INFINITY);
+        assert!(fast_log2(f32::NAN).is_nan());
+    }
 
     fn quad(z: f64, color: [f32; 3]) -> MeshBuilder {
         let mut b = MeshBuilder::new();

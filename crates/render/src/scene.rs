@@ -52,12 +52,27 @@ impl fmt::Display for LoadStats {
     }
 }
 
-/// One mip level: `width × height` RGB texels, row-major from the top row of the image.
+/// One mip level: `width × height` RGB texels (padded to 4 bytes), row-major from the top row of
+/// the image.
 #[derive(Clone, Debug)]
 struct Level {
     width: u32,
     height: u32,
-    texels: Vec<[u8; 3]>,
+    wf: f32,
+    hf: f32,
+    texels: Vec<[u8; 4]>,
+}
+
+impl Level {
+    fn new(width: u32, height: u32, texels: Vec<[u8; 3]>) -> Self {
+        Self {
+            width,
+            height,
+            wf: width as f32,
+            hf: height as f32,
+            texels: texels.into_iter().map(|[r, g, b]| [r, g, b, 255]).collect(),
+        }
+    }
 }
 
 /// An RGB texture with its mip-map pyramid (2×2 box filter down to 1×1), sampled with repeat
@@ -71,8 +86,11 @@ impl Texture {
     /// Builds the pyramid of an RGB image.
     pub fn from_image(image: &RgbImage) -> Self {
         let (width, height) = image.dimensions();
+        if width == 0 || height == 0 {
+            return Self::solid([128; 3]);
+        }
         let texels = image.pixels().map(|p| p.0).collect();
-        Self::from_texels(width.max(1), height.max(1), texels)
+        Self::from_texels(width, height, texels)
     }
 
     /// A 1×1 texture of one colour.
@@ -82,11 +100,7 @@ impl Texture {
 
     fn from_texels(width: u32, height: u32, texels: Vec<[u8; 3]>) -> Self {
         assert_eq!(texels.len(), (width * height) as usize);
-        let mut levels = vec![Level {
-            width,
-            height,
-            texels,
-        }];
+        let mut levels = vec![Level::new(width, height, texels)];
         while let Some(last) = levels.last() {
             if last.width == 1 && last.height == 1 {
                 break;
@@ -109,11 +123,7 @@ impl Texture {
                     texels.push(out);
                 }
             }
-            levels.push(Level {
-                width: w,
-                height: h,
-                texels,
-            });
+            levels.push(Level::new(w, h, texels));
         }
         Self { levels }
     }
@@ -154,19 +164,42 @@ impl Texture {
     }
 }
 
+/// `floor` as an integer, without a libm call (saturating; NaN gives 0).
+#[inline]
+pub(crate) fn floor_i32(x: f32) -> i32 {
+    let i = x as i32;
+    i - ((i as f32) > x) as i32
+}
+
+/// Wraps a texel index into `0..n` (repeat).
+#[inline]
+fn wrap(i: i32, n: i32) -> i32 {
+    if (i as u32) < (n as u32) {
+        i
+    } else {
+        i.rem_euclid(n)
+    }
+}
+
 #[inline]
 fn bilinear(level: &Level, u: f32, v: f32) -> [f32; 3] {
     let (w, h) = (level.width as i32, level.height as i32);
-    let x = u * w as f32 - 0.5;
-    let y = v * h as f32 - 0.5;
-    let (xf, yf) = (x.floor(), y.floor());
-    let (fx, fy) = (x - xf, y - yf);
-    let x0 = (xf as i32).rem_euclid(w);
-    let y0 = (yf as i32).rem_euclid(h);
+    let x = u * level.wf - 0.5;
+    let y = v * level.hf - 0.5;
+    let (xi, yi) = (floor_i32(x), floor_i32(y));
+    let (fx, fy) = (x - xi as f32, y - yi as f32);
+    let x0 = wrap(xi, w);
+    let y0 = wrap(yi, h);
     let x1 = if x0 + 1 == w { 0 } else { x0 + 1 };
     let y1 = if y0 + 1 == h { 0 } else { y0 + 1 };
-    let at = |xx: i32, yy: i32| level.texels[(yy * w + xx) as usize];
-    let (t00, t10, t01, t11) = (at(x0, y0), at(x1, y0), at(x0, y1), at(x1, y1));
+    let (r0, r1) = ((y0 * w) as usize, (y1 * w) as usize);
+    let t = &level.texels;
+    let (t00, t10, t01, t11) = (
+        t[r0 + x0 as usize],
+        t[r0 + x1 as usize],
+        t[r1 + x0 as usize],
+        t[r1 + x1 as usize],
+    );
     let mut out = [0.0f32; 3];
     for c in 0..3 {
         let top = t00[c] as f32 + (t10[c] as f32 - t00[c] as f32) * fx;
@@ -444,8 +477,8 @@ mod tests {
         }
         let t = Texture::from_image(&img);
         assert_eq!(t.mip_levels(), 3); // 4×2, 2×1, 1×1
-        assert_eq!(t.levels[1].texels, vec![[0; 3], [255; 3]]);
-        assert_eq!(t.levels[2].texels, vec![[128; 3]]);
+        assert_eq!(t.levels[1].texels, vec![[0, 0, 0, 255], [255; 4]]);
+        assert_eq!(t.levels[2].texels, vec![[128, 128, 128, 255]]);
         // Texel centre of texel (3, 0) at full resolution is pure white.
         assert_eq!(t.sample(3.5 / 4.0, 0.25, 0.0), [255.0; 3]);
         // Halfway between level 1 (white at this spot) and level 2 (grey).
