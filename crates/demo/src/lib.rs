@@ -4,5 +4,6 @@
 //! [`flights`] lays out the camera flights of the experiment (a ground-level training flight, a
 //! medium-coverage test flight near it, and a low-coverage flight high above).
 
+pub mod capture;
 pub mod flights;
 pub mod scene;

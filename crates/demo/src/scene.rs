@@ -296,30 +296,31 @@ pub fn generate(dir: &Path, seed: u64, texture_scale: f64) -> anyhow::Result<Gen
             ],
             material: 0,
         },
-        // Walls face inwards; each is seen from inside the atrium.
+        // Walls are seen from inside the atrium: corner 0 is bottom-left as seen from there, so the
+        // numbers on them read the right way round.
         Quad {
             corners: [
-                [0.0, 0.0, 0.0],
                 [sx, 0.0, 0.0],
-                [sx, 0.0, sz],
+                [0.0, 0.0, 0.0],
                 [0.0, 0.0, sz],
+                [sx, 0.0, sz],
             ],
             material: 1,
         },
         Quad {
-            corners: [[sx, 0.0, 0.0], [sx, sy, 0.0], [sx, sy, sz], [sx, 0.0, sz]],
+            corners: [[sx, sy, 0.0], [sx, 0.0, 0.0], [sx, 0.0, sz], [sx, sy, sz]],
             material: 2,
         },
         Quad {
-            corners: [[sx, sy, 0.0], [0.0, sy, 0.0], [0.0, sy, sz], [sx, sy, sz]],
+            corners: [[0.0, sy, 0.0], [sx, sy, 0.0], [sx, sy, sz], [0.0, sy, sz]],
             material: 3,
         },
         Quad {
             corners: [
-                [0.0, sy, 0.0],
                 [0.0, 0.0, 0.0],
-                [0.0, 0.0, sz],
+                [0.0, sy, 0.0],
                 [0.0, sy, sz],
+                [0.0, 0.0, sz],
             ],
             material: 4,
         },
