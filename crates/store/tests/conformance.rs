@@ -1170,12 +1170,13 @@ async fn the_worker_loop_heartbeats_while_a_long_handler_runs(db: &TestDb) {
         .unwrap()
         .job
         .id;
-    // Lease 600 ms, heartbeats every 200 ms, the handler takes 2 s: without heartbeats the lease
+    // Lease 1.2 s, heartbeats every 400 ms, the handler takes 3 s: without heartbeats the lease
     // would expire and the second worker would take the job.
     let mut worker = Worker::new(
         store.clone(),
-        fast_worker("slow", Duration::from_millis(600)),
+        fast_worker("slow", Duration::from_millis(1200)),
     );
+    let finished = CancellationToken::new();
     let seen_progress = Arc::new(Mutex::new(Vec::new()));
     let s2 = store.clone();
     let seen = seen_progress.clone();
@@ -1187,7 +1188,7 @@ async fn the_worker_loop_heartbeats_while_a_long_handler_runs(db: &TestDb) {
             started.notify_one();
             for i in 1..=10 {
                 ctx.set_progress(i as f64 / 10.0, format!("step {i}"));
-                tokio::time::sleep(Duration::from_millis(200)).await;
+                tokio::time::sleep(Duration::from_millis(300)).await;
                 let j = s2.jobs().require(ctx.job().id).await.unwrap();
                 seen.lock().unwrap().push(j.progress);
             }
@@ -1196,11 +1197,12 @@ async fn the_worker_loop_heartbeats_while_a_long_handler_runs(db: &TestDb) {
     };
     let thief = {
         let store = store.clone();
+        let finished = finished.clone();
         tokio::spawn(async move {
             started.notified().await;
             let mut w = Worker::new(store, fast_worker("thief", Duration::from_secs(5)));
             let mut stolen = 0;
-            for _ in 0..20 {
+            while !finished.is_cancelled() {
                 if let Outcome::Completed { .. } = w
                     .run_once(&[JobKind::Train], &|_c: JobContext| async {
                         Ok::<_, JobError>(json!({}))
@@ -1216,6 +1218,7 @@ async fn the_worker_loop_heartbeats_while_a_long_handler_runs(db: &TestDb) {
         })
     };
     let out = worker.run_once(&[JobKind::Train], &handler).await.unwrap();
+    finished.cancel();
     assert_eq!(
         out,
         Outcome::Completed {
@@ -1252,10 +1255,15 @@ async fn shutdown_lets_a_quick_job_finish_and_releases_a_slow_one(db: &TestDb) {
         .unwrap()
         .job
         .id;
-    let handler = |ctx: JobContext| async move {
-        let ms = ctx.job().payload["ms"].as_u64().unwrap();
-        tokio::time::sleep(Duration::from_millis(ms)).await;
-        Ok::<_, JobError>(json!({"slept": ms}))
+    let started = Arc::new(tokio::sync::Notify::new());
+    let handler = |ctx: JobContext| {
+        let started = started.clone();
+        async move {
+            started.notify_one();
+            let ms = ctx.job().payload["ms"].as_u64().unwrap();
+            tokio::time::sleep(Duration::from_millis(ms)).await;
+            Ok::<_, JobError>(json!({"slept": ms}))
+        }
     };
     for (kind, id, expect) in [
         (JobKind::Render, quick, JobStatus::Succeeded),
@@ -1263,9 +1271,10 @@ async fn shutdown_lets_a_quick_job_finish_and_releases_a_slow_one(db: &TestDb) {
     ] {
         let shutdown = CancellationToken::new();
         let mut worker = Worker::new(store.clone(), fast_worker("w", Duration::from_secs(30)));
-        let s = shutdown.clone();
+        let (s, started) = (shutdown.clone(), started.clone());
+        // Shutdown comes while the handler runs.
         let stopper = tokio::spawn(async move {
-            tokio::time::sleep(Duration::from_millis(50)).await;
+            started.notified().await;
             s.cancel();
         });
         tokio::time::timeout(
