@@ -66,6 +66,8 @@ CREATE TABLE jobs (
 );
 -- The claim query walks this in order: queued jobs of a kind by priority (highest first), then age.
 CREATE INDEX jobs_claimable ON jobs (kind, priority DESC, run_after, id) WHERE status = 'queued';
+-- The same order across kinds, for workers that claim several kinds at once.
+CREATE INDEX jobs_claimable_any_kind ON jobs (priority DESC, run_after, id) WHERE status = 'queued';
 CREATE INDEX jobs_leases ON jobs (status, lease_expires_at);
 CREATE INDEX jobs_by_parent ON jobs (parent_id);
 CREATE INDEX jobs_by_env ON jobs (environment_id, id);

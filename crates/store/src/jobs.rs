@@ -691,8 +691,8 @@ impl Jobs<'_> {
              attempts = attempts + 1, started_at = COALESCE(started_at, $3), updated_at = $3, \
              progress = 0, progress_message = NULL, cancel_requested = 0 \
              WHERE status = 'queued' AND id = (SELECT j.id FROM jobs j WHERE j.status = 'queued' \
-             AND j.run_after <= $3 AND j.kind IN ({kinds}) AND (j.parent_id IS NULL OR EXISTS \
-             (SELECT 1 FROM jobs p WHERE p.id = j.parent_id AND p.status = 'succeeded')) \
+             AND j.run_after <= $3 AND j.kind IN ({kinds}) AND NOT EXISTS \
+             (SELECT 1 FROM jobs p WHERE p.id = j.parent_id AND p.status <> 'succeeded') \
              ORDER BY j.priority DESC, j.run_after, j.id LIMIT 1 {lock}) RETURNING {COLUMNS}",
             kinds = placeholders(4, kinds.len()),
         );
