@@ -28,6 +28,10 @@ enum Command {
     Dataset(cli::dataset::DatasetCommand),
     /// Render views of a textured mesh at given or sampled poses (images + a COLMAP model).
     Render(cli::render::RenderArgs),
+    /// Train SqueezePoseNet on a posed dataset and write the ONNX model.
+    Train(Box<cli::train::TrainArgs>),
+    /// Evaluate a model file on a posed test set (summary, JSON report, plots).
+    Eval(cli::eval::EvalArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -37,6 +41,8 @@ fn main() -> std::process::ExitCode {
         Command::Demo(args) => cli::demo::run(args),
         Command::Dataset(cmd) => cli::dataset::run(cmd),
         Command::Render(args) => cli::render::run(args),
+        Command::Train(args) => cli::train::run(*args),
+        Command::Eval(args) => cli::eval::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -4,3 +4,5 @@
 pub(crate) mod dataset;
 pub(crate) mod demo;
 pub(crate) mod render;
+pub(crate) mod train;
+pub(crate) mod eval;

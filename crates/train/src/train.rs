@@ -1,0 +1,700 @@
+//! The training loop: head-only or full training with Adam/AdamW, a learning-rate schedule, seeded
+//! shuffled mini-batches, validation with early stopping, resumable checkpoints and a progress bar.
+//!
+//! - **Head mode** ([`Mode::Head`]): the trunk is frozen; its features (global-average-pooled,
+//!   `[N, 512]`) are computed once per image with BatchNorm in inference mode and cached, and only
+//!   the descriptor FC and the two heads are trained: an epoch costs milliseconds.
+//! - **Full mode** ([`Mode::Full`]): every layer is trained, BatchNorm in training mode (batch
+//!   statistics), running statistics updated with momentum and, at the end, recomputed over the
+//!   training set with the final weights ("precise BN") for export.
+//!
+//! Positions are regressed normalized by the training split's centre and scale (recorded in the
+//! exported [`ModelMeta`], whose graph outputs world metres again); continuing from one of our
+//! models keeps that model's normalization.
+
+use std::ops::ControlFlow;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use squeezepose_geom::{ErrorSummary, PoseError};
+use squeezepose_model::{LoadedModel, ModelError, ModelMeta, ModelSpec, TrunkImport, Weights, write_onnx};
+
+use crate::checkpoint::{self, Checkpoint, Fingerprint};
+use crate::data::{AugmentContext, Sample, TrainData};
+use crate::loss::{posenet_loss, posenet_loss_one};
+use crate::net::{BatchStat, BnMode, Net};
+use crate::optim::{Adam, AdamConfig, LrSchedule};
+use crate::TrainError;
+
+/// Which parameters are trained.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// Trunk frozen, features cached; only the descriptor FC and the heads are trained.
+    Head,
+    /// Everything trained, BatchNorm in training mode.
+    Full,
+}
+
+impl Mode {
+    /// `head` or `full`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Head => "head",
+            Self::Full => "full",
+        }
+    }
+
+    /// Parses [`Mode::as_str`]'s names.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "head" => Some(Self::Head),
+            "full" => Some(Self::Full),
+            _ => None,
+        }
+    }
+}
+
+/// Everything that controls a run (the data and initialization are passed beside it).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Head-only or full training.
+    pub mode: Mode,
+    /// Maximum number of epochs.
+    pub epochs: usize,
+    /// Images per mini-batch (capped at the training set's size).
+    pub batch_size: usize,
+    /// β of the PoseNet loss, metres per unit of quaternion distance.
+    pub beta: f64,
+    /// Base learning rate.
+    pub lr: f64,
+    /// Adam / AdamW hyper-parameters.
+    pub adam: AdamConfig,
+    /// Learning-rate schedule.
+    pub schedule: LrSchedule,
+    /// Seed of the initialization, the split and the batch order.
+    pub seed: u64,
+    /// Stop when the validation score has not improved for this many epochs (`None`: never).
+    pub patience: Option<usize>,
+    /// BatchNorm running-statistics momentum (full mode).
+    pub bn_momentum: f64,
+    /// Recompute BatchNorm statistics over the training set at the end (full mode).
+    pub precise_bn: bool,
+    /// Checkpoint file written after every good epoch (`None`: no checkpoints).
+    pub checkpoint: Option<PathBuf>,
+    /// Continue from [`TrainConfig::checkpoint`] when it exists.
+    pub resume: bool,
+    /// Draw a progress bar on stderr (hidden when stderr is not a terminal).
+    pub progress: bool,
+    /// Environment name recorded in the model.
+    pub environment: String,
+    /// Model version label recorded in the model.
+    pub version: String,
+    /// CUDA device ordinal (needs the `cuda` feature); `None` trains on the CPU.
+    pub gpu: Option<usize>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            mode: Mode::Full,
+            epochs: 60,
+            batch_size: 32,
+            beta: 500.0,
+            lr: 1e-3,
+            adam: AdamConfig::default(),
+            schedule: LrSchedule::default(),
+            seed: 42,
+            patience: Some(20),
+            bn_momentum: 0.1,
+            precise_bn: true,
+            checkpoint: None,
+            resume: true,
+            progress: false,
+            environment: String::new(),
+            version: "1".into(),
+            gpu: None,
+        }
+    }
+}
+
+/// Where the initial weights come from.
+#[derive(Clone, Debug)]
+pub enum Init {
+    /// Kaiming initialization from the run's seed.
+    Scratch,
+    /// One of our models: all weights and its position normalization (continue training).
+    Model(LoadedModel),
+    /// A SqueezeNet classification model's convolutions (BatchNorm identity, fresh heads).
+    Trunk(TrunkImport),
+}
+
+/// Reads `--init FILE` bytes: one of our models, or else a SqueezeNet classification ONNX whose
+/// convolutions are mapped into the trunk of `spec`.
+pub fn load_init(bytes: &[u8], spec: &ModelSpec) -> Result<Init, TrainError> {
+    match squeezepose_model::read_model(bytes) {
+        Ok(m) => Ok(Init::Model(m)),
+        Err(ModelError::NotOurs(_)) => Ok(Init::Trunk(squeezepose_model::read_squeezenet_trunk(bytes, spec)?)),
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// Validation errors after one epoch (world units).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ValMetrics {
+    /// Mean position error, metres.
+    pub position_m: f64,
+    /// Median position error, metres.
+    pub position_median_m: f64,
+    /// Mean rotation error, degrees.
+    pub rotation_deg: f64,
+    /// Median rotation error, degrees.
+    pub rotation_median_deg: f64,
+    /// The PoseNet loss in metres averaged over the validation set: the early-stopping score.
+    pub score: f64,
+}
+
+/// What happened in one epoch.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochRecord {
+    /// Epoch, 1-based.
+    pub epoch: usize,
+    /// Mean training loss (normalized units, see [`crate::loss`]).
+    pub loss: f64,
+    /// Learning rate at the epoch's end.
+    pub lr: f64,
+    /// Validation errors, when there is a validation split.
+    pub val: Option<ValMetrics>,
+    /// Wall time of the epoch (training steps and validation), seconds.
+    pub seconds: f64,
+    /// Training images per second (forward + backward + step).
+    pub images_per_s: f64,
+}
+
+/// Why training ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopReason {
+    /// All epochs ran.
+    Completed,
+    /// The validation score stopped improving.
+    EarlyStopped,
+    /// The observer asked to stop.
+    Cancelled,
+}
+
+/// The result of a run: the chosen weights (best validation epoch, or the last), the metadata to
+/// export them with, and the history.
+#[derive(Clone, Debug)]
+pub struct TrainOutcome {
+    /// The architecture (input size included).
+    pub spec: ModelSpec,
+    /// Trained weights.
+    pub weights: Weights,
+    /// Normalization, resize policy, environment, version and training summary.
+    pub meta: ModelMeta,
+    /// One record per epoch run (a resumed run includes the earlier epochs).
+    pub history: Vec<EpochRecord>,
+    /// Epoch whose weights were kept (the best validation score), if validating.
+    pub best_epoch: Option<usize>,
+    /// Why the run ended.
+    pub stop: StopReason,
+    /// Seconds spent in this call (feature caching, epochs, precise BN).
+    pub seconds: f64,
+}
+
+impl TrainOutcome {
+    /// The ONNX file of the trained model (the model crate's writer).
+    pub fn to_onnx(&self) -> Result<Vec<u8>, TrainError> {
+        Ok(write_onnx(&self.spec, &self.weights, &self.meta)?)
+    }
+
+    /// The validation errors of the kept epoch.
+    pub fn best_val(&self) -> Option<ValMetrics> {
+        let best = self.best_epoch?;
+        self.history.iter().find(|r| r.epoch == best).and_then(|r| r.val)
+    }
+}
+
+/// The training split's position centre (mean) and scale (RMS distance to the centre; 1 when the
+/// positions coincide).
+pub fn position_normalization(samples: &[Sample]) -> ([f32; 3], f32) {
+    let n = samples.len().max(1) as f64;
+    let mut c = [0f64; 3];
+    for s in samples {
+        for (i, ci) in c.iter_mut().enumerate() {
+            *ci += s.pose.position[i] / n;
+        }
+    }
+    let ms: f64 = samples
+        .iter()
+        .map(|s| (0..3).map(|i| (s.pose.position[i] - c[i]).powi(2)).sum::<f64>())
+        .sum::<f64>()
+        / n;
+    let scale = if ms.sqrt() > 1e-6 { ms.sqrt() } else { 1.0 };
+    ([c[0] as f32, c[1] as f32, c[2] as f32], scale as f32)
+}
+
+/// [`train_observed`] without an observer.
+pub fn train(spec: &ModelSpec, config: &TrainConfig, data: &TrainData, init: &Init) -> Result<TrainOutcome, TrainError> {
+    train_observed(spec, config, data, init, &mut |_| ControlFlow::Continue(()))
+}
+
+fn device(config: &TrainConfig) -> Result<Device, TrainError> {
+    match config.gpu {
+        None => Ok(Device::Cpu),
+        Some(i) => {
+            let d = Device::new_cuda(i)?;
+            Ok(d)
+        }
+    }
+}
+
+/// Per-split label tensors (normalized positions and canonical quaternions) and, in head mode, the
+/// cached trunk features.
+struct Split {
+    positions: Tensor,
+    rotations: Tensor,
+    features: Option<Tensor>,
+}
+
+/// Trains a model of `spec` on `data` from `init`. `observer` sees every epoch's record and may
+/// stop the run ([`StopReason::Cancelled`]; the best weights so far are returned).
+pub fn train_observed(
+    spec: &ModelSpec,
+    config: &TrainConfig,
+    data: &TrainData,
+    init: &Init,
+    observer: &mut dyn FnMut(&EpochRecord) -> ControlFlow<()>,
+) -> Result<TrainOutcome, TrainError> {
+    let started = Instant::now();
+    spec.validate().map_err(TrainError::Config)?;
+    if data.train.is_empty() {
+        return Err(TrainError::EmptyDataset("training"));
+    }
+    if (data.width, data.height) != (spec.input_width, spec.input_height) {
+        return Err(TrainError::Config(format!(
+            "the data was preprocessed at {}x{}, the model takes {}x{}",
+            data.width, data.height, spec.input_width, spec.input_height
+        )));
+    }
+    if config.epochs == 0 || config.batch_size == 0 {
+        return Err(TrainError::Config("epochs and batch size must be at least 1".into()));
+    }
+    if !(config.beta.is_finite() && config.beta >= 0.0 && config.lr.is_finite() && config.lr > 0.0) {
+        return Err(TrainError::Config(format!(
+            "beta ({}) must be >= 0 and the learning rate ({}) > 0",
+            config.beta, config.lr
+        )));
+    }
+    let dev = device(config)?;
+
+    // Initial weights and the position normalization.
+    let (weights, (centre, scale)) = match init {
+        Init::Scratch => (Weights::kaiming(spec, config.seed), position_normalization(&data.train)),
+        Init::Model(m) => {
+            let mut same = m.spec.clone();
+            same.input_width = spec.input_width;
+            same.input_height = spec.input_height;
+            if &same != spec {
+                return Err(TrainError::Config(
+                    "the --init model has a different architecture than the one being trained".into(),
+                ));
+            }
+            (m.weights.clone(), (m.meta.position_centre, m.meta.position_scale))
+        }
+        Init::Trunk(t) => {
+            let mut w = Weights::kaiming(spec, config.seed);
+            t.apply(spec, &mut w)?;
+            (w, position_normalization(&data.train))
+        }
+    };
+    let mut net = Net::new(spec, &weights, &dev, DType::F32)?;
+    let head_only = config.mode == Mode::Head;
+    let vars = net.trainable(head_only);
+
+    let labels = |samples: &[Sample]| -> Result<(Tensor, Tensor), TrainError> {
+        let mut p = Vec::with_capacity(samples.len() * 3);
+        let mut q = Vec::with_capacity(samples.len() * 4);
+        for s in samples {
+            for i in 0..3 {
+                p.push(((s.pose.position[i] - centre[i] as f64) / scale as f64) as f32);
+            }
+            let o = squeezepose_geom::pose::canonical(s.pose.orientation);
+            q.extend([o.w as f32, o.i as f32, o.j as f32, o.k as f32]);
+        }
+        Ok((
+            Tensor::from_vec(p, (samples.len(), 3), &dev)?,
+            Tensor::from_vec(q, (samples.len(), 4), &dev)?,
+        ))
+    };
+    let (train_p, train_q) = labels(&data.train)?;
+    let (val_p, val_q) = labels(&data.val)?;
+    let (train_f, val_f) = if head_only {
+        (
+            Some(features(&net, &data.train, config.batch_size)?),
+            if data.val.is_empty() { None } else { Some(features(&net, &data.val, config.batch_size)?) },
+        )
+    } else {
+        (None, None)
+    };
+    let train_split = Split {
+        positions: train_p,
+        rotations: train_q,
+        features: train_f,
+    };
+    let val_split = Split {
+        positions: val_p,
+        rotations: val_q,
+        features: val_f,
+    };
+
+    let n = data.train.len();
+    let batch_size = config.batch_size.min(n);
+    // Full mode needs two images per batch for batch statistics: a trailing batch of one is dropped.
+    let batches_per_epoch = if !head_only && n % batch_size == 1 && n > 1 { n / batch_size } else { n.div_ceil(batch_size) };
+    let rendered = data.train.iter().filter(|s| s.rendered).count();
+    let fingerprint = Fingerprint {
+        mode: config.mode,
+        input: [spec.input_width, spec.input_height],
+        seed: config.seed,
+        train_images: n,
+        val_images: data.val.len(),
+        position_centre: centre,
+        position_scale: scale,
+    };
+
+    let mut adam = Adam::new(config.adam);
+    let mut history: Vec<EpochRecord> = Vec::new();
+    let mut best: Option<(usize, f64, Weights)> = None;
+    let mut start_epoch = 1;
+    if let (Some(path), true) = (&config.checkpoint, config.resume) {
+        if path.exists() {
+            let ck = checkpoint::load(path, &dev)?;
+            if ck.fingerprint != fingerprint {
+                return Err(TrainError::Checkpoint {
+                    path: path.clone(),
+                    message: format!(
+                        "was written by a different run ({:?}), this run is {:?}; delete it or pass another path",
+                        ck.fingerprint, fingerprint
+                    ),
+                });
+            }
+            net.load_weights(&ck.weights)?;
+            adam.t = ck.adam_t;
+            adam.m = ck.adam_m;
+            adam.v = ck.adam_v;
+            history = ck.history;
+            best = ck.best;
+            start_epoch = ck.epoch + 1;
+            tracing::info!(path = %path.display(), epoch = ck.epoch, "resumed from checkpoint");
+        }
+    }
+
+    let bar = progress_bar(config, (config.epochs.saturating_sub(start_epoch - 1)) * batches_per_epoch);
+    let mut stop = StopReason::Completed;
+    let mut lr = config.lr;
+    for epoch in start_epoch..=config.epochs {
+        if let Some((best_epoch, _, _)) = &best {
+            if config.patience.is_some_and(|p| epoch - 1 - best_epoch >= p) {
+                stop = StopReason::EarlyStopped;
+                break;
+            }
+        }
+        let t0 = Instant::now();
+        let mut order: Vec<usize> = (0..n).collect();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(epoch_seed(config.seed, epoch)));
+        let mut loss_sum = 0.0;
+        for b in 0..batches_per_epoch {
+            let idx = &order[b * batch_size..((b + 1) * batch_size).min(n)];
+            let progress = (epoch - 1) as f64 + b as f64 / batches_per_epoch as f64;
+            lr = config.schedule.rate(config.lr, progress, config.epochs);
+            let ids = Tensor::from_vec(idx.iter().map(|&i| i as u32).collect::<Vec<_>>(), idx.len(), &dev)?;
+            let pos_gt = train_split.positions.index_select(&ids, 0)?;
+            let rot_gt = train_split.rotations.index_select(&ids, 0)?;
+            let (pos, rot, stats) = match &train_split.features {
+                Some(f) => {
+                    let (p, r) = net.head(&f.index_select(&ids, 0)?)?;
+                    (p, r, Vec::new())
+                }
+                None => {
+                    let x = batch_tensor(data, idx, epoch, b + 1, config.seed, &dev)?;
+                    let fw = net.forward(&x, BnMode::Train)?;
+                    (fw.position, fw.rotation, fw.batch_stats)
+                }
+            };
+            let loss = posenet_loss(&pos, &rot, &pos_gt, &rot_gt, config.beta / scale as f64)?;
+            let value = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
+            if !value.is_finite() {
+                bar.abandon_with_message(format!("epoch {epoch}: loss is {value}"));
+                return Err(TrainError::NonFinite {
+                    epoch,
+                    batch: b + 1,
+                    value,
+                    checkpoint: config.checkpoint.clone().filter(|p| p.exists()),
+                });
+            }
+            loss_sum += value as f64;
+            let grads = loss.backward()?;
+            adam.step(&vars, &grads, lr)?;
+            if !stats.is_empty() {
+                net.update_running_stats(&stats, config.bn_momentum)?;
+            }
+            bar.inc(1);
+        }
+        let train_seconds = t0.elapsed().as_secs_f64();
+        let val = if data.val.is_empty() {
+            None
+        } else {
+            Some(validate(&net, data, &val_split, centre, scale, config)?)
+        };
+        let record = EpochRecord {
+            epoch,
+            loss: loss_sum / batches_per_epoch as f64,
+            lr,
+            val,
+            seconds: t0.elapsed().as_secs_f64(),
+            images_per_s: (batches_per_epoch * batch_size).min(n) as f64 / train_seconds.max(1e-9),
+        };
+        bar.set_message(describe(&record, config.epochs));
+        if let Some(v) = &record.val {
+            if best.as_ref().is_none_or(|(_, s, _)| v.score < *s) {
+                best = Some((epoch, v.score, net.to_weights()?));
+            }
+        }
+        history.push(record.clone());
+        if let Some(path) = &config.checkpoint {
+            checkpoint::save(
+                path,
+                &Checkpoint {
+                    fingerprint: fingerprint.clone(),
+                    epoch,
+                    weights: net.to_weights()?,
+                    adam_t: adam.t,
+                    adam_m: adam.m.clone(),
+                    adam_v: adam.v.clone(),
+                    history: history.clone(),
+                    best: best.clone(),
+                },
+            )?;
+        }
+        if observer(&record).is_break() {
+            stop = StopReason::Cancelled;
+            break;
+        }
+    }
+    bar.finish_and_clear();
+
+    let best_epoch = best.as_ref().map(|(e, _, _)| *e);
+    if let Some((_, _, w)) = best {
+        net.load_weights(&w)?;
+    }
+    if !head_only && config.precise_bn {
+        precise_bn(&mut net, data, batch_size, &dev)?;
+    }
+    let weights = net.to_weights()?;
+    let last = history.last();
+    let kept = best_epoch.and_then(|e| history.iter().find(|r| r.epoch == e));
+    let summary = serde_json::json!({
+        "trainer": "squeezepose-train",
+        "mode": config.mode.as_str(),
+        "input": format!("{}x{}", spec.input_width, spec.input_height),
+        "epochs_run": last.map_or(0, |r| r.epoch),
+        "best_epoch": best_epoch,
+        "stop": stop,
+        "train_images": n,
+        "rendered_images": rendered,
+        "val_images": data.val.len(),
+        "beta": config.beta,
+        "lr": config.lr,
+        "batch_size": batch_size,
+        "seed": config.seed,
+        "final_loss": last.map(|r| r.loss),
+        "val": kept.and_then(|r| r.val),
+        "init": match init { Init::Scratch => "scratch", Init::Model(_) => "model", Init::Trunk(_) => "squeezenet" },
+    });
+    let meta = ModelMeta {
+        resize: data.resize,
+        position_centre: centre,
+        position_scale: scale,
+        environment: config.environment.clone(),
+        version: config.version.clone(),
+        training_summary: summary.to_string(),
+    };
+    Ok(TrainOutcome {
+        spec: spec.clone(),
+        weights,
+        meta,
+        history,
+        best_epoch,
+        stop,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+fn epoch_seed(seed: u64, epoch: usize) -> u64 {
+    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(epoch as u64)
+}
+
+fn progress_bar(config: &TrainConfig, steps: usize) -> ProgressBar {
+    if !config.progress {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::with_draw_target(Some(steps as u64), ProgressDrawTarget::stderr());
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {percent:>3}% ETA {eta} {msg}")
+            .expect("valid template"),
+    );
+    bar.set_message(format!("epoch 1/{}", config.epochs));
+    bar
+}
+
+fn describe(r: &EpochRecord, epochs: usize) -> String {
+    let mut s = format!("epoch {}/{epochs} loss {:.4}", r.epoch, r.loss);
+    if let Some(v) = &r.val {
+        s += &format!(" val {:.3} m {:.2}°", v.position_m, v.rotation_deg);
+    }
+    s
+}
+
+/// Copies the samples `idx` into one `[n, 3, H, W]` tensor and applies the augmentation.
+fn batch_tensor(
+    data: &TrainData,
+    idx: &[usize],
+    epoch: usize,
+    batch: usize,
+    seed: u64,
+    dev: &Device,
+) -> Result<Tensor, TrainError> {
+    let len = 3 * data.width * data.height;
+    let mut buf = Vec::with_capacity(idx.len() * len);
+    for &i in idx {
+        buf.extend_from_slice(&data.train[i].image);
+    }
+    if let Some(aug) = &data.augment {
+        let rendered: Vec<bool> = idx.iter().map(|&i| data.train[i].rendered).collect();
+        let ctx = AugmentContext {
+            n: idx.len(),
+            width: data.width,
+            height: data.height,
+            epoch,
+            batch,
+            seed: epoch_seed(seed, epoch).wrapping_mul(31).wrapping_add(batch as u64),
+        };
+        aug.augment(&mut buf, &rendered, &ctx);
+    }
+    Ok(Tensor::from_vec(buf, (idx.len(), 3, data.height, data.width), dev)?)
+}
+
+fn images_tensor(samples: &[Sample], dev: &Device, width: usize, height: usize) -> Result<Tensor, TrainError> {
+    let mut buf = Vec::with_capacity(samples.len() * 3 * width * height);
+    for s in samples {
+        buf.extend_from_slice(&s.image);
+    }
+    Ok(Tensor::from_vec(buf, (samples.len(), 3, height, width), dev)?)
+}
+
+/// Cached trunk features `[N, C]` of `samples` (inference-mode BatchNorm).
+fn features(net: &Net, samples: &[Sample], chunk: usize) -> Result<Tensor, TrainError> {
+    let (w, h) = (net.spec().input_width, net.spec().input_height);
+    let mut parts = Vec::new();
+    for c in samples.chunks(chunk.max(1)) {
+        parts.push(net.trunk_features(&images_tensor(c, net.device(), w, h)?)?);
+    }
+    Ok(Tensor::cat(&parts, 0)?)
+}
+
+/// Network outputs in world units for `samples` (inference mode): positions and unit quaternions.
+pub(crate) fn predict_world(
+    net: &Net,
+    samples: &[Sample],
+    cached: Option<&Tensor>,
+    centre: [f32; 3],
+    scale: f32,
+    chunk: usize,
+) -> Result<Vec<([f64; 3], [f64; 4])>, TrainError> {
+    let (w, h) = (net.spec().input_width, net.spec().input_height);
+    let mut out = Vec::with_capacity(samples.len());
+    for (k, c) in samples.chunks(chunk.max(1)).enumerate() {
+        let (p, r) = match cached {
+            Some(f) => net.head(&f.narrow(0, k * chunk, c.len())?)?,
+            None => {
+                let fw = net.forward(&images_tensor(c, net.device(), w, h)?, BnMode::Inference)?;
+                (fw.position, fw.rotation)
+            }
+        };
+        let p = p.to_dtype(DType::F64)?.to_vec2::<f64>()?;
+        let r = r.to_dtype(DType::F64)?.to_vec2::<f64>()?;
+        for (p, r) in p.into_iter().zip(r) {
+            let pos = [0, 1, 2].map(|i| centre[i] as f64 + scale as f64 * p[i]);
+            let norm = r.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
+            out.push((pos, [r[0] / norm, r[1] / norm, r[2] / norm, r[3] / norm]));
+        }
+    }
+    Ok(out)
+}
+
+fn validate(
+    net: &Net,
+    data: &TrainData,
+    split: &Split,
+    centre: [f32; 3],
+    scale: f32,
+    config: &TrainConfig,
+) -> Result<ValMetrics, TrainError> {
+    let preds = predict_world(net, &data.val, split.features.as_ref(), centre, scale, config.batch_size)?;
+    let mut errors = Vec::with_capacity(preds.len());
+    let mut score = 0.0;
+    for (s, (p, q)) in data.val.iter().zip(&preds) {
+        let est = crate::eval::pose_from(*p, *q);
+        errors.push(PoseError::between(&est, &s.pose));
+        let t = s.pose.position;
+        let o = s.pose.orientation;
+        score += posenet_loss_one(*p, *q, [t.x, t.y, t.z], [o.w, o.i, o.j, o.k], config.beta);
+    }
+    let summary = ErrorSummary::of(&errors);
+    Ok(ValMetrics {
+        position_m: summary.position_error_m.mean,
+        position_median_m: summary.position_error_m.median,
+        rotation_deg: summary.rotation_error_deg.mean,
+        rotation_median_deg: summary.rotation_error_deg.median,
+        score: score / preds.len().max(1) as f64,
+    })
+}
+
+/// Recomputes the BatchNorm statistics as the average of batch statistics over the training set
+/// (training-mode forward passes with the final weights, no augmentation).
+fn precise_bn(net: &mut Net, data: &TrainData, batch_size: usize, dev: &Device) -> Result<(), TrainError> {
+    let mut sums: Vec<BatchStat> = Vec::new();
+    let mut count = 0usize;
+    for chunk in data.train.chunks(batch_size.max(2)) {
+        if chunk.len() < 2 {
+            continue;
+        }
+        let x = images_tensor(chunk, dev, data.width, data.height)?;
+        let fw = net.forward(&x, BnMode::Train)?;
+        if sums.is_empty() {
+            sums = fw.batch_stats;
+        } else {
+            for (acc, s) in sums.iter_mut().zip(fw.batch_stats) {
+                acc.mean = (&acc.mean + &s.mean)?;
+                acc.var = (&acc.var + &s.var)?;
+            }
+        }
+        count += 1;
+    }
+    if count == 0 {
+        return Ok(());
+    }
+    for s in &mut sums {
+        s.mean = s.mean.affine(1.0 / count as f64, 0.0)?;
+        s.var = s.var.affine(1.0 / count as f64, 0.0)?;
+    }
+    net.set_running_stats(&sums)
+}

@@ -1,0 +1,286 @@
+//! Training end to end on a generated textured-plane dataset (see `common`): the network fits its
+//! training views and beats the mean pose on held-out interpolated views; the exported ONNX file run
+//! by tract agrees with candle's forward pass; runs are reproducible and resumable; bad inputs give
+//! clear errors.
+
+mod common;
+
+use std::ops::ControlFlow;
+use std::sync::Arc;
+
+use candle_core::{DType, Device, Tensor};
+use squeezepose_geom::{ErrorSummary, Pose, PoseError};
+use squeezepose_model::{EngineOptions, ModelSpec, PoseModel, Preprocessor, ResizePolicy, Weights};
+use squeezepose_train::eval::{EvalReport, pose_from};
+use squeezepose_train::{
+    Augment, AugmentContext, BnMode, Init, Mode, Net, Sample, TrainConfig, TrainData, TrainError,
+    load_samples, train, train_observed,
+};
+
+fn pre() -> Preprocessor {
+    Preprocessor::new(common::W as u32, common::H as u32, ResizePolicy::CoverCenterCrop)
+}
+
+fn spec() -> ModelSpec {
+    ModelSpec::squeezenet11(common::W, common::H)
+}
+
+fn plane_samples(dir: &std::path::Path, prefix: &str, poses: &[Pose]) -> Vec<Sample> {
+    let ds = common::make_dataset(dir, prefix, poses);
+    load_samples(&ds, &pre()).unwrap()
+}
+
+/// Candle's inference-mode predictions in world units (independent of the crate's own helper).
+fn candle_predict(net: &Net, samples: &[Sample], centre: [f32; 3], scale: f32) -> (Vec<f32>, Vec<Pose>) {
+    let mut buf = Vec::new();
+    for s in samples {
+        buf.extend_from_slice(&s.image);
+    }
+    let x = Tensor::from_vec(buf.clone(), (samples.len(), 3, common::H, common::W), &Device::Cpu).unwrap();
+    let fw = net.forward(&x, BnMode::Inference).unwrap();
+    let p = fw.position.to_vec2::<f32>().unwrap();
+    let q = fw.rotation.to_vec2::<f32>().unwrap();
+    let poses = p
+        .iter()
+        .zip(&q)
+        .map(|(p, q)| {
+            let pos = [0, 1, 2].map(|i| (centre[i] + scale * p[i]) as f64);
+            let n = q.iter().map(|v| v * v).sum::<f32>().sqrt();
+            pose_from(pos, [0, 1, 2, 3].map(|i| (q[i] / n) as f64))
+        })
+        .collect();
+    (buf, poses)
+}
+
+fn summary(est: &[Pose], truth: &[Pose]) -> ErrorSummary {
+    let e: Vec<PoseError> = est.iter().zip(truth).map(|(e, t)| PoseError::between(e, t)).collect();
+    ErrorSummary::of(&e)
+}
+
+#[test]
+fn training_fits_the_plane_beats_the_mean_pose_and_exports_what_candle_computes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train_poses, test_poses) = common::grid_poses(6);
+    let train_samples = plane_samples(dir.path(), "train", &train_poses);
+    let test_samples = plane_samples(dir.path(), "test", &test_poses);
+    let data = TrainData::split(&pre(), train_samples.clone(), None, 0.0, 7).unwrap();
+    let config = TrainConfig {
+        mode: Mode::Full,
+        epochs: 150,
+        batch_size: 12,
+        lr: 2e-3,
+        patience: None,
+        seed: 7,
+        ..TrainConfig::default()
+    };
+    let out = train(&spec(), &config, &data, &Init::Scratch).unwrap();
+    let net = Net::new(&out.spec, &out.weights, &Device::Cpu, DType::F32).unwrap();
+    let (c, s) = (out.meta.position_centre, out.meta.position_scale);
+
+    // Fits its training images: mean error within 5 % of the 4 m scene and 3°.
+    let (_, fit) = candle_predict(&net, &train_samples, c, s);
+    let fit = summary(&fit, &train_poses);
+    eprintln!("train fit: {fit:?}");
+    assert!(fit.position_error_m.mean <= 0.05 * 4.0, "{fit:?}");
+    assert!(fit.rotation_error_deg.mean <= 3.0, "{fit:?}");
+
+    // Held-out interpolated poses: better than always answering the mean training pose.
+    let (test_input, est) = candle_predict(&net, &test_samples, c, s);
+    let ours = summary(&est, &test_poses);
+    let mean_pose = {
+        let n = train_poses.len() as f64;
+        let p = train_poses.iter().map(|p| p.position).sum::<squeezepose_geom::Vector3<f64>>() / n;
+        let q = train_poses.iter().map(|p| p.orientation.into_inner().coords).sum::<nalgebra::Vector4<f64>>() / n;
+        pose_from([p.x, p.y, p.z], [q.w, q.x, q.y, q.z].map(|v| v / q.norm()))
+    };
+    let baseline = summary(&vec![mean_pose; test_poses.len()], &test_poses);
+    eprintln!("held out: {ours:?}\nmean pose: {baseline:?}");
+    assert!(ours.position_error_m.mean < baseline.position_error_m.mean, "{ours:?} vs {baseline:?}");
+    assert!(ours.rotation_error_deg.mean < baseline.rotation_error_deg.mean, "{ours:?} vs {baseline:?}");
+
+    // The exported file, run by tract, gives candle's numbers (world metres, unit quaternions).
+    let bytes = out.to_onnx().unwrap();
+    let model = PoseModel::load(&bytes, &EngineOptions::default()).unwrap();
+    let tract = model.engine.infer(&test_input, test_samples.len()).unwrap();
+    for (t, e) in tract.iter().zip(&est) {
+        for i in 0..3 {
+            assert!((t.position[i] as f64 - e.position[i]).abs() < 1e-4 * (1.0 + e.position[i].abs()), "{t:?} vs {e:?}");
+        }
+        let q = e.orientation;
+        let sign = if (t.orientation[0] as f64) * q.w < 0.0 { -1.0 } else { 1.0 };
+        for (a, b) in t.orientation.iter().zip([q.w, q.i, q.j, q.k]) {
+            assert!((*a as f64 - sign * b).abs() < 1e-4, "{t:?} vs {e:?}");
+        }
+    }
+
+    // Evaluating the file on the held-out dataset gives the same errors and a DESIGN §9 report.
+    let test_ds = squeezepose_dataset::Dataset {
+        images: test_samples
+            .iter()
+            .zip(&test_poses)
+            .map(|(s, p)| squeezepose_dataset::PosedImage {
+                name: s.name.clone(),
+                camera_id: 1,
+                pose: *p,
+                path: Some(dir.path().join(&s.name)),
+            })
+            .collect(),
+        ..Default::default()
+    };
+    let report: EvalReport = squeezepose_train::evaluate_model(&model, &test_ds).unwrap();
+    assert_eq!(report.summary.count, test_poses.len());
+    assert!((report.summary.position_error_m.mean - ours.position_error_m.mean).abs() < 1e-3);
+    let json = serde_json::to_value(&report).unwrap();
+    for key in ["count", "position_error_m", "rotation_error_deg", "within", "per_image"] {
+        assert!(json.get(key).is_some(), "{key} missing in {json}");
+    }
+    assert!(json["within"]["0.5m_5deg"].is_number());
+    let plots = dir.path().join("plots");
+    let train_positions: Vec<_> = train_poses.iter().map(|p| p.position).collect();
+    let files = squeezepose_train::plots::write_plots(&report, &train_positions, &plots, None).unwrap();
+    assert_eq!(files.len(), 8);
+    for f in &files {
+        assert!(std::fs::metadata(f).unwrap().len() > 1000, "{}", f.display());
+    }
+    if let Ok(keep) = std::env::var("SQUEEZEPOSE_TEST_KEEP_PLOTS") {
+        for f in &files {
+            std::fs::copy(f, std::path::Path::new(&keep).join(f.file_name().unwrap())).unwrap();
+        }
+    }
+}
+
+fn small_run(dir: &std::path::Path, mode: Mode, epochs: usize, seed: u64) -> (TrainData, TrainConfig) {
+    let (poses, _) = common::grid_poses(3);
+    let samples = plane_samples(dir, "small", &poses);
+    let data = TrainData::split(&pre(), samples, None, 0.2, seed).unwrap();
+    let config = TrainConfig {
+        mode,
+        epochs,
+        batch_size: 4,
+        seed,
+        patience: None,
+        ..TrainConfig::default()
+    };
+    (data, config)
+}
+
+#[test]
+fn the_same_seed_and_data_give_identical_weights_and_another_seed_does_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, config) = small_run(dir.path(), Mode::Full, 3, 11);
+    let a = train(&spec(), &config, &data, &Init::Scratch).unwrap();
+    let b = train(&spec(), &config, &data, &Init::Scratch).unwrap();
+    assert_eq!(a.weights, b.weights);
+    assert_eq!(a.history.iter().map(|r| r.loss).collect::<Vec<_>>(), b.history.iter().map(|r| r.loss).collect::<Vec<_>>());
+    let c = train(&spec(), &TrainConfig { seed: 12, ..config }, &data, &Init::Scratch).unwrap();
+    assert_ne!(a.weights, c.weights);
+}
+
+#[test]
+fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, config) = small_run(dir.path(), Mode::Full, 4, 5);
+    let config = TrainConfig { precise_bn: false, ..config };
+    let straight = train(&spec(), &config, &data, &Init::Scratch).unwrap();
+    let ck = dir.path().join("run.ckpt");
+    let with_ck = TrainConfig {
+        checkpoint: Some(ck.clone()),
+        ..config.clone()
+    };
+    // Interrupt after two epochs (the observer cancels), then resume.
+    let first = train_observed(&spec(), &with_ck, &data, &Init::Scratch, &mut |r| {
+        if r.epoch == 2 { ControlFlow::Break(()) } else { ControlFlow::Continue(()) }
+    })
+    .unwrap();
+    assert_eq!(first.history.len(), 2);
+    let resumed = train(&spec(), &with_ck, &data, &Init::Scratch).unwrap();
+    assert_eq!(resumed.history.len(), 4);
+    let losses = |h: &[squeezepose_train::EpochRecord]| h.iter().map(|r| (r.epoch, r.loss, r.val)).collect::<Vec<_>>();
+    assert_eq!(losses(&resumed.history), losses(&straight.history));
+    assert_eq!(resumed.weights, straight.weights);
+    // A checkpoint of another run is refused.
+    let other = TrainConfig { seed: 99, ..with_ck };
+    let err = train(&spec(), &other, &data, &Init::Scratch).unwrap_err();
+    assert!(matches!(err, TrainError::Checkpoint { .. }), "{err}");
+}
+
+#[test]
+fn head_mode_trains_only_the_heads_on_cached_features() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, config) = small_run(dir.path(), Mode::Head, 30, 3);
+    let out = train(&spec(), &TrainConfig { lr: 3e-3, ..config }, &data, &Init::Scratch).unwrap();
+    let init = Weights::kaiming(&spec(), 3);
+    for (name, t) in out.weights.iter() {
+        let trunk = !(name.starts_with("fc.") || name.starts_with("position.") || name.starts_with("rotation."));
+        assert_eq!(trunk, t == init.get(name).unwrap(), "{name}");
+    }
+    let first = out.history.first().unwrap().loss;
+    let last = out.history.last().unwrap().loss;
+    assert!(last < 0.5 * first, "{first} -> {last}");
+    assert!(out.best_epoch.is_some());
+}
+
+struct NanAt(usize);
+
+impl Augment for NanAt {
+    fn augment(&self, batch: &mut [f32], _rendered: &[bool], ctx: &AugmentContext) {
+        assert_eq!(batch.len(), ctx.n * 3 * ctx.width * ctx.height);
+        if ctx.epoch == self.0 {
+            batch[0] = f32::NAN;
+        }
+    }
+}
+
+#[test]
+fn a_loss_that_turns_nan_stops_naming_the_epoch_and_keeps_the_last_good_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut data, config) = small_run(dir.path(), Mode::Full, 5, 1);
+    data.augment = Some(Arc::new(NanAt(3)));
+    let ck = dir.path().join("nan.ckpt");
+    let config = TrainConfig {
+        checkpoint: Some(ck.clone()),
+        ..config
+    };
+    let err = train(&spec(), &config, &data, &Init::Scratch).unwrap_err();
+    match &err {
+        TrainError::NonFinite { epoch, checkpoint, .. } => {
+            assert_eq!(*epoch, 3);
+            assert_eq!(checkpoint.as_deref(), Some(ck.as_path()));
+        }
+        other => panic!("unexpected {other}"),
+    }
+    let message = err.to_string();
+    assert!(message.contains("epoch 3") && message.contains("epoch 2"), "{message}");
+    let kept = squeezepose_train::checkpoint::load(&ck, &Device::Cpu).unwrap();
+    assert_eq!(kept.epoch, 2);
+    kept.weights.validate(&spec()).unwrap();
+}
+
+#[test]
+fn bad_inputs_give_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    // Empty dataset.
+    let err = TrainData::split(&pre(), Vec::new(), None, 0.1, 1).unwrap_err();
+    assert!(matches!(err, TrainError::EmptyDataset("training")), "{err}");
+    // Missing image file: the error names the image.
+    let (poses, _) = common::grid_poses(3);
+    let mut ds = common::make_dataset(dir.path(), "m", &poses[..3]);
+    ds.images[1].path = Some(dir.path().join("nope.png"));
+    let err = load_samples(&ds, &pre()).unwrap_err();
+    assert!(matches!(err, TrainError::MissingImage { .. }), "{err}");
+    assert!(err.to_string().contains("m_001.png"), "{err}");
+    // A file that is not an image.
+    std::fs::write(dir.path().join("m_002.png"), b"not a png").unwrap();
+    let err = load_samples(&ds, &pre()).unwrap_err();
+    assert!(err.to_string().contains("m_002.png"), "{err}");
+    // Too small to hold out a validation split.
+    let samples = plane_samples(dir.path(), "few", &poses[..3]);
+    let err = TrainData::split(&pre(), samples.clone(), None, 0.1, 1).unwrap_err();
+    assert!(matches!(err, TrainError::TooSmallForValidation { images: 3, .. }), "{err}");
+    assert!(err.to_string().contains("--val"), "{err}");
+    // An explicit empty validation set, wrong input size.
+    assert!(TrainData::split(&pre(), samples.clone(), Some(Vec::new()), 0.1, 1).is_err());
+    let data = TrainData::split(&pre(), samples, None, 0.0, 1).unwrap();
+    let err = train(&ModelSpec::squeezenet11(96, 96), &TrainConfig::default(), &data, &Init::Scratch).unwrap_err();
+    assert!(err.to_string().contains("64x48"), "{err}");
+}
