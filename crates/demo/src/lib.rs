@@ -5,5 +5,6 @@
 //! medium-coverage test flight near it, and a low-coverage flight high above).
 
 pub mod capture;
+pub mod experiment;
 pub mod flights;
 pub mod scene;
