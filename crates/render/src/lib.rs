@@ -138,6 +138,9 @@ pub enum RenderError {
         /// Why.
         message: String,
     },
+    /// A camera or option that cannot be rendered with.
+    #[error("invalid render input: {0}")]
+    InvalidInput(String),
     /// A sampler could not produce the requested poses.
     #[error("sampler: {0}")]
     Sampler(String),

@@ -21,7 +21,7 @@ pub struct RenderOptions {
     /// clipped away.
     pub near: f64,
     /// Supersampling factor per axis (1 = one sample per pixel; `k` renders `k × k` samples per pixel
-    /// and averages them, which also anti-aliases silhouettes).
+    /// and averages them, which also anti-aliases silhouettes). Clamped to 1..=8.
     pub supersample: u32,
     /// Trilinear mip-mapping (on by default). Off samples the full-resolution texture bilinearly,
     /// which aliases when the texture is minified.
@@ -117,9 +117,9 @@ impl<'a> Renderer<'a> {
     ) -> Result<Self, RenderError> {
         camera
             .validate()
-            .map_err(|e| RenderError::Sampler(format!("camera: {e}")))?;
+            .map_err(|e| RenderError::InvalidInput(format!("camera: {e}")))?;
         if options.near.is_nan() || options.near <= 0.0 || options.near.is_infinite() {
-            return Err(RenderError::Sampler(format!(
+            return Err(RenderError::InvalidInput(format!(
                 "near plane must be positive, got {}",
                 options.near
             )));

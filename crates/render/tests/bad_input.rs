@@ -254,3 +254,111 @@ fn a_camera_inside_a_closed_mesh_sees_nothing_and_the_sampler_rejects_it() {
     let err = sampler::volume(&scene, &camera, &[], 2, &inside_only, 1).unwrap_err();
     assert!(matches!(err, RenderError::Sampler(_)), "{err}");
 }
+
+fn base64(bytes: &[u8]) -> String {
+    const A: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    let mut out = String::new();
+    for chunk in bytes.chunks(3) {
+        let b = [
+            chunk[0],
+            *chunk.get(1).unwrap_or(&0),
+            *chunk.get(2).unwrap_or(&0),
+        ];
+        let n = (b[0] as u32) << 16 | (b[1] as u32) << 8 | b[2] as u32;
+        for i in 0..4 {
+            if i <= chunk.len() {
+                out.push(A[(n >> (18 - 6 * i) & 63) as usize] as char);
+            } else {
+                out.push('=');
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn a_gltf_with_an_external_image_renders_it_or_reports_it_missing() {
+    let dir = tempfile::tempdir().unwrap();
+    // Quad z = 0, [-1, 1]², glTF uv (v = 0 at the top image row); buffer as a base64 data URI.
+    let mut bin = Vec::new();
+    for p in [
+        [-1.0f32, -1.0, 0.0],
+        [1.0, -1.0, 0.0],
+        [1.0, 1.0, 0.0],
+        [-1.0, 1.0, 0.0],
+    ] {
+        p.iter()
+            .for_each(|v| bin.extend_from_slice(&v.to_le_bytes()));
+    }
+    for t in [[0.0f32, 1.0], [1.0, 1.0], [1.0, 0.0], [0.0, 0.0]] {
+        t.iter()
+            .for_each(|v| bin.extend_from_slice(&v.to_le_bytes()));
+    }
+    for i in [0u16, 1, 2, 0, 2, 3] {
+        bin.extend_from_slice(&i.to_le_bytes());
+    }
+    let json = format!(
+        r#"{{"asset":{{"version":"2.0"}},"scene":0,"scenes":[{{"nodes":[0]}}],"nodes":[{{"mesh":0}}],
+        "meshes":[{{"primitives":[{{"attributes":{{"POSITION":0,"TEXCOORD_0":1}},"indices":2,"material":0}}]}}],
+        "materials":[{{"pbrMetallicRoughness":{{"baseColorTexture":{{"index":0}}}}}}],
+        "textures":[{{"source":0}}],"images":[{{"uri":"tex%20file.png"}}],
+        "accessors":[
+          {{"bufferView":0,"componentType":5126,"count":4,"type":"VEC3","min":[-1,-1,0],"max":[1,1,0]}},
+          {{"bufferView":1,"componentType":5126,"count":4,"type":"VEC2"}},
+          {{"bufferView":2,"componentType":5123,"count":6,"type":"SCALAR"}}],
+        "bufferViews":[{{"buffer":0,"byteOffset":0,"byteLength":48}},{{"buffer":0,"byteOffset":48,"byteLength":32}},
+          {{"buffer":0,"byteOffset":80,"byteLength":12}}],
+        "buffers":[{{"byteLength":{},"uri":"data:application/octet-stream;base64,{}"}}]}}"#,
+        bin.len(),
+        base64(&bin)
+    );
+    let path = dir.path().join("quad.gltf");
+    std::fs::write(&path, json).unwrap();
+    let err = load_scene(&path, &LoadOptions::default()).unwrap_err();
+    assert!(
+        matches!(err, RenderError::MissingTexture { .. })
+            && err.to_string().contains("tex file.png"),
+        "{err}"
+    );
+    let scene = load_scene(
+        &path,
+        &LoadOptions {
+            allow_missing_textures: true,
+        },
+    )
+    .unwrap();
+    let (camera, pose) = top_down();
+    let img = Renderer::new(&scene, &camera, &RenderOptions::default())
+        .unwrap()
+        .render(&pose);
+    assert_eq!(img.get_pixel(32, 32).0, [128, 128, 128]);
+
+    // With the image present: its top-left quadrant (red) shows at the image's top-left (north-west,
+    // as the nadir camera has image-up north), its bottom-right (blue) at the bottom-right.
+    let tex = RgbImage::from_fn(2, 2, |x, y| match (x, y) {
+        (0, 0) => Rgb([255, 0, 0]),
+        (1, 1) => Rgb([0, 0, 255]),
+        _ => Rgb([0, 255, 0]),
+    });
+    write_png(dir.path(), "tex file.png", &tex);
+    let scene = load_scene(&path, &LoadOptions::default()).unwrap();
+    let img = Renderer::new(&scene, &camera, &RenderOptions::default())
+        .unwrap()
+        .render(&pose);
+    // Pixels 23 and 40 look at about the texel centres (u, v = 0.25 and 0.75).
+    let near = |got: [u8; 3], want: [u8; 3]| {
+        got.iter()
+            .zip(want)
+            .all(|(&g, w)| (g as i32 - w as i32).abs() <= 6)
+    };
+    assert!(
+        near(img.get_pixel(23, 23).0, [255, 0, 0]),
+        "{:?}",
+        img.get_pixel(23, 23)
+    );
+    assert!(
+        near(img.get_pixel(40, 40).0, [0, 0, 255]),
+        "{:?}",
+        img.get_pixel(40, 40)
+    );
+}
