@@ -242,7 +242,7 @@ impl Net {
         let gamma = self.var(&format!("{n}.bn.gamma"))?.as_tensor().reshape(channels)?;
         let beta = self.var(&format!("{n}.bn.beta"))?.as_tensor().reshape(channels)?;
         let eps = self.spec.bn_epsilon as f64;
-        let y = x.conv2d(w, c.pad, c.stride, 1, 1)?.broadcast_add(&b)?;
+        let y = conv2d_gemm(x, w, c)?.broadcast_add(&b)?;
         let y = match mode {
             BnMode::Inference => {
                 let mean = self.stats[&format!("{n}.bn.mean")].reshape(channels)?;
@@ -295,6 +295,53 @@ impl Net {
     pub fn set_running_stats(&mut self, stats: &[BatchStat]) -> Result<(), TrainError> {
         self.update_running_stats(stats, 1.0)
     }
+}
+
+/// A convolution as im2col + matrix product in candle ops, so that its backward pass is matrix
+/// products too (candle's CPU `conv2d` backward goes through a direct, slow `conv_transpose2d`).
+/// `x` `[N, C, H, W]`, `w` `[O, C, k, k]`; zero padding `c.pad`, stride `c.stride`.
+pub fn conv2d_gemm(x: &Tensor, w: &Tensor, c: &ConvLayer) -> Result<Tensor, TrainError> {
+    let (n, ch, h, wd) = x.dims4()?;
+    let (k, s) = (c.kernel, c.stride);
+    let (oh, ow) = (c.output_size(h), c.output_size(wd));
+    let x = if c.pad > 0 {
+        x.pad_with_zeros(2, c.pad, c.pad)?.pad_with_zeros(3, c.pad, c.pad)?
+    } else {
+        x.clone()
+    };
+    let cols = if k == 1 && s == 1 {
+        x.reshape((n, ch, h * wd))?
+    } else {
+        let mut views = Vec::with_capacity(k * k);
+        for ky in 0..k {
+            let rows = take_strided(&x, 2, ky, s, oh)?;
+            for kx in 0..k {
+                views.push(take_strided(&rows, 3, kx, s, ow)?);
+            }
+        }
+        // [N, C, k*k, Ho, Wo] -> [N, C*k*k, Ho*Wo], matching w's [O, C, ky, kx] order.
+        Tensor::stack(&views, 2)?.reshape((n, ch * k * k, oh * ow))?
+    };
+    let w2 = w.reshape((c.out_channels, ch * k * k))?;
+    Ok(w2.broadcast_matmul(&cols)?.reshape((n, c.out_channels, oh, ow))?)
+}
+
+/// Elements `offset, offset + s, …` (`count` of them) along `axis`.
+fn take_strided(x: &Tensor, axis: usize, offset: usize, s: usize, count: usize) -> Result<Tensor, TrainError> {
+    if s == 1 {
+        return Ok(x.narrow(axis, offset, count)?);
+    }
+    let len = s * count;
+    let avail = x.dim(axis)? - offset;
+    let v = if avail >= len {
+        x.narrow(axis, offset, len)?
+    } else {
+        x.narrow(axis, offset, avail)?.pad_with_zeros(axis, 0, len - avail)?
+    };
+    let mut dims = v.dims().to_vec();
+    dims[axis] = count;
+    dims.insert(axis + 1, s);
+    Ok(v.reshape(dims)?.narrow(axis + 1, 0, 1)?.squeeze(axis + 1)?)
 }
 
 /// Max pooling in ceil mode (no start padding): a maximum over the `kernel` strided views along each
@@ -355,6 +402,30 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn gemm_convolution_matches_candle_conv2d() {
+        let dev = Device::Cpu;
+        for (ch, o, k, s, p, h, w) in [(3, 5, 3, 2, 0, 9, 12), (4, 6, 3, 1, 1, 7, 5), (6, 3, 1, 1, 0, 4, 6), (2, 3, 3, 2, 1, 8, 8)] {
+            let c = ConvLayer {
+                name: "c".into(),
+                in_channels: ch,
+                out_channels: o,
+                kernel: k,
+                stride: s,
+                pad: p,
+            };
+            let x: Vec<f32> = (0..2 * ch * h * w).map(|i| ((i * 31) % 23) as f32 / 7.0 - 1.5).collect();
+            let x = Tensor::from_vec(x, (2, ch, h, w), &dev).unwrap();
+            let wt: Vec<f32> = (0..o * ch * k * k).map(|i| ((i * 17) % 13) as f32 / 6.0 - 1.0).collect();
+            let wt = Tensor::from_vec(wt, (o, ch, k, k), &dev).unwrap();
+            let ours = conv2d_gemm(&x, &wt, &c).unwrap();
+            let theirs = x.conv2d(&wt, p, s, 1, 1).unwrap();
+            assert_eq!(ours.dims(), theirs.dims());
+            let d = (ours - theirs).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(d < 1e-4, "{d}");
+        }
     }
 
     #[test]
