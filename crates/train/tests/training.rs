@@ -204,7 +204,10 @@ fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     assert_eq!(first.history.len(), 2);
     let resumed = train(&spec(), &with_ck, &data, &Init::Scratch).unwrap();
     assert_eq!(resumed.history.len(), 4);
-    let losses = |h: &[squeezepose_train::EpochRecord]| h.iter().map(|r| (r.epoch, r.loss, r.val)).collect::<Vec<_>>();
+    // (History goes through JSON in the checkpoint: compare to f32 precision; weights exactly.)
+    let losses = |h: &[squeezepose_train::EpochRecord]| {
+        h.iter().map(|r| (r.epoch, r.loss as f32, r.val.map(|v| v.score as f32))).collect::<Vec<_>>()
+    };
     assert_eq!(losses(&resumed.history), losses(&straight.history));
     assert_eq!(resumed.weights, straight.weights);
     // A checkpoint of another run is refused.
