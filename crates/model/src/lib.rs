@@ -12,6 +12,7 @@
 //! assert_eq!(back.weights, weights);
 //! ```
 
+pub mod bench;
 pub mod engine;
 pub mod onnx;
 pub mod preprocess;
