@@ -137,8 +137,11 @@ fn parse_rgb(text: &str) -> Result<[u8; 3], String> {
     }
 }
 
-fn load_dataset(path: &Path) -> anyhow::Result<Dataset> {
+/// Reads a dataset's poses (image files need not exist); `camera` stands in for missing
+/// intrinsics (a Cambridge file alone).
+fn load_dataset(path: &Path, camera: Option<Camera>) -> anyhow::Result<Dataset> {
     let opts = DatasetOptions {
+        camera,
         require_images: false,
         ..DatasetOptions::default()
     };
@@ -149,7 +152,7 @@ fn load_dataset(path: &Path) -> anyhow::Result<Dataset> {
 /// `--camera`: a dataset path (its first camera), else `fx,fy,cx,cy,w,h`.
 fn camera_arg(arg: &str) -> anyhow::Result<Camera> {
     if Path::new(arg).exists() {
-        let dataset = load_dataset(Path::new(arg))?;
+        let dataset = load_dataset(Path::new(arg), None)?;
         return dataset
             .cameras
             .values()
@@ -180,7 +183,7 @@ pub(crate) fn run(args: RenderArgs) -> anyhow::Result<()> {
     };
     // (name, pose) of every view.
     let views: Vec<(String, Pose)> = match (&args.poses, args.sampler) {
-        (Some(poses), None) => load_dataset(poses)?
+        (Some(poses), None) => load_dataset(poses, Some(camera))?
             .images
             .into_iter()
             .map(|im| {
@@ -196,7 +199,11 @@ pub(crate) fn run(args: RenderArgs) -> anyhow::Result<()> {
         (None, Some(kind)) => {
             let count = args.count.context("--sampler needs --count")?;
             let training: Vec<Pose> = match &args.train {
-                Some(path) => load_dataset(path)?.images.iter().map(|im| im.pose).collect(),
+                Some(path) => load_dataset(path, Some(camera))?
+                    .images
+                    .iter()
+                    .map(|im| im.pose)
+                    .collect(),
                 None => Vec::new(),
             };
             let sampler = match kind {
