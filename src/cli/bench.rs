@@ -1,0 +1,112 @@
+//! `squeezepose bench`: inference and preprocessing latency, printed as JSON (last line), for side by
+//! side comparison with `../shared/bench/ort_bench.py` in the same run.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use squeezepose_model::bench::{bench_infer, bench_preprocess};
+use squeezepose_model::{EngineKind, EngineOptions};
+
+/// Subcommands of `squeezepose bench`.
+#[derive(Debug, Subcommand)]
+pub(crate) enum BenchCommand {
+    /// Latency of one inference (random input) with the chosen engine.
+    Infer(InferArgs),
+    /// Latency of decode + preprocess of one image file.
+    Preprocess(PreprocessArgs),
+}
+
+/// Engine selection shared by `predict` and `bench infer`.
+#[derive(Debug, Args)]
+pub(crate) struct EngineArgs {
+    /// Inference engine: tract (pure Rust), ort (onnxruntime shared library) or auto (ort when it
+    /// loads, else tract).
+    #[arg(long, env = "SQUEEZEPOSE_ENGINE", default_value = "tract")]
+    engine: String,
+    /// Path of libonnxruntime.so for --engine ort|auto (the PyPI wheel has it in onnxruntime/capi/).
+    #[arg(long, env = "ORT_DYLIB_PATH")]
+    ort_library: Option<PathBuf>,
+}
+
+impl EngineArgs {
+    pub(crate) fn options(&self, threads: usize) -> anyhow::Result<EngineOptions> {
+        let kind = EngineKind::parse(&self.engine)
+            .with_context(|| format!("unknown engine {:?} (tract, ort, auto)", self.engine))?;
+        Ok(EngineOptions {
+            kind,
+            threads,
+            workers: 1,
+            ort_library: self.ort_library.clone(),
+        })
+    }
+}
+
+/// Flags of `squeezepose bench infer`.
+#[derive(Debug, Args)]
+pub(crate) struct InferArgs {
+    /// ONNX model file.
+    #[arg(long, env = "SQUEEZEPOSE_MODEL")]
+    model: PathBuf,
+    #[command(flatten)]
+    engine: EngineArgs,
+    /// Threads per inference.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Images per call.
+    #[arg(long, default_value_t = 1)]
+    batch: usize,
+    /// Timed iterations (after 5 warm-up calls).
+    #[arg(long, default_value_t = 50)]
+    iters: usize,
+}
+
+/// Flags of `squeezepose bench preprocess`.
+#[derive(Debug, Args)]
+pub(crate) struct PreprocessArgs {
+    /// Image file (JPEG or PNG).
+    image: PathBuf,
+    /// Target size WxH.
+    #[arg(long, default_value = "224x224", value_parser = super::model::parse_size)]
+    input: (usize, usize),
+    /// Timed iterations (after 3 warm-up calls).
+    #[arg(long, default_value_t = 30)]
+    iters: usize,
+}
+
+pub(crate) fn run(cmd: BenchCommand) -> anyhow::Result<()> {
+    match cmd {
+        BenchCommand::Infer(args) => infer(args),
+        BenchCommand::Preprocess(args) => preprocess(args),
+    }
+}
+
+fn infer(args: InferArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.batch >= 1 && args.iters >= 1 && args.threads >= 1,
+        "batch, iters and threads must be >= 1"
+    );
+    let bytes = std::fs::read(&args.model).with_context(|| format!("reading {}", args.model.display()))?;
+    let mut options = args.engine.options(args.threads)?;
+    options.workers = args.threads;
+    let r = bench_infer(&bytes, &options, args.batch, args.iters)?;
+    eprintln!("{} on {} thread(s), batch {}, {} iterations", r.engine, r.threads, r.batch, args.iters);
+    println!("{}", serde_json::to_string(&r)?);
+    Ok(())
+}
+
+fn preprocess(args: PreprocessArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.iters >= 1, "iters must be >= 1");
+    let bytes = std::fs::read(&args.image).with_context(|| format!("reading {}", args.image.display()))?;
+    let r = bench_preprocess(&bytes, args.input.0 as u32, args.input.1 as u32, args.iters)?;
+    eprintln!(
+        "{}: {}x{} decoded at {}x{}",
+        args.image.display(),
+        r.original[0],
+        r.original[1],
+        r.decoded[0],
+        r.decoded[1]
+    );
+    println!("{}", serde_json::to_string(&r)?);
+    Ok(())
+}
