@@ -222,7 +222,12 @@ pub(crate) fn run(args: RenderArgs) -> anyhow::Result<()> {
                 SamplerKind::Trajectory => Sampler::Trajectory,
             };
             if training.is_empty() && !matches!(kind, SamplerKind::Volume) {
-                bail!("--sampler {kind:?} needs the training poses: pass --train DATASET");
+                let name = if matches!(kind, SamplerKind::Perturb) {
+                    "perturb"
+                } else {
+                    "trajectory"
+                };
+                bail!("--sampler {name} needs the training poses: pass --train DATASET");
             }
             sampler
                 .sample(&scene, &camera, &training, count, args.seed)
