@@ -28,6 +28,14 @@ enum Command {
     Dataset(cli::dataset::DatasetCommand),
     /// Render views of a textured mesh at given or sampled poses (images + a COLMAP model).
     Render(cli::render::RenderArgs),
+    /// Create and inspect SqueezePoseNet ONNX files.
+    #[command(subcommand)]
+    Model(cli::model::ModelCommand),
+    /// Predict camera poses of images with a model file (one JSON object per line).
+    Predict(cli::predict::PredictArgs),
+    /// Measure inference and preprocessing latency (JSON on the last line).
+    #[command(subcommand)]
+    Bench(cli::bench::BenchCommand),
     /// Train SqueezePoseNet on a posed dataset and write the ONNX model.
     Train(Box<cli::train::TrainArgs>),
     /// Evaluate a model file on a posed test set (summary, JSON report, plots).
@@ -41,6 +49,9 @@ fn main() -> std::process::ExitCode {
         Command::Demo(args) => cli::demo::run(args),
         Command::Dataset(cmd) => cli::dataset::run(cmd),
         Command::Render(args) => cli::render::run(args),
+        Command::Model(cmd) => cli::model::run(cmd),
+        Command::Predict(args) => cli::predict::run(args),
+        Command::Bench(cmd) => cli::bench::run(cmd),
         Command::Train(args) => cli::train::run(*args),
         Command::Eval(args) => cli::eval::run(args),
     };

@@ -4,5 +4,8 @@
 pub(crate) mod dataset;
 pub(crate) mod demo;
 pub(crate) mod render;
+pub(crate) mod model;
+pub(crate) mod predict;
+pub(crate) mod bench;
 pub(crate) mod train;
 pub(crate) mod eval;
