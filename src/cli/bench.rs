@@ -86,18 +86,23 @@ fn infer(args: InferArgs) -> anyhow::Result<()> {
         args.batch >= 1 && args.iters >= 1 && args.threads >= 1,
         "batch, iters and threads must be >= 1"
     );
-    let bytes = std::fs::read(&args.model).with_context(|| format!("reading {}", args.model.display()))?;
+    let bytes =
+        std::fs::read(&args.model).with_context(|| format!("reading {}", args.model.display()))?;
     let mut options = args.engine.options(args.threads)?;
     options.workers = args.threads;
     let r = bench_infer(&bytes, &options, args.batch, args.iters)?;
-    eprintln!("{} on {} thread(s), batch {}, {} iterations", r.engine, r.threads, r.batch, args.iters);
+    eprintln!(
+        "{} on {} thread(s), batch {}, {} iterations",
+        r.engine, r.threads, r.batch, args.iters
+    );
     println!("{}", serde_json::to_string(&r)?);
     Ok(())
 }
 
 fn preprocess(args: PreprocessArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.iters >= 1, "iters must be >= 1");
-    let bytes = std::fs::read(&args.image).with_context(|| format!("reading {}", args.image.display()))?;
+    let bytes =
+        std::fs::read(&args.image).with_context(|| format!("reading {}", args.image.display()))?;
     let r = bench_preprocess(&bytes, args.input.0 as u32, args.input.1 as u32, args.iters)?;
     eprintln!(
         "{}: {}x{} decoded at {}x{}",

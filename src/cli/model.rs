@@ -48,13 +48,20 @@ pub(crate) fn parse_size(s: &str) -> Result<(usize, usize), String> {
     let (w, h) = s
         .split_once(['x', 'X'])
         .ok_or_else(|| format!("expected WxH, got {s:?}"))?;
-    let w = w.trim().parse().map_err(|_| format!("bad width in {s:?}"))?;
-    let h = h.trim().parse().map_err(|_| format!("bad height in {s:?}"))?;
+    let w = w
+        .trim()
+        .parse()
+        .map_err(|_| format!("bad width in {s:?}"))?;
+    let h = h
+        .trim()
+        .parse()
+        .map_err(|_| format!("bad height in {s:?}"))?;
     Ok((w, h))
 }
 
 fn parse_policy(s: &str) -> Result<ResizePolicy, String> {
-    ResizePolicy::parse(s).ok_or_else(|| format!("unknown resize policy {s:?} (cover_center_crop, stretch)"))
+    ResizePolicy::parse(s)
+        .ok_or_else(|| format!("unknown resize policy {s:?} (cover_center_crop, stretch)"))
 }
 
 pub(crate) fn run(cmd: ModelCommand) -> anyhow::Result<()> {

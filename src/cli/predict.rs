@@ -33,7 +33,11 @@ pub(crate) fn run(args: PredictArgs) -> anyhow::Result<()> {
         match result {
             Ok(p) => {
                 // Canonical hemisphere (w >= 0), DESIGN §3.
-                let q = if p.orientation[0] < 0.0 { p.orientation.map(|v| -v) } else { p.orientation };
+                let q = if p.orientation[0] < 0.0 {
+                    p.orientation.map(|v| -v)
+                } else {
+                    p.orientation
+                };
                 println!(
                     "{}",
                     serde_json::json!({

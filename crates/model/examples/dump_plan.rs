@@ -4,7 +4,9 @@
 use tract_onnx::prelude::*;
 
 fn main() -> TractResult<()> {
-    let path = std::env::args().nth(1).unwrap_or_else(|| "model.onnx".into());
+    let path = std::env::args()
+        .nth(1)
+        .unwrap_or_else(|| "model.onnx".into());
     let bytes = std::fs::read(&path)?;
     let spec = squeezepose_model::read_model(&bytes)?.spec;
     let (w, h) = (spec.input_width, spec.input_height);
