@@ -1,0 +1,152 @@
+//! The service's typed configuration, filled from flags and their `SQUEEZEPOSE_*` environment
+//! twins (clap), or built in code by tests and by `squeezepose serve`.
+
+use std::fmt;
+use std::time::Duration;
+
+use squeezepose_model::{EngineKind, EngineOptions};
+
+/// A database URL that may hold a password: `Debug` and `Display` print it redacted.
+#[derive(Clone, PartialEq, Eq)]
+pub struct DatabaseUrl(String);
+
+impl DatabaseUrl {
+    /// Wraps a URL.
+    pub fn new(url: impl Into<String>) -> Self {
+        Self(url.into())
+    }
+
+    /// The URL itself, for connecting only.
+    pub fn expose(&self) -> &str {
+        &self.0
+    }
+}
+
+impl fmt::Debug for DatabaseUrl {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{:?}", squeezepose_store::redact_url(&self.0))
+    }
+}
+
+impl fmt::Display for DatabaseUrl {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&squeezepose_store::redact_url(&self.0))
+    }
+}
+
+impl std::str::FromStr for DatabaseUrl {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(Self(s.to_owned()))
+    }
+}
+
+fn parse_duration_ms(s: &str) -> Result<Duration, String> {
+    s.parse::<u64>()
+        .map(Duration::from_millis)
+        .map_err(|_| format!("expected milliseconds, got {s:?}"))
+}
+
+fn parse_engine(s: &str) -> Result<EngineKind, String> {
+    EngineKind::parse(s).ok_or_else(|| format!("unknown engine {s:?} (tract, ort, auto)"))
+}
+
+fn default_workers() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// Configuration of the inference API (the addresses to listen on are not part of it: the caller
+/// binds the listeners, see [`crate::run`]).
+#[derive(Debug, Clone, clap::Args)]
+pub struct Config {
+    /// Database URL (sqlite://FILE or postgres://…).
+    #[arg(long, env = "SQUEEZEPOSE_DATABASE_URL", default_value = squeezepose_store::DEFAULT_DATABASE_URL)]
+    pub database_url: DatabaseUrl,
+    /// Blob store URL (file://DIR or s3://BUCKET?endpoint=…).
+    #[arg(long, env = "SQUEEZEPOSE_STORAGE", default_value = squeezepose_store::DEFAULT_STORAGE_URL)]
+    pub storage: String,
+    /// Blocking workers that decode and run inference (default: one per core).
+    #[arg(long = "infer-workers", env = "SQUEEZEPOSE_INFER_WORKERS", default_value_t = default_workers())]
+    pub workers: usize,
+    /// Localize requests admitted at once (running or waiting for a worker); more are shed with
+    /// 503 and Retry-After. 0 means four per worker.
+    #[arg(long, env = "SQUEEZEPOSE_MAX_IN_FLIGHT", default_value_t = 0)]
+    pub max_in_flight: usize,
+    /// Largest request body, bytes.
+    #[arg(long, env = "SQUEEZEPOSE_MAX_BODY_BYTES", default_value_t = 64 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+    /// Largest image, pixels (from the header, before decoding; at most 100 megapixels).
+    #[arg(long, env = "SQUEEZEPOSE_MAX_PIXELS", default_value_t = squeezepose_model::preprocess::MAX_PIXELS)]
+    pub max_pixels: u64,
+    /// Time limit of one request, milliseconds.
+    #[arg(long = "request-timeout-ms", env = "SQUEEZEPOSE_REQUEST_TIMEOUT_MS", default_value = "30000", value_parser = parse_duration_ms)]
+    pub request_timeout: Duration,
+    /// How often the registry looks for activations made by other replicas, milliseconds.
+    #[arg(long = "model-poll-ms", env = "SQUEEZEPOSE_MODEL_POLL_MS", default_value = "2000", value_parser = parse_duration_ms)]
+    pub model_poll_interval: Duration,
+    /// Inference engine: tract, ort or auto.
+    #[arg(long, env = "SQUEEZEPOSE_ENGINE", default_value = "tract", value_parser = parse_engine)]
+    pub engine: EngineKind,
+    /// Path of libonnxruntime.so for the ort engine.
+    #[arg(long, env = "ORT_DYLIB_PATH")]
+    pub ort_library: Option<std::path::PathBuf>,
+}
+
+impl Config {
+    /// The defaults with the given database and storage URLs.
+    pub fn new(database_url: impl Into<String>, storage: impl Into<String>) -> Self {
+        Self {
+            database_url: DatabaseUrl::new(database_url),
+            storage: storage.into(),
+            workers: default_workers(),
+            max_in_flight: 0,
+            max_body_bytes: 64 * 1024 * 1024,
+            max_pixels: squeezepose_model::preprocess::MAX_PIXELS,
+            request_timeout: Duration::from_secs(30),
+            model_poll_interval: Duration::from_secs(2),
+            engine: EngineKind::Tract,
+            ort_library: None,
+        }
+    }
+
+    /// Requests admitted at once ([`Config::max_in_flight`], or four per worker when 0).
+    pub fn effective_max_in_flight(&self) -> usize {
+        if self.max_in_flight == 0 {
+            4 * self.workers.max(1)
+        } else {
+            self.max_in_flight
+        }
+    }
+
+    /// The engine options of every loaded model: one intra-op thread, one run state per worker.
+    pub fn engine_options(&self) -> EngineOptions {
+        EngineOptions {
+            kind: self.engine,
+            threads: 1,
+            workers: self.workers.max(1),
+            ort_library: self.ort_library.clone(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn debug_output_redacts_the_database_password() {
+        let c = Config::new("postgres://app:s3cret@db:5432/sp", "file:///tmp/b");
+        let printed = format!("{c:?}");
+        assert!(!printed.contains("s3cret"), "{printed}");
+        assert_eq!(c.database_url.expose(), "postgres://app:s3cret@db:5432/sp");
+    }
+
+    #[test]
+    fn zero_in_flight_means_four_per_worker() {
+        let mut c = Config::new("sqlite://x.db", "file:///tmp/b");
+        c.workers = 3;
+        assert_eq!(c.effective_max_in_flight(), 12);
+        c.max_in_flight = 5;
+        assert_eq!(c.effective_max_in_flight(), 5);
+    }
+}

@@ -1,0 +1,241 @@
+//! `squeezepose-infer-api`: the inference API of squeezepose (DESIGN §8).
+//!
+//! - HTTP on axum ([`http::router`]): `POST /v1/environments/{env}/localize` (body `image/jpeg`
+//!   or `image/png`, `Authorization: Bearer <key>`), `/healthz`, `/readyz`, Prometheus `/metrics`,
+//!   OpenAPI 3 at `/openapi.json` and a self-contained docs page at `/docs`.
+//! - gRPC on tonic ([`grpc::GrpcLocalizer`]): `squeezepose.v1.Localizer` (`Localize`,
+//!   `LocalizeStream`), `grpc.health.v1.Health` and reflection.
+//! - Both are thin adapters over one trait, [`service::PoseService`], implemented by
+//!   [`service::InferService`] over the store, the [`registry::ModelRegistry`] (the active model of
+//!   each environment, swapped atomically) and a bounded pool of blocking workers.
+//! - Errors: one [`error::ErrorCode`] maps to the HTTP status and the gRPC code; bodies are
+//!   `{"error":{"code","message"}}` and never carry internals.
+//!
+//! Run it with `squeezepose-infer-api --listen 127.0.0.1:8080 --grpc-listen 127.0.0.1:50051
+//! --database-url sqlite://squeezepose-data/squeezepose.db --storage file://squeezepose-data/blobs`;
+//! embed it with [`App::build`] and [`App::serve`] (or [`run`]), passing listeners bound by the
+//! caller (tests bind `127.0.0.1:0`) and a shutdown future.
+
+pub mod auth;
+pub mod config;
+pub mod error;
+pub mod grpc;
+pub mod http;
+pub mod metrics;
+pub mod openapi;
+pub mod registry;
+pub mod service;
+
+use std::future::Future;
+use std::sync::Arc;
+
+use anyhow::Context;
+use squeezepose_store::Store;
+use squeezepose_store::blobs::BlobStore;
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+
+pub use config::{Config, DatabaseUrl};
+pub use error::{ApiError, ErrorCode};
+pub use service::{InferService, Localization, PoseService};
+
+/// The sockets to serve on, bound by the caller.
+#[derive(Debug)]
+pub struct Listeners {
+    /// HTTP.
+    pub http: TcpListener,
+    /// gRPC; `None` serves HTTP only.
+    pub grpc: Option<TcpListener>,
+}
+
+/// A built service: store, registry and the service, not yet serving.
+pub struct App {
+    config: Config,
+    store: Store,
+    metrics: Arc<metrics::Metrics>,
+    service: Arc<InferService>,
+}
+
+impl std::fmt::Debug for App {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("App").field("config", &self.config).finish_non_exhaustive()
+    }
+}
+
+impl App {
+    /// Connects to the database (running migrations) and the blob store of `config`.
+    pub async fn build(config: Config) -> anyhow::Result<Self> {
+        let store = Store::connect(config.database_url.expose())
+            .await
+            .with_context(|| format!("connecting to {}", config.database_url))?;
+        let blobs = BlobStore::open(&config.storage)
+            .with_context(|| format!("opening blob store {}", config.storage))?;
+        Ok(Self::with_store(config, store, blobs))
+    }
+
+    /// A service over an existing store and blob store (to share them with workers in one
+    /// process, as `squeezepose serve` does).
+    pub fn with_store(config: Config, store: Store, blobs: BlobStore) -> Self {
+        let metrics = Arc::new(metrics::Metrics::new());
+        let registry = Arc::new(registry::ModelRegistry::new(
+            store.clone(),
+            blobs,
+            config.engine_options(),
+            metrics.clone(),
+        ));
+        let service = Arc::new(InferService::new(
+            store.clone(),
+            registry,
+            metrics.clone(),
+            service::Limits {
+                max_pixels: config.max_pixels,
+                timeout: config.request_timeout,
+            },
+            config.workers,
+            config.effective_max_in_flight(),
+        ));
+        Self {
+            config,
+            store,
+            metrics,
+            service,
+        }
+    }
+
+    /// The store the service uses.
+    pub fn store(&self) -> &Store {
+        &self.store
+    }
+
+    /// The service (to activate models through the registry, for instance).
+    pub fn service(&self) -> &Arc<InferService> {
+        &self.service
+    }
+
+    /// The HTTP router of this service.
+    pub fn router(&self) -> axum::Router {
+        http::router(http::AppState {
+            service: self.service.clone(),
+            metrics: self.metrics.clone(),
+            max_body_bytes: self.config.max_body_bytes,
+            request_timeout: self.config.request_timeout,
+        })
+    }
+
+    /// Serves HTTP (and gRPC) until `shutdown` resolves, then drains requests in flight and
+    /// returns. Loads every active model in the background (readiness waits for it) and polls the
+    /// store for activations made elsewhere.
+    pub async fn serve(
+        self,
+        listeners: Listeners,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> anyhow::Result<()> {
+        let token = CancellationToken::new();
+        let trigger = token.clone();
+        tokio::spawn(async move {
+            shutdown.await;
+            trigger.cancel();
+        });
+
+        let registry_task = {
+            let service = self.service.clone();
+            let token = token.clone();
+            let interval = self.config.model_poll_interval;
+            tokio::spawn(async move {
+                if let Err(e) = service.registry().load_all().await {
+                    tracing::warn!(error = %e, "start-up model load failed");
+                }
+                service.mark_models_loaded();
+                loop {
+                    tokio::select! {
+                        () = token.cancelled() => break,
+                        () = tokio::time::sleep(interval) => {}
+                    }
+                    if let Err(e) = service.registry().poll().await {
+                        tracing::warn!(error = %e, "model registry poll failed");
+                    }
+                }
+            })
+        };
+
+        let http_addr = listeners.http.local_addr()?;
+        tracing::info!(%http_addr, "http listening");
+        let router = self.router();
+        let http = {
+            let token = token.clone();
+            axum::serve(listeners.http, router).with_graceful_shutdown(token.cancelled_owned())
+        };
+
+        let grpc = match listeners.grpc {
+            None => None,
+            Some(listener) => {
+                let grpc_addr = listener.local_addr()?;
+                tracing::info!(%grpc_addr, "grpc listening");
+                let (health_reporter, health_service) = tonic_health::server::health_reporter();
+                health_reporter
+                    .set_serving::<squeezepose_proto::v1::localizer_server::LocalizerServer<grpc::GrpcLocalizer>>()
+                    .await;
+                let reflection = tonic_reflection::server::Builder::configure()
+                    .register_encoded_file_descriptor_set(squeezepose_proto::FILE_DESCRIPTOR_SET)
+                    .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+                    .build_v1()
+                    .context("building the reflection service")?;
+                let localizer = grpc::GrpcLocalizer::new(self.service.clone(), self.metrics.clone())
+                    .into_server(self.config.max_body_bytes);
+                let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+                let token = token.clone();
+                Some(
+                    tonic::transport::Server::builder()
+                        .add_service(health_service)
+                        .add_service(reflection)
+                        .add_service(localizer)
+                        .serve_with_incoming_shutdown(incoming, token.cancelled_owned()),
+                )
+            }
+        };
+
+        let http = async { http.await.context("http server") };
+        let grpc = async {
+            match grpc {
+                Some(g) => g.await.context("grpc server"),
+                None => Ok(()),
+            }
+        };
+        let result = tokio::try_join!(http, grpc);
+        token.cancel();
+        let _ = registry_task.await;
+        result.map(|_| ())
+    }
+}
+
+/// Builds the service from `config` and serves it on `listeners` until `shutdown` resolves.
+pub async fn run(
+    config: Config,
+    listeners: Listeners,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    App::build(config).await?.serve(listeners, shutdown).await
+}
+
+/// Resolves on ctrl-c or SIGTERM (for binaries).
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {}
+        () = term => {}
+    }
+    tracing::info!("shutting down");
+}

@@ -1,0 +1,213 @@
+//! Prometheus metrics of one service instance (no global registry: each [`Metrics`] owns its own,
+//! so tests can run several servers in one process).
+
+use std::time::Duration;
+
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
+use prometheus_client::registry::Registry;
+
+/// Labels of an HTTP request count.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct HttpLabels {
+    route: String,
+    method: String,
+    status: u16,
+}
+
+/// Labels of an HTTP latency.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct RouteLabels {
+    route: String,
+}
+
+/// Labels of a gRPC call count.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct GrpcLabels {
+    method: String,
+    code: String,
+}
+
+/// Labels of a shed or rejected localization.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct ReasonLabels {
+    reason: String,
+}
+
+fn latency_histogram() -> Histogram {
+    // 0.5 ms … ~16 s.
+    Histogram::new(exponential_buckets(0.0005, 2.0, 16))
+}
+
+/// The service's metrics and their registry.
+#[derive(Debug)]
+pub struct Metrics {
+    registry: Registry,
+    http_requests: Family<HttpLabels, Counter>,
+    http_latency: Family<RouteLabels, Histogram, fn() -> Histogram>,
+    grpc_requests: Family<GrpcLabels, Counter>,
+    grpc_latency: Family<RouteLabels, Histogram, fn() -> Histogram>,
+    preprocess: Histogram,
+    inference: Histogram,
+    models_loaded: Gauge,
+    shed: Family<ReasonLabels, Counter>,
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Metrics {
+    /// A fresh registry with every metric registered.
+    pub fn new() -> Self {
+        let mut registry = Registry::with_prefix("squeezepose");
+        let http_requests = Family::<HttpLabels, Counter>::default();
+        registry.register(
+            "http_requests",
+            "HTTP requests by route template, method and status",
+            http_requests.clone(),
+        );
+        let http_latency =
+            Family::<RouteLabels, Histogram, fn() -> Histogram>::new_with_constructor(latency_histogram);
+        registry.register(
+            "http_request_duration_seconds",
+            "HTTP request latency by route template",
+            http_latency.clone(),
+        );
+        let grpc_requests = Family::<GrpcLabels, Counter>::default();
+        registry.register(
+            "grpc_requests",
+            "gRPC localizations by method and status code (stream frames count one each)",
+            grpc_requests.clone(),
+        );
+        let grpc_latency =
+            Family::<RouteLabels, Histogram, fn() -> Histogram>::new_with_constructor(latency_histogram);
+        registry.register(
+            "grpc_request_duration_seconds",
+            "gRPC localization latency by method (per frame for streams)",
+            grpc_latency.clone(),
+        );
+        let preprocess = latency_histogram();
+        registry.register(
+            "localize_preprocess_seconds",
+            "Time decoding and preprocessing one image",
+            preprocess.clone(),
+        );
+        let inference = latency_histogram();
+        registry.register(
+            "localize_inference_seconds",
+            "Time running the network on one image",
+            inference.clone(),
+        );
+        let models_loaded = Gauge::default();
+        registry.register(
+            "models_loaded",
+            "Models loaded and serving (one per environment with an active model in use)",
+            models_loaded.clone(),
+        );
+        let shed = Family::<ReasonLabels, Counter>::default();
+        registry.register(
+            "localize_shed",
+            "Localizations refused before running, by reason (overloaded, timeout)",
+            shed.clone(),
+        );
+        Self {
+            registry,
+            http_requests,
+            http_latency,
+            grpc_requests,
+            grpc_latency,
+            preprocess,
+            inference,
+            models_loaded,
+            shed,
+        }
+    }
+
+    /// Counts one HTTP request.
+    pub fn observe_http(&self, route: &str, method: &str, status: u16, elapsed: Duration) {
+        self.http_requests
+            .get_or_create(&HttpLabels {
+                route: route.to_owned(),
+                method: method.to_owned(),
+                status,
+            })
+            .inc();
+        self.http_latency
+            .get_or_create(&RouteLabels {
+                route: route.to_owned(),
+            })
+            .observe(elapsed.as_secs_f64());
+    }
+
+    /// Counts one gRPC localization (a unary call or one stream frame).
+    pub fn observe_grpc(&self, method: &str, code: tonic::Code, elapsed: Duration) {
+        self.grpc_requests
+            .get_or_create(&GrpcLabels {
+                method: method.to_owned(),
+                code: format!("{code:?}"),
+            })
+            .inc();
+        self.grpc_latency
+            .get_or_create(&RouteLabels {
+                route: method.to_owned(),
+            })
+            .observe(elapsed.as_secs_f64());
+    }
+
+    /// Records the preprocessing and inference times of one image.
+    pub fn observe_localize(&self, preprocess: Duration, inference: Duration) {
+        self.preprocess.observe(preprocess.as_secs_f64());
+        self.inference.observe(inference.as_secs_f64());
+    }
+
+    /// Counts one shed localization.
+    pub fn shed(&self, reason: &str) {
+        self.shed
+            .get_or_create(&ReasonLabels {
+                reason: reason.to_owned(),
+            })
+            .inc();
+    }
+
+    /// Sets the number of models loaded.
+    pub fn set_models_loaded(&self, n: usize) {
+        self.models_loaded.set(n as i64);
+    }
+
+    /// The OpenMetrics text exposition of every metric.
+    pub fn encode(&self) -> String {
+        let mut out = String::new();
+        // Writing to a String cannot fail.
+        let _ = prometheus_client::encoding::text::encode(&mut out, &self.registry);
+        out
+    }
+}
+
+/// The content type of [`Metrics::encode`].
+pub const CONTENT_TYPE: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn observed_requests_appear_in_the_exposition() {
+        let m = Metrics::new();
+        m.observe_http("/healthz", "GET", 200, Duration::from_millis(3));
+        m.observe_http("/healthz", "GET", 200, Duration::from_millis(3));
+        m.set_models_loaded(2);
+        let text = m.encode();
+        assert!(
+            text.contains(r#"squeezepose_http_requests_total{route="/healthz",method="GET",status="200"} 2"#),
+            "{text}"
+        );
+        assert!(text.contains("squeezepose_models_loaded 2"), "{text}");
+        assert!(text.contains("squeezepose_http_request_duration_seconds_bucket"), "{text}");
+    }
+}

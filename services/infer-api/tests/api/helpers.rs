@@ -1,0 +1,266 @@
+//! `spawn_app()`: the service on 127.0.0.1:0 (HTTP and gRPC) over a fresh SQLite database and
+//! blob folder, plus the store and fixtures a client test needs.
+
+use std::time::Duration;
+
+use bytes::Bytes;
+use squeezepose_infer_api::{App, Config, Listeners};
+use squeezepose_model::{ModelMeta, ModelSpec, PoseModel, Weights, write_onnx};
+use squeezepose_proto::v1::localizer_client::LocalizerClient;
+use squeezepose_store::Store;
+use squeezepose_store::blobs::BlobStore;
+use squeezepose_store::environments::{Environment, EnvironmentFields};
+use squeezepose_store::keys::Role;
+use squeezepose_store::models::Model;
+use tokio::task::JoinHandle;
+
+/// A running service and a client's view of it.
+pub struct TestApp {
+    /// `http://127.0.0.1:PORT`.
+    pub http: String,
+    /// `http://127.0.0.1:PORT` of the gRPC listener.
+    pub grpc: String,
+    /// The store the service uses (to set up fixtures as an operator would).
+    pub store: Store,
+    /// The blob store the service uses.
+    pub blobs: BlobStore,
+    /// An HTTP client.
+    pub client: reqwest::Client,
+    shutdown: Option<tokio::sync::oneshot::Sender<()>>,
+    server: Option<JoinHandle<anyhow::Result<()>>>,
+    _dir: tempfile::TempDir,
+}
+
+/// Starts the service with the test defaults.
+pub async fn spawn_app() -> TestApp {
+    spawn_app_with(|_| {}).await
+}
+
+/// Starts the service with the test defaults changed by `tweak`.
+pub async fn spawn_app_with(tweak: impl FnOnce(&mut Config)) -> TestApp {
+    init_logs();
+    let dir = tempfile::tempdir().unwrap();
+    let storage = format!("file://{}/blobs", dir.path().display());
+    let mut config = Config::new(format!("sqlite://{}/squeezepose.db", dir.path().display()), &storage);
+    config.workers = 2;
+    config.model_poll_interval = Duration::from_millis(100);
+    tweak(&mut config);
+    let app = App::build(config).await.expect("service builds");
+    let store = app.store().clone();
+    let blobs = BlobStore::open(&storage).unwrap();
+    let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let http_url = format!("http://{}", http.local_addr().unwrap());
+    let grpc_url = format!("http://{}", grpc.local_addr().unwrap());
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(app.serve(
+        Listeners {
+            http,
+            grpc: Some(grpc),
+        },
+        async move {
+            let _ = rx.await;
+        },
+    ));
+    let test_app = TestApp {
+        http: http_url,
+        grpc: grpc_url,
+        store,
+        blobs,
+        client: reqwest::Client::new(),
+        shutdown: Some(tx),
+        server: Some(server),
+        _dir: dir,
+    };
+    test_app.wait_ready().await;
+    test_app
+}
+
+fn init_logs() {
+    if std::env::var_os("TEST_LOG").is_some() {
+        let _ = tracing_subscriber::fmt()
+            .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+            .with_test_writer()
+            .try_init();
+    }
+}
+
+impl TestApp {
+    async fn wait_ready(&self) {
+        for _ in 0..200 {
+            if let Ok(r) = self.client.get(format!("{}/readyz", self.http)).send().await
+                && r.status() == 200
+            {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(25)).await;
+        }
+        panic!("the service did not become ready");
+    }
+
+    /// Stops the service and waits for it to drain.
+    pub async fn stop(mut self) {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+        if let Some(server) = self.server.take() {
+            server.await.unwrap().expect("server ends cleanly");
+        }
+    }
+
+    /// Creates an environment (optionally geo-referenced).
+    pub async fn create_environment(&self, name: &str, origin: Option<serde_json::Value>) -> Environment {
+        self.store
+            .environments()
+            .create(
+                name,
+                EnvironmentFields {
+                    description: Some("test".into()),
+                    geodetic_origin: origin,
+                    ..Default::default()
+                },
+            )
+            .await
+            .unwrap()
+    }
+
+    /// Stores `onnx` as a new candidate version of `env`, then activates it when asked.
+    pub async fn register_model(&self, env: &Environment, onnx: &[u8], activate: bool) -> Model {
+        let blob = self.blobs.put_bytes(Bytes::copy_from_slice(onnx)).await.unwrap();
+        let model = self
+            .store
+            .models()
+            .create_for_job(env.id, &blob.key, &serde_json::json!({}), None)
+            .await
+            .unwrap();
+        if activate {
+            self.store.models().activate(env.id, model.version).await.unwrap()
+        } else {
+            model
+        }
+    }
+
+    /// A new API key.
+    pub async fn key(&self, role: Role, environment: Option<i64>) -> String {
+        self.store.api_keys().create(role, environment, "test").await.unwrap().0
+    }
+
+    /// `POST /v1/environments/{env}/localize` with `body` as `content_type`.
+    pub async fn localize(
+        &self,
+        env: &str,
+        key: Option<&str>,
+        content_type: Option<&str>,
+        body: Vec<u8>,
+    ) -> reqwest::Response {
+        let mut req = self
+            .client
+            .post(format!("{}/v1/environments/{env}/localize", self.http))
+            .body(body);
+        if let Some(k) = key {
+            req = req.bearer_auth(k);
+        }
+        if let Some(ct) = content_type {
+            req = req.header("content-type", ct);
+        }
+        req.send().await.unwrap()
+    }
+
+    /// A gRPC client.
+    pub async fn grpc_client(&self) -> LocalizerClient<tonic::transport::Channel> {
+        LocalizerClient::connect(self.grpc.clone()).await.unwrap()
+    }
+}
+
+/// An untrained (Kaiming) model file; different seeds give different predictions.
+pub fn model_file(seed: u64) -> Vec<u8> {
+    let spec = ModelSpec::squeezenet11(96, 96);
+    let weights = Weights::kaiming(&spec, seed);
+    write_onnx(&spec, &weights, &ModelMeta::default()).unwrap()
+}
+
+/// What the model crate's engine predicts for `image` (canonical quaternion), as
+/// `squeezepose predict` would print it.
+pub fn engine_prediction(onnx: &[u8], image: &[u8]) -> ([f64; 3], [f64; 4]) {
+    let model = PoseModel::load(onnx, &Default::default()).unwrap();
+    let p = model.predict(image).unwrap();
+    let q = if p.orientation[0] < 0.0 { p.orientation.map(|v| -v) } else { p.orientation };
+    (p.position.map(f64::from), q.map(f64::from))
+}
+
+/// A `width`×`height` RGB test pattern.
+fn pattern(width: u32, height: u32, seed: u32) -> Vec<u8> {
+    let mut rgb = Vec::with_capacity((width * height * 3) as usize);
+    for y in 0..height {
+        for x in 0..width {
+            rgb.push(((x * 255) / width.max(1)) as u8 ^ seed as u8);
+            rgb.push(((y * 255) / height.max(1)) as u8);
+            rgb.push(((x + y + seed) % 256) as u8);
+        }
+    }
+    rgb
+}
+
+/// A JPEG test image.
+pub fn jpeg(width: u32, height: u32, seed: u32) -> Vec<u8> {
+    let rgb = pattern(width, height, seed);
+    let mut out = Vec::new();
+    jpeg_encoder::Encoder::new(&mut out, 90)
+        .encode(&rgb, width as u16, height as u16, jpeg_encoder::ColorType::Rgb)
+        .unwrap();
+    out
+}
+
+/// A PNG test image.
+pub fn png(width: u32, height: u32, seed: u32) -> Vec<u8> {
+    let rgb = pattern(width, height, seed);
+    let mut out = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut out, width, height);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc.write_header().unwrap();
+        w.write_image_data(&rgb).unwrap();
+    }
+    out
+}
+
+/// A PNG whose header claims `width`×`height` (with a correct CRC) and holds no real pixel data.
+pub fn png_header_only(width: u32, height: u32) -> Vec<u8> {
+    let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+    let mut chunk = b"IHDR".to_vec();
+    chunk.extend_from_slice(&width.to_be_bytes());
+    chunk.extend_from_slice(&height.to_be_bytes());
+    chunk.extend_from_slice(&[8, 2, 0, 0, 0]);
+    out.extend_from_slice(&13u32.to_be_bytes());
+    out.extend_from_slice(&chunk);
+    out.extend_from_slice(&crc32(&chunk).to_be_bytes());
+    out
+}
+
+fn crc32(data: &[u8]) -> u32 {
+    let mut crc = 0xFFFF_FFFFu32;
+    for &b in data {
+        crc ^= u32::from(b);
+        for _ in 0..8 {
+            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+        }
+    }
+    !crc
+}
+
+/// The `error.code` of a JSON error answer, after checking it is a 4xx with the JSON shape.
+pub async fn error_code(response: reqwest::Response) -> (u16, String) {
+    let status = response.status().as_u16();
+    let ct = response
+        .headers()
+        .get("content-type")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_owned();
+    let body: serde_json::Value = response.json().await.expect("a JSON body");
+    assert!(ct.starts_with("application/json"), "content-type {ct}");
+    let code = body["error"]["code"].as_str().expect("error.code").to_owned();
+    assert!(body["error"]["message"].is_string(), "{body}");
+    (status, code)
+}

@@ -1,0 +1,8 @@
+//! Client-side tests of the inference API: one binary, one `spawn_app()` per test.
+
+mod auth;
+mod bad_input;
+mod grpc;
+mod helpers;
+mod localize;
+mod openapi;
