@@ -14,17 +14,27 @@ ITERS=${ITERS:-50}
 : "${BENCH_PY:?run eval \"\$(/work/shared/bench/setup.sh)\" first}"
 tmp=$(mktemp -d)
 model=$tmp/squeezeposenet-224.onnx
-"$BIN" model init --out "$model" --seed 1 >/dev/null
+# BIN is the CLI, or this crate's `bench` example (same measurements, smaller build).
+example=false; [[ $(basename "$BIN") == bench ]] && example=true
+infer() { # ENGINE THREADS
+  if $example; then "$BIN" infer "$model" "$1" "$2" 1 "$ITERS"
+  else "$BIN" bench infer --model "$model" --engine "$1" --threads "$2" --iters "$ITERS" 2>/dev/null | tail -1; fi
+}
+prep() { # IMAGE
+  if $example; then taskset -c 0 "$BIN" preprocess "$1"
+  else taskset -c 0 "$BIN" bench preprocess "$1" 2>/dev/null | tail -1; fi
+}
+if $example; then "$BIN" init "$model"; else "$BIN" model init --out "$model" --seed 1 >/dev/null; fi
 ort_lib=${ORT_DYLIB_PATH:-$("$BENCH_PY" -c 'import onnxruntime, os, glob; print(sorted(glob.glob(os.path.join(os.path.dirname(onnxruntime.__file__), "capi", "libonnxruntime.so*")))[-1])')}
 for round in $(seq "$ROUNDS"); do
   for t in 1 2; do
     echo "{\"round\":$round,\"threads\":$t}"
-    "$BIN" bench infer --model "$model" --engine tract --threads "$t" --iters "$ITERS" 2>/dev/null | tail -1
-    ORT_DYLIB_PATH=$ort_lib "$BIN" bench infer --model "$model" --engine ort --threads "$t" --iters "$ITERS" 2>/dev/null | tail -1
+    infer tract "$t"
+    ORT_DYLIB_PATH=$ort_lib infer ort "$t"
     "$BENCH_PY" "$BENCH_DIR/ort_bench.py" "$model" --threads "$t" --iters "$ITERS"
   done
   for img in "$@"; do
-    taskset -c 0 "$BIN" bench preprocess "$img" 2>/dev/null | tail -1
+    prep "$img"
     taskset -c 0 "$BENCH_PY" "$here/opencv_preprocess.py" "$img"
   done
 done
