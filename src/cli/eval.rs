@@ -38,15 +38,22 @@ pub(crate) fn run(args: EvalArgs) -> anyhow::Result<()> {
                 require_images: false,
                 ..Default::default()
             };
-            let ds = squeezepose_dataset::load(p, &opts).with_context(|| format!("loading {}", p.display()))?;
+            let ds = squeezepose_dataset::load(p, &opts)
+                .with_context(|| format!("loading {}", p.display()))?;
             ds.images.iter().map(|i| i.pose.position).collect()
         }
         None => Vec::new(),
     };
     if let Some(font) = &args.font {
-        squeezepose_train::plots::init_font(Some(font));
+        squeezepose_train::plots::init_font(Some(font.as_path()));
     }
-    evaluate_and_report(&args.model, &args.test, args.json.as_deref(), args.plots.as_deref(), &train_positions)
+    evaluate_and_report(
+        &args.model,
+        &args.test,
+        args.json.as_deref(),
+        args.plots.as_deref(),
+        &train_positions,
+    )
 }
 
 /// Evaluates `model` on the dataset at `test`, prints the summary, writes the JSON and plots.
@@ -59,7 +66,8 @@ pub(crate) fn evaluate_and_report(
 ) -> anyhow::Result<()> {
     let ds = squeezepose_dataset::load(test, &LoadOptions::default())
         .with_context(|| format!("loading the test set {}", test.display()))?;
-    let report = squeezepose_train::evaluate_file(model, &ds).with_context(|| format!("evaluating {}", model.display()))?;
+    let report = squeezepose_train::evaluate_file(model, &ds)
+        .with_context(|| format!("evaluating {}", model.display()))?;
     println!("{}", report.describe());
     if let Some(path) = json {
         squeezepose_train::eval::write_json(&report, path)?;

@@ -22,6 +22,25 @@ pub(crate) struct TrainArgs {
     /// split marked as rendered (never used for validation). Repeatable.
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_RENDERED", value_delimiter = ',')]
     rendered: Vec<PathBuf>,
+    /// Textured mesh of the environment (.obj, .gltf, .glb, .ply) to render extra training views
+    /// from (with --render).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_SCENE", requires = "render")]
+    scene: Option<PathBuf>,
+    /// Number of views to render from --scene and add to the training split (marked rendered).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_RENDER", requires = "scene")]
+    render: Option<usize>,
+    /// Pose sampler of the rendered views: perturb (around the training poses), volume (above the
+    /// mesh) or trajectory (the training poses).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_SAMPLER", default_value = "perturb", value_parser = ["perturb", "volume", "trajectory"])]
+    sampler: String,
+    /// Camera of the rendered views, `fx,fy,cx,cy,width,height` or a DATASET (default: the training
+    /// set's first camera).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_CAMERA")]
+    camera: Option<String>,
+    /// Photometric augmentation (exposure, white balance, gamma, blur, noise, JPEG) of every training
+    /// batch, on the fly (full mode).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_AUGMENT")]
+    augment: bool,
     /// Test dataset, evaluated with the exported model after training.
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_TEST")]
     test: Option<PathBuf>,
@@ -77,7 +96,11 @@ pub(crate) struct TrainArgs {
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_ENVIRONMENT", default_value = "")]
     environment: String,
     /// Model version label recorded in the model.
-    #[arg(long = "model-version", env = "SQUEEZEPOSE_TRAIN_MODEL_VERSION", default_value = "1")]
+    #[arg(
+        long = "model-version",
+        env = "SQUEEZEPOSE_TRAIN_MODEL_VERSION",
+        default_value = "1"
+    )]
     model_version: String,
     /// With --test: write the evaluation JSON here.
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_JSON", requires = "test")]
@@ -95,28 +118,41 @@ pub(crate) fn parse_mode(s: &str) -> Result<Mode, String> {
 }
 
 pub(crate) fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (w, h) = s.split_once(['x', 'X']).ok_or_else(|| format!("{s:?} is not WxH"))?;
-    let w = w.trim().parse().map_err(|_| format!("bad width in {s:?}"))?;
-    let h = h.trim().parse().map_err(|_| format!("bad height in {s:?}"))?;
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("{s:?} is not WxH"))?;
+    let w = w
+        .trim()
+        .parse()
+        .map_err(|_| format!("bad width in {s:?}"))?;
+    let h = h
+        .trim()
+        .parse()
+        .map_err(|_| format!("bad height in {s:?}"))?;
     Ok((w, h))
 }
 
 fn parse_policy(s: &str) -> Result<ResizePolicy, String> {
-    ResizePolicy::parse(s).ok_or_else(|| format!("unknown resize policy {s:?} (cover_center_crop or stretch)"))
+    ResizePolicy::parse(s)
+        .ok_or_else(|| format!("unknown resize policy {s:?} (cover_center_crop or stretch)"))
 }
 
 pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
     let (w, h) = args.input;
     let spec = ModelSpec::squeezenet11(w, h);
-    spec.validate().map_err(anyhow::Error::msg).context("--input")?;
+    spec.validate()
+        .map_err(anyhow::Error::msg)
+        .context("--input")?;
     let pre = Preprocessor::new(w as u32, h as u32, args.resize);
     let opts = LoadOptions::default();
     let load = |path: &PathBuf, what: &str| -> anyhow::Result<_> {
-        let ds = squeezepose_dataset::load(path, &opts).with_context(|| format!("loading the {what} set {}", path.display()))?;
+        let ds = squeezepose_dataset::load(path, &opts)
+            .with_context(|| format!("loading the {what} set {}", path.display()))?;
         for warning in &ds.warnings {
             tracing::warn!(dataset = %path.display(), "{warning}");
         }
-        let samples = load_samples(&ds, &pre).with_context(|| format!("reading the {what} images"))?;
+        let samples =
+            load_samples(&ds, &pre).with_context(|| format!("reading the {what} images"))?;
         Ok((ds, samples))
     };
     let (train_ds, train_samples) = load(&args.train, "training")?;
@@ -127,7 +163,26 @@ pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
     let mut data = TrainData::split(&pre, train_samples, val, args.val_fraction, args.seed)?;
     for path in &args.rendered {
         let (_, samples) = load(path, "rendered")?;
-        data.add_train(samples.into_iter().map(|s| squeezepose_train::Sample { rendered: true, ..s }));
+        data.add_train(samples.into_iter().map(|s| squeezepose_train::Sample {
+            rendered: true,
+            ..s
+        }));
+    }
+    if let (Some(scene), Some(count)) = (&args.scene, args.render) {
+        let samples = render_views(&args, scene, count, &train_ds, &pre)?;
+        eprintln!("rendered {} views from {}", samples.len(), scene.display());
+        data.add_train(samples);
+    }
+    if args.augment {
+        if args.mode == Mode::Head {
+            anyhow::bail!(
+                "--augment needs --mode full (head mode caches trunk features once per image)"
+            );
+        }
+        data.augment = Some(std::sync::Arc::new(Photometric {
+            config: squeezepose_render::PhotometricConfig::default(),
+            pre,
+        }));
     }
     eprintln!(
         "training on {} images ({} validation), {}x{}, mode {}",
@@ -140,7 +195,8 @@ pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
     let init = match &args.init {
         Some(p) => {
             let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
-            let init = load_init(&bytes, &spec).with_context(|| format!("--init {}", p.display()))?;
+            let init =
+                load_init(&bytes, &spec).with_context(|| format!("--init {}", p.display()))?;
             if let Init::Trunk(t) = &init {
                 eprintln!(
                     "initialized {} trunk convolutions from {} ({} unmapped)",
@@ -165,7 +221,11 @@ pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
         },
         seed: args.seed,
         patience: (args.patience > 0).then_some(args.patience),
-        checkpoint: Some(args.checkpoint.clone().unwrap_or_else(|| args.out.with_extension("ckpt"))),
+        checkpoint: Some(
+            args.checkpoint
+                .clone()
+                .unwrap_or_else(|| args.out.with_extension("ckpt")),
+        ),
         resume: !args.no_resume,
         progress: !args.quiet,
         environment: args.environment.clone(),
@@ -198,7 +258,129 @@ pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
     }
     if let Some(test) = &args.test {
         let train_positions: Vec<_> = train_ds.images.iter().map(|i| i.pose.position).collect();
-        super::eval::evaluate_and_report(&args.out, test, args.json.as_deref(), args.plots.as_deref(), &train_positions)?;
+        super::eval::evaluate_and_report(
+            &args.out,
+            test,
+            args.json.as_deref(),
+            args.plots.as_deref(),
+            &train_positions,
+        )?;
     }
     Ok(())
+}
+
+/// Renders `count` views of the scene at poses drawn by `--sampler`, preprocessed like the real
+/// images and marked rendered.
+fn render_views(
+    args: &TrainArgs,
+    scene_path: &std::path::Path,
+    count: usize,
+    train: &squeezepose_dataset::Dataset,
+    pre: &Preprocessor,
+) -> anyhow::Result<Vec<squeezepose_train::Sample>> {
+    use squeezepose_render::sampler::{PerturbConfig, Sampler, VolumeConfig};
+    let scene = squeezepose_render::load_scene(scene_path, &Default::default())
+        .with_context(|| format!("loading {}", scene_path.display()))?;
+    let camera = match &args.camera {
+        Some(arg) => match squeezepose_dataset::load(
+            arg.as_ref(),
+            &LoadOptions {
+                require_images: false,
+                ..Default::default()
+            },
+        ) {
+            Ok(ds) => *ds
+                .cameras
+                .values()
+                .next()
+                .context("--camera dataset has no cameras")?,
+            Err(_) => squeezepose_dataset::camera_from_arg(arg).context("--camera")?,
+        },
+        None => *train.cameras.values().next().context(
+            "the training set has no camera intrinsics; pass --camera fx,fy,cx,cy,width,height",
+        )?,
+    };
+    // Render no larger than twice the network input (distortion-free cameras only).
+    let camera = if camera.has_distortion() {
+        camera
+    } else {
+        let f = (2.0 * pre.width as f64 / camera.width as f64).min(1.0);
+        let (fx, fy) = camera.focal();
+        let (cx, cy) = camera.principal_point();
+        squeezepose_geom::Camera::pinhole(
+            fx * f,
+            fy * f,
+            cx * f,
+            cy * f,
+            ((camera.width as f64 * f).round() as u32).max(1),
+            ((camera.height as f64 * f).round() as u32).max(1),
+        )
+    };
+    let sampler = match args.sampler.as_str() {
+        "volume" => Sampler::Volume(VolumeConfig::default()),
+        "trajectory" => Sampler::Trajectory,
+        _ => Sampler::Perturb(PerturbConfig::default()),
+    };
+    let training: Vec<_> = train.images.iter().map(|i| i.pose).collect();
+    let poses = sampler.sample(&scene, &camera, &training, count, args.seed)?;
+    let renderer = squeezepose_render::Renderer::new(
+        &scene,
+        &camera,
+        &squeezepose_render::RenderOptions::default(),
+    )?;
+    let images = renderer.render_all(&poses);
+    poses
+        .iter()
+        .zip(images)
+        .enumerate()
+        .map(|(i, (pose, img))| {
+            let (width, height) = img.dimensions();
+            let rgb = squeezepose_model::RgbImage {
+                width,
+                height,
+                data: img.into_raw(),
+            };
+            Ok::<_, anyhow::Error>(squeezepose_train::Sample {
+                name: format!("rendered_{i:05}"),
+                image: pre.run_rgb(&rgb)?,
+                pose: *pose,
+                rendered: true,
+            })
+        })
+        .collect()
+}
+
+/// Photometric augmentation of training batches with `crates/render`'s augmenter.
+struct Photometric {
+    config: squeezepose_render::PhotometricConfig,
+    pre: Preprocessor,
+}
+
+impl squeezepose_train::Augment for Photometric {
+    fn augment(
+        &self,
+        batch: &mut [f32],
+        _rendered: &[bool],
+        ctx: &squeezepose_train::AugmentContext,
+    ) {
+        let len = 3 * ctx.width * ctx.height;
+        for (i, slot) in batch.chunks_exact_mut(len).enumerate() {
+            let rgb = squeezepose_train::data::tensor_to_rgb(slot, ctx.width, ctx.height);
+            let Some(img) = squeezepose_render::RgbImage::from_raw(rgb.width, rgb.height, rgb.data)
+            else {
+                continue;
+            };
+            let params =
+                squeezepose_render::PhotometricParams::for_view(&self.config, ctx.seed, i as u64);
+            let out = params.apply(&img);
+            let rgb = squeezepose_model::RgbImage {
+                width: out.width(),
+                height: out.height(),
+                data: out.into_raw(),
+            };
+            if let Ok(t) = self.pre.run_rgb(&rgb) {
+                slot.copy_from_slice(&t);
+            }
+        }
+    }
 }

@@ -11,18 +11,28 @@ use squeezepose_model::{EngineOptions, PoseModel, Preprocessor, ResizePolicy};
 use squeezepose_train::{Init, Mode, TrainConfig, TrainData, load_samples, train};
 
 fn main() {
-    let args: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
+    let args: Vec<usize> = std::env::args()
+        .skip(1)
+        .filter_map(|a| a.parse().ok())
+        .collect();
     let full_epochs = args.first().copied().unwrap_or(150);
     let head_epochs = args.get(1).copied().unwrap_or(300);
     let dir = tempfile::tempdir().unwrap();
     let (train_poses, test_poses) = common::grid_poses(6);
-    let pre = Preprocessor::new(common::W as u32, common::H as u32, ResizePolicy::CoverCenterCrop);
+    let pre = Preprocessor::new(
+        common::W as u32,
+        common::H as u32,
+        ResizePolicy::CoverCenterCrop,
+    );
     let train_ds = common::make_dataset(dir.path(), "train", &train_poses);
     let test_ds = common::make_dataset(dir.path(), "test", &test_poses);
     let samples = load_samples(&train_ds, &pre).unwrap();
     let data = TrainData::split(&pre, samples, None, 0.0, 7).unwrap();
     let spec = squeezepose_model::ModelSpec::squeezenet11(common::W, common::H);
-    for (mode, epochs, lr) in [(Mode::Head, head_epochs, 3e-3), (Mode::Full, full_epochs, 2e-3)] {
+    for (mode, epochs, lr) in [
+        (Mode::Head, head_epochs, 3e-3),
+        (Mode::Full, full_epochs, 2e-3),
+    ] {
         let config = TrainConfig {
             mode,
             epochs,
@@ -38,7 +48,10 @@ fn main() {
         let errors: Vec<PoseError> = report
             .per_image
             .iter()
-            .map(|r| PoseError { position_m: r.position_error_m, rotation_deg: r.rotation_error_deg })
+            .map(|r| PoseError {
+                position_m: r.position_error_m,
+                rotation_deg: r.rotation_error_deg,
+            })
             .collect();
         let s = ErrorSummary::of(&errors);
         println!(

@@ -9,10 +9,10 @@ use serde::{Deserialize, Serialize};
 use squeezepose_geom::{Pose, UnitQuaternion, Vector3};
 use squeezepose_model::{ModelSpec, Preprocessor, ResizePolicy, Weights};
 
+use crate::TrainError;
 use crate::data::{Sample, TrainData};
 use crate::net::{BnMode, Net};
 use crate::train::{Init, Mode, TrainConfig, train};
-use crate::TrainError;
 
 /// What one measurement gave.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -43,10 +43,20 @@ pub fn synthetic_samples(width: usize, height: usize, n: usize, seed: u64) -> Ve
     (0..n)
         .map(|i| Sample {
             name: format!("synthetic_{i:04}"),
-            image: (0..3 * width * height).map(|_| rng.random_range(-2.0f32..2.0)).collect(),
+            image: (0..3 * width * height)
+                .map(|_| rng.random_range(-2.0f32..2.0))
+                .collect(),
             pose: Pose::new(
-                Vector3::new(rng.random_range(-5.0..5.0), rng.random_range(-5.0..5.0), rng.random_range(0.0..3.0)),
-                UnitQuaternion::from_euler_angles(rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5), rng.random_range(-3.0..3.0)),
+                Vector3::new(
+                    rng.random_range(-5.0..5.0),
+                    rng.random_range(-5.0..5.0),
+                    rng.random_range(0.0..3.0),
+                ),
+                UnitQuaternion::from_euler_angles(
+                    rng.random_range(-0.5..0.5),
+                    rng.random_range(-0.5..0.5),
+                    rng.random_range(-3.0..3.0),
+                ),
             ),
             rendered: false,
         })
@@ -55,10 +65,23 @@ pub fn synthetic_samples(width: usize, height: usize, n: usize, seed: u64) -> Ve
 
 /// Trains `epochs` epochs (the first is a warm-up and not counted) of `images` synthetic images at
 /// `width`×`height` in `mode`, and measures inference speed at the same batch size.
-pub fn measure(mode: Mode, width: usize, height: usize, batch_size: usize, images: usize, epochs: usize) -> Result<TrainBench, TrainError> {
+pub fn measure(
+    mode: Mode,
+    width: usize,
+    height: usize,
+    batch_size: usize,
+    images: usize,
+    epochs: usize,
+) -> Result<TrainBench, TrainError> {
     let spec = ModelSpec::squeezenet11(width, height);
     let pre = Preprocessor::new(width as u32, height as u32, ResizePolicy::CoverCenterCrop);
-    let data = TrainData::split(&pre, synthetic_samples(width, height, images, 1), None, 0.0, 1)?;
+    let data = TrainData::split(
+        &pre,
+        synthetic_samples(width, height, images, 1),
+        None,
+        0.0,
+        1,
+    )?;
     let config = TrainConfig {
         mode,
         epochs: epochs.max(2),

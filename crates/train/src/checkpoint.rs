@@ -69,7 +69,11 @@ fn err(path: &Path, message: impl Into<String>) -> TrainError {
     }
 }
 
-fn weights_to(map: &mut HashMap<String, Tensor>, prefix: &str, w: &Weights) -> Result<(), TrainError> {
+fn weights_to(
+    map: &mut HashMap<String, Tensor>,
+    prefix: &str,
+    w: &Weights,
+) -> Result<(), TrainError> {
     for (name, t) in w.iter() {
         map.insert(
             format!("{prefix}{name}"),
@@ -99,7 +103,10 @@ pub fn save(path: &Path, ck: &Checkpoint) -> Result<(), TrainError> {
     }
     for (prefix, moments) in [("m.", &ck.adam_m), ("v.", &ck.adam_v)] {
         for (name, t) in moments {
-            map.insert(format!("{prefix}{name}"), t.to_device(&Device::Cpu)?.to_dtype(DType::F32)?);
+            map.insert(
+                format!("{prefix}{name}"),
+                t.to_device(&Device::Cpu)?.to_dtype(DType::F32)?,
+            );
         }
     }
     let state = State {
@@ -122,9 +129,13 @@ pub fn save(path: &Path, ck: &Checkpoint) -> Result<(), TrainError> {
 
 /// Reads a checkpoint written by [`save`]; moments are placed on `device`.
 pub fn load(path: &Path, device: &Device) -> Result<Checkpoint, TrainError> {
-    let map = candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| err(path, e.to_string()))?;
-    let state = map.get("state").ok_or_else(|| err(path, "no state record (not a training checkpoint)"))?;
-    let state: State = serde_json::from_slice(&state.to_vec1::<u8>()?).map_err(|e| err(path, e.to_string()))?;
+    let map =
+        candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| err(path, e.to_string()))?;
+    let state = map
+        .get("state")
+        .ok_or_else(|| err(path, "no state record (not a training checkpoint)"))?;
+    let state: State =
+        serde_json::from_slice(&state.to_vec1::<u8>()?).map_err(|e| err(path, e.to_string()))?;
     let moments = |prefix: &str| -> Result<BTreeMap<String, Tensor>, TrainError> {
         let mut out = BTreeMap::new();
         for (k, t) in &map {

@@ -79,7 +79,9 @@ pub fn tensor_to_rgb(tensor: &[f32], width: usize, height: usize) -> RgbImage {
 /// Reads and preprocesses every image of `dataset` into memory (in parallel). A missing or
 /// unreadable file, or an image the preprocessor refuses, is an error naming the image.
 pub fn load_samples(dataset: &Dataset, pre: &Preprocessor) -> Result<Vec<Sample>, TrainError> {
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).max(1);
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .max(1);
     let chunk = dataset.images.len().div_ceil(threads).max(1);
     let results: Vec<Result<Vec<Sample>, TrainError>> = std::thread::scope(|scope| {
         let handles: Vec<_> = dataset
@@ -90,16 +92,19 @@ pub fn load_samples(dataset: &Dataset, pre: &Preprocessor) -> Result<Vec<Sample>
                     images
                         .iter()
                         .map(|img| {
-                            let path = img.path.as_ref().ok_or_else(|| TrainError::MissingImage {
-                                name: img.name.clone(),
-                                path: "(not resolved)".into(),
-                                message: "the dataset was loaded without resolving image files".into(),
-                            })?;
-                            let bytes = std::fs::read(path).map_err(|e| TrainError::MissingImage {
-                                name: img.name.clone(),
-                                path: path.display().to_string(),
-                                message: e.to_string(),
-                            })?;
+                            let path =
+                                img.path.as_ref().ok_or_else(|| TrainError::MissingImage {
+                                    name: img.name.clone(),
+                                    path: "(not resolved)".into(),
+                                    message: "the dataset was loaded without resolving image files"
+                                        .into(),
+                                })?;
+                            let bytes =
+                                std::fs::read(path).map_err(|e| TrainError::MissingImage {
+                                    name: img.name.clone(),
+                                    path: path.display().to_string(),
+                                    message: e.to_string(),
+                                })?;
                             let image = pre.run(&bytes).map_err(|source| TrainError::Image {
                                 name: img.name.clone(),
                                 source,
@@ -186,7 +191,9 @@ impl TrainData {
             }
         }
         if val.as_ref().is_some_and(|v| v.iter().any(|s| s.rendered)) {
-            return Err(TrainError::Config("rendered views cannot be validation images".into()));
+            return Err(TrainError::Config(
+                "rendered views cannot be validation images".into(),
+            ));
         }
         let (train, val) = match val {
             Some(v) if v.is_empty() => return Err(TrainError::EmptyDataset("validation")),
@@ -194,7 +201,9 @@ impl TrainData {
             None if fraction <= 0.0 => (train, Vec::new()),
             None => {
                 if !(fraction < 1.0) {
-                    return Err(TrainError::Config(format!("validation fraction {fraction} must be below 1")));
+                    return Err(TrainError::Config(format!(
+                        "validation fraction {fraction} must be below 1"
+                    )));
                 }
                 let real: Vec<usize> = (0..train.len()).filter(|&i| !train[i].rendered).collect();
                 let n_val = ((real.len() as f64 * fraction).round() as usize).max(1);

@@ -95,21 +95,22 @@ pub fn evaluate_model(model: &PoseModel, dataset: &Dataset) -> Result<EvalReport
                 scope.spawn(move || {
                     imgs.iter()
                         .map(|img| {
-                            let path = img.path.as_ref().ok_or_else(|| TrainError::MissingImage {
-                                name: img.name.clone(),
-                                path: "(not resolved)".into(),
-                                message: "the dataset was loaded without resolving image files".into(),
-                            })?;
-                            let bytes = std::fs::read(path).map_err(|e| TrainError::MissingImage {
-                                name: img.name.clone(),
-                                path: path.display().to_string(),
-                                message: e.to_string(),
-                            })?;
+                            let path =
+                                img.path.as_ref().ok_or_else(|| TrainError::MissingImage {
+                                    name: img.name.clone(),
+                                    path: "(not resolved)".into(),
+                                    message: "the dataset was loaded without resolving image files"
+                                        .into(),
+                                })?;
+                            let bytes =
+                                std::fs::read(path).map_err(|e| TrainError::MissingImage {
+                                    name: img.name.clone(),
+                                    path: path.display().to_string(),
+                                    message: e.to_string(),
+                                })?;
                             let p = model.predict(&bytes)?;
-                            let estimate = pose_from(
-                                p.position.map(f64::from),
-                                p.orientation.map(f64::from),
-                            );
+                            let estimate =
+                                pose_from(p.position.map(f64::from), p.orientation.map(f64::from));
                             let e = PoseError::between(&estimate, &img.pose);
                             Ok(ImageResult {
                                 name: img.name.clone(),
@@ -123,7 +124,10 @@ pub fn evaluate_model(model: &PoseModel, dataset: &Dataset) -> Result<EvalReport
                 })
             })
             .collect();
-        handles.into_iter().map(|h| h.join().expect("evaluation thread panicked")).collect()
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("evaluation thread panicked"))
+            .collect()
     });
     let mut results = Vec::with_capacity(dataset.images.len());
     for p in parts {

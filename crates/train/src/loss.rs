@@ -26,17 +26,38 @@ pub fn posenet_loss(
 ) -> candle_core::Result<Tensor> {
     let dp = (position - position_gt)?.sqr()?.sum(1)?;
     let lp = dp.affine(1.0, NORM_EPSILON)?.sqrt()?;
-    let qnorm = rotation.sqr()?.sum_keepdim(1)?.affine(1.0, NORM_EPSILON)?.sqrt()?;
+    let qnorm = rotation
+        .sqr()?
+        .sum_keepdim(1)?
+        .affine(1.0, NORM_EPSILON)?
+        .sqrt()?;
     let qn = rotation.broadcast_div(&qnorm)?;
-    let lq = (rotation_gt - qn)?.sqr()?.sum(1)?.affine(1.0, NORM_EPSILON)?.sqrt()?;
+    let lq = (rotation_gt - qn)?
+        .sqr()?
+        .sum(1)?
+        .affine(1.0, NORM_EPSILON)?
+        .sqrt()?;
     (lp + lq.affine(beta, 0.0)?)?.mean_all()
 }
 
 /// [`posenet_loss`] for one sample in plain f64 (an independent implementation for tests and for
 /// the validation score).
-pub fn posenet_loss_one(position: [f64; 3], rotation: [f64; 4], position_gt: [f64; 3], rotation_gt: [f64; 4], beta: f64) -> f64 {
+pub fn posenet_loss_one(
+    position: [f64; 3],
+    rotation: [f64; 4],
+    position_gt: [f64; 3],
+    rotation_gt: [f64; 4],
+    beta: f64,
+) -> f64 {
     let dp: f64 = (0..3).map(|i| (position[i] - position_gt[i]).powi(2)).sum();
-    let qn = rotation.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
-    let dq: f64 = (0..4).map(|i| (rotation_gt[i] - rotation[i] / qn).powi(2)).sum();
+    let qn = rotation
+        .iter()
+        .map(|v| v * v)
+        .sum::<f64>()
+        .sqrt()
+        .max(1e-12);
+    let dq: f64 = (0..4)
+        .map(|i| (rotation_gt[i] - rotation[i] / qn).powi(2))
+        .sum();
     dp.sqrt() + beta * dq.sqrt()
 }

@@ -78,14 +78,20 @@ pub fn is_trainable(kind: ParamKind) -> bool {
 impl Net {
     /// Builds the network for `spec` with `weights` (validated against the spec) on `device`,
     /// computing in `dtype` (F32 for training; F64 for gradient checks).
-    pub fn new(spec: &ModelSpec, weights: &Weights, device: &Device, dtype: DType) -> Result<Self, TrainError> {
+    pub fn new(
+        spec: &ModelSpec,
+        weights: &Weights,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self, TrainError> {
         spec.validate().map_err(TrainError::Config)?;
         weights.validate(spec)?;
         let mut vars = BTreeMap::new();
         let mut stats = BTreeMap::new();
         for p in spec.params() {
             let t = weights.get(&p.name).expect("validated");
-            let tensor = Tensor::from_slice(&t.data, t.shape.as_slice(), device)?.to_dtype(dtype)?;
+            let tensor =
+                Tensor::from_slice(&t.data, t.shape.as_slice(), device)?.to_dtype(dtype)?;
             if is_trainable(p.kind) {
                 vars.insert(p.name, Var::from_tensor(&tensor)?);
             } else {
@@ -129,7 +135,9 @@ impl Net {
         let head: Vec<String> = self.head_layer_names();
         self.vars
             .iter()
-            .filter(|(name, _)| !head_only || head.iter().any(|h| name.starts_with(&format!("{h}."))))
+            .filter(|(name, _)| {
+                !head_only || head.iter().any(|h| name.starts_with(&format!("{h}.")))
+            })
             .map(|(n, v)| (n.clone(), v.clone()))
             .collect()
     }
@@ -158,7 +166,8 @@ impl Net {
         weights.validate(&self.spec)?;
         for p in self.spec.params() {
             let t = weights.get(&p.name).expect("validated");
-            let tensor = Tensor::from_slice(&t.data, t.shape.as_slice(), &self.device)?.to_dtype(self.dtype)?;
+            let tensor = Tensor::from_slice(&t.data, t.shape.as_slice(), &self.device)?
+                .to_dtype(self.dtype)?;
             match self.vars.get(&p.name) {
                 Some(v) => v.set(&tensor)?,
                 None => {
@@ -205,7 +214,12 @@ impl Net {
         Ok((position, rotation))
     }
 
-    fn trunk(&self, x: &Tensor, mode: BnMode, stats: &mut Vec<BatchStat>) -> Result<Tensor, TrainError> {
+    fn trunk(
+        &self,
+        x: &Tensor,
+        mode: BnMode,
+        stats: &mut Vec<BatchStat>,
+    ) -> Result<Tensor, TrainError> {
         let mut x = x.clone();
         for layer in &self.spec.layers {
             x = match layer {
@@ -221,7 +235,9 @@ impl Net {
                 Layer::Fc(_) => unreachable!("validated specs pool before any FC layer"),
             };
         }
-        Err(TrainError::Config("the spec has no global average pooling".into()))
+        Err(TrainError::Config(
+            "the spec has no global average pooling".into(),
+        ))
     }
 
     fn leaky(&self, x: &Tensor) -> candle_core::Result<Tensor> {
@@ -238,9 +254,18 @@ impl Net {
         let n = &c.name;
         let channels = (1, c.out_channels, 1, 1);
         let w = self.var(&format!("{n}.weight"))?.as_tensor();
-        let b = self.var(&format!("{n}.bias"))?.as_tensor().reshape(channels)?;
-        let gamma = self.var(&format!("{n}.bn.gamma"))?.as_tensor().reshape(channels)?;
-        let beta = self.var(&format!("{n}.bn.beta"))?.as_tensor().reshape(channels)?;
+        let b = self
+            .var(&format!("{n}.bias"))?
+            .as_tensor()
+            .reshape(channels)?;
+        let gamma = self
+            .var(&format!("{n}.bn.gamma"))?
+            .as_tensor()
+            .reshape(channels)?;
+        let beta = self
+            .var(&format!("{n}.bn.beta"))?
+            .as_tensor()
+            .reshape(channels)?;
         let eps = self.spec.bn_epsilon as f64;
         let y = conv2d_gemm(x, w, c)?.broadcast_add(&b)?;
         let y = match mode {
@@ -258,13 +283,19 @@ impl Net {
                 let centred = y.broadcast_sub(&mean)?;
                 let var = centred.sqr()?.mean_keepdim((0, 2, 3))?;
                 let inv = var.affine(1.0, eps)?.sqrt()?.recip()?;
-                let unbiased = if count > 1.0 { count / (count - 1.0) } else { 1.0 };
+                let unbiased = if count > 1.0 {
+                    count / (count - 1.0)
+                } else {
+                    1.0
+                };
                 stats.push(BatchStat {
                     layer: n.clone(),
                     mean: mean.flatten_all()?.detach(),
                     var: var.flatten_all()?.affine(unbiased, 0.0)?.detach(),
                 });
-                centred.broadcast_mul(&inv.broadcast_mul(&gamma)?)?.broadcast_add(&beta)?
+                centred
+                    .broadcast_mul(&inv.broadcast_mul(&gamma)?)?
+                    .broadcast_add(&beta)?
             }
         };
         Ok(self.leaky(&y)?)
@@ -279,7 +310,11 @@ impl Net {
 
     /// Moves the running statistics towards a batch's: `running = (1 − m) · running + m · batch`
     /// (PyTorch's momentum convention, unbiased variance).
-    pub fn update_running_stats(&mut self, batch: &[BatchStat], momentum: f64) -> Result<(), TrainError> {
+    pub fn update_running_stats(
+        &mut self,
+        batch: &[BatchStat],
+        momentum: f64,
+    ) -> Result<(), TrainError> {
         for s in batch {
             for (suffix, value) in [("bn.mean", &s.mean), ("bn.var", &s.var)] {
                 let name = format!("{}.{suffix}", s.layer);
@@ -305,7 +340,8 @@ pub fn conv2d_gemm(x: &Tensor, w: &Tensor, c: &ConvLayer) -> Result<Tensor, Trai
     let (k, s) = (c.kernel, c.stride);
     let (oh, ow) = (c.output_size(h), c.output_size(wd));
     let x = if c.pad > 0 {
-        x.pad_with_zeros(2, c.pad, c.pad)?.pad_with_zeros(3, c.pad, c.pad)?
+        x.pad_with_zeros(2, c.pad, c.pad)?
+            .pad_with_zeros(3, c.pad, c.pad)?
     } else {
         x.clone()
     };
@@ -323,11 +359,19 @@ pub fn conv2d_gemm(x: &Tensor, w: &Tensor, c: &ConvLayer) -> Result<Tensor, Trai
         Tensor::stack(&views, 2)?.reshape((n, ch * k * k, oh * ow))?
     };
     let w2 = w.reshape((c.out_channels, ch * k * k))?;
-    Ok(w2.broadcast_matmul(&cols)?.reshape((n, c.out_channels, oh, ow))?)
+    Ok(w2
+        .broadcast_matmul(&cols)?
+        .reshape((n, c.out_channels, oh, ow))?)
 }
 
 /// Elements `offset, offset + s, …` (`count` of them) along `axis`.
-fn take_strided(x: &Tensor, axis: usize, offset: usize, s: usize, count: usize) -> Result<Tensor, TrainError> {
+fn take_strided(
+    x: &Tensor,
+    axis: usize,
+    offset: usize,
+    s: usize,
+    count: usize,
+) -> Result<Tensor, TrainError> {
     if s == 1 {
         return Ok(x.narrow(axis, offset, count)?);
     }
@@ -336,7 +380,8 @@ fn take_strided(x: &Tensor, axis: usize, offset: usize, s: usize, count: usize) 
     let v = if avail >= len {
         x.narrow(axis, offset, len)?
     } else {
-        x.narrow(axis, offset, avail)?.pad_with_zeros(axis, 0, len - avail)?
+        x.narrow(axis, offset, avail)?
+            .pad_with_zeros(axis, 0, len - avail)?
     };
     let mut dims = v.dims().to_vec();
     dims[axis] = count;
@@ -352,7 +397,13 @@ pub fn max_pool_ceil(x: &Tensor, p: &MaxPoolLayer) -> Result<Tensor, TrainError>
     pool_axis(&x, 3, p.kernel, p.stride, p.output_size(x.dim(3)?))
 }
 
-fn pool_axis(x: &Tensor, axis: usize, k: usize, s: usize, out: usize) -> Result<Tensor, TrainError> {
+fn pool_axis(
+    x: &Tensor,
+    axis: usize,
+    k: usize,
+    s: usize,
+    out: usize,
+) -> Result<Tensor, TrainError> {
     let len = x.dim(axis)?;
     // Rows used: 0 ..= s·(out − 1) + k − 1, rounded up to a multiple of s for the reshape.
     let needed = (s * (out - 1) + k).div_ceil(s) * s;
@@ -407,7 +458,12 @@ mod tests {
     #[test]
     fn gemm_convolution_matches_candle_conv2d() {
         let dev = Device::Cpu;
-        for (ch, o, k, s, p, h, w) in [(3, 5, 3, 2, 0, 9, 12), (4, 6, 3, 1, 1, 7, 5), (6, 3, 1, 1, 0, 4, 6), (2, 3, 3, 2, 1, 8, 8)] {
+        for (ch, o, k, s, p, h, w) in [
+            (3, 5, 3, 2, 0, 9, 12),
+            (4, 6, 3, 1, 1, 7, 5),
+            (6, 3, 1, 1, 0, 4, 6),
+            (2, 3, 3, 2, 1, 8, 8),
+        ] {
             let c = ConvLayer {
                 name: "c".into(),
                 in_channels: ch,
@@ -416,14 +472,25 @@ mod tests {
                 stride: s,
                 pad: p,
             };
-            let x: Vec<f32> = (0..2 * ch * h * w).map(|i| ((i * 31) % 23) as f32 / 7.0 - 1.5).collect();
+            let x: Vec<f32> = (0..2 * ch * h * w)
+                .map(|i| ((i * 31) % 23) as f32 / 7.0 - 1.5)
+                .collect();
             let x = Tensor::from_vec(x, (2, ch, h, w), &dev).unwrap();
-            let wt: Vec<f32> = (0..o * ch * k * k).map(|i| ((i * 17) % 13) as f32 / 6.0 - 1.0).collect();
+            let wt: Vec<f32> = (0..o * ch * k * k)
+                .map(|i| ((i * 17) % 13) as f32 / 6.0 - 1.0)
+                .collect();
             let wt = Tensor::from_vec(wt, (o, ch, k, k), &dev).unwrap();
             let ours = conv2d_gemm(&x, &wt, &c).unwrap();
             let theirs = x.conv2d(&wt, p, s, 1, 1).unwrap();
             assert_eq!(ours.dims(), theirs.dims());
-            let d = (ours - theirs).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let d = (ours - theirs)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
             assert!(d < 1e-4, "{d}");
         }
     }
@@ -436,7 +503,9 @@ mod tests {
             stride: 2,
         };
         for (h, w) in [(7, 8), (111, 111), (56, 59), (4, 5), (3, 3)] {
-            let data: Vec<f32> = (0..h * w).map(|i| ((i * 7919) % 101) as f32 - 50.0).collect();
+            let data: Vec<f32> = (0..h * w)
+                .map(|i| ((i * 7919) % 101) as f32 - 50.0)
+                .collect();
             let x = Tensor::from_slice(&data, (1, 1, h, w), &Device::Cpu).unwrap();
             let y = max_pool_ceil(&x, &p).unwrap();
             assert_eq!(y.dims(), &[1, 1, p.output_size(h), p.output_size(w)]);

@@ -59,7 +59,12 @@ impl Adam {
 
     /// One update of `vars` from `grads` at learning rate `lr`. Variables without a gradient are
     /// left alone.
-    pub fn step(&mut self, vars: &[(String, Var)], grads: &GradStore, lr: f64) -> candle_core::Result<()> {
+    pub fn step(
+        &mut self,
+        vars: &[(String, Var)],
+        grads: &GradStore,
+        lr: f64,
+    ) -> candle_core::Result<()> {
         self.t += 1;
         let AdamConfig {
             beta1,
@@ -146,7 +151,9 @@ impl LrSchedule {
                 let cos = 0.5 * (1.0 + (std::f64::consts::PI * t).cos());
                 base * (final_fraction + (1.0 - final_fraction) * cos)
             }
-            Self::Step { every, gamma } => base * gamma.powi((progress as usize / every.max(1)) as i32),
+            Self::Step { every, gamma } => {
+                base * gamma.powi((progress as usize / every.max(1)) as i32)
+            }
         }
     }
 }

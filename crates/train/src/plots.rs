@@ -45,7 +45,9 @@ pub fn init_font(preferred: Option<&Path>) -> bool {
                 }
             }
         }
-        tracing::warn!("no TrueType font found; plots are drawn without text (set SQUEEZEPOSE_PLOT_FONT)");
+        tracing::warn!(
+            "no TrueType font found; plots are drawn without text (set SQUEEZEPOSE_PLOT_FONT)"
+        );
         false
     })
 }
@@ -68,7 +70,12 @@ enum Plot<'a> {
 
 /// Writes the four plots as PNG and SVG into `dir` (created if needed); returns the files written.
 /// `train` are the training camera positions (may be empty).
-pub fn write_plots(report: &EvalReport, train: &[Vector3<f64>], dir: &Path, font: Option<&Path>) -> Result<Vec<PathBuf>, TrainError> {
+pub fn write_plots(
+    report: &EvalReport,
+    train: &[Vector3<f64>],
+    dir: &Path,
+    font: Option<&Path>,
+) -> Result<Vec<PathBuf>, TrainError> {
     let out_err = |path: &Path, message: String| TrainError::Output {
         path: path.to_path_buf(),
         message,
@@ -76,14 +83,22 @@ pub fn write_plots(report: &EvalReport, train: &[Vector3<f64>], dir: &Path, font
     std::fs::create_dir_all(dir).map_err(|e| out_err(dir, e.to_string()))?;
     let text = init_font(font);
     let truth: Vec<_> = report.per_image.iter().map(|r| r.truth.position).collect();
-    let estimate: Vec<_> = report.per_image.iter().map(|r| r.estimate.position).collect();
+    let estimate: Vec<_> = report
+        .per_image
+        .iter()
+        .map(|r| r.estimate.position)
+        .collect();
     let plots = [
         (
             "position_error_hist",
             Plot::Histogram {
                 title: "Position error",
                 xlabel: "position error (m)",
-                values: report.per_image.iter().map(|r| r.position_error_m).collect(),
+                values: report
+                    .per_image
+                    .iter()
+                    .map(|r| r.position_error_m)
+                    .collect(),
             },
         ),
         (
@@ -91,7 +106,11 @@ pub fn write_plots(report: &EvalReport, train: &[Vector3<f64>], dir: &Path, font
             Plot::Histogram {
                 title: "Rotation error",
                 xlabel: "rotation error (deg)",
-                values: report.per_image.iter().map(|r| r.rotation_error_deg).collect(),
+                values: report
+                    .per_image
+                    .iter()
+                    .map(|r| r.rotation_error_deg)
+                    .collect(),
             },
         ),
         (
@@ -135,11 +154,19 @@ pub fn write_plots(report: &EvalReport, train: &[Vector3<f64>], dir: &Path, font
     Ok(written)
 }
 
-fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, plot: &Plot<'_>, text: bool) -> Result<(), String> {
+fn draw<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    plot: &Plot<'_>,
+    text: bool,
+) -> Result<(), String> {
     let e = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
     root.fill(&WHITE).map_err(e)?;
     match plot {
-        Plot::Histogram { title, xlabel, values } => {
+        Plot::Histogram {
+            title,
+            xlabel,
+            values,
+        } => {
             let max = values.iter().copied().fold(0.0f64, f64::max);
             let top = if max > 0.0 { max * 1.05 } else { 1.0 };
             let bins = ((values.len() as f64).sqrt().ceil() as usize).clamp(5, 40);
@@ -160,7 +187,9 @@ fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, plot: &Plot<'_>, text
             let mut chart = builder.build_cartesian_2d(0.0..top, 0.0..ymax).map_err(e)?;
             let mut mesh = chart.configure_mesh();
             if text {
-                mesh.x_desc(*xlabel).y_desc("images").label_style(("sans-serif", 16));
+                mesh.x_desc(*xlabel)
+                    .y_desc("images")
+                    .label_style(("sans-serif", 16));
             } else {
                 mesh.x_labels(0).y_labels(0);
             }
@@ -217,7 +246,9 @@ fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, plot: &Plot<'_>, text
             let mut chart = builder.build_cartesian_2d(xr, yr).map_err(e)?;
             let mut mesh = chart.configure_mesh();
             if text {
-                mesh.x_desc(labels.0).y_desc(labels.1).label_style(("sans-serif", 16));
+                mesh.x_desc(labels.0)
+                    .y_desc(labels.1)
+                    .label_style(("sans-serif", 16));
             } else {
                 mesh.x_labels(0).y_labels(0);
             }
@@ -231,7 +262,11 @@ fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, plot: &Plot<'_>, text
                 }))
                 .map_err(e)?;
             let train_series = chart
-                .draw_series(train.iter().map(|p| Circle::new((p[a], p[b]), 3, green.filled())))
+                .draw_series(
+                    train
+                        .iter()
+                        .map(|p| Circle::new((p[a], p[b]), 3, green.filled())),
+                )
                 .map_err(e)?;
             if text {
                 train_series
@@ -239,7 +274,11 @@ fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, plot: &Plot<'_>, text
                     .legend(move |(x, y)| Circle::new((x, y), 4, green.filled()));
             }
             let truth_series = chart
-                .draw_series(truth.iter().map(|p| Circle::new((p[a], p[b]), 4, blue.filled())))
+                .draw_series(
+                    truth
+                        .iter()
+                        .map(|p| Circle::new((p[a], p[b]), 4, blue.filled())),
+                )
                 .map_err(e)?;
             if text {
                 truth_series
@@ -247,7 +286,11 @@ fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, plot: &Plot<'_>, text
                     .legend(move |(x, y)| Circle::new((x, y), 4, blue.filled()));
             }
             let est_series = chart
-                .draw_series(estimate.iter().map(|p| Cross::new((p[a], p[b]), 5, red.stroke_width(2))))
+                .draw_series(
+                    estimate
+                        .iter()
+                        .map(|p| Cross::new((p[a], p[b]), 5, red.stroke_width(2))),
+                )
                 .map_err(e)?;
             if text {
                 est_series

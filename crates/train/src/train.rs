@@ -23,14 +23,16 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use squeezepose_geom::{ErrorSummary, PoseError};
-use squeezepose_model::{LoadedModel, ModelError, ModelMeta, ModelSpec, TrunkImport, Weights, write_onnx};
+use squeezepose_model::{
+    LoadedModel, ModelError, ModelMeta, ModelSpec, TrunkImport, Weights, write_onnx,
+};
 
+use crate::TrainError;
 use crate::checkpoint::{self, Checkpoint, Fingerprint};
 use crate::data::{AugmentContext, Sample, TrainData};
 use crate::loss::{posenet_loss, posenet_loss_one};
 use crate::net::{BatchStat, BnMode, Net};
 use crate::optim::{Adam, AdamConfig, LrSchedule};
-use crate::TrainError;
 
 /// Which parameters are trained.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -140,7 +142,9 @@ pub enum Init {
 pub fn load_init(bytes: &[u8], spec: &ModelSpec) -> Result<Init, TrainError> {
     match squeezepose_model::read_model(bytes) {
         Ok(m) => Ok(Init::Model(m)),
-        Err(ModelError::NotOurs(_)) => Ok(Init::Trunk(squeezepose_model::read_squeezenet_trunk(bytes, spec)?)),
+        Err(ModelError::NotOurs(_)) => Ok(Init::Trunk(squeezepose_model::read_squeezenet_trunk(
+            bytes, spec,
+        )?)),
         Err(e) => Err(e.into()),
     }
 }
@@ -218,7 +222,10 @@ impl TrainOutcome {
     /// The validation errors of the kept epoch.
     pub fn best_val(&self) -> Option<ValMetrics> {
         let best = self.best_epoch?;
-        self.history.iter().find(|r| r.epoch == best).and_then(|r| r.val)
+        self.history
+            .iter()
+            .find(|r| r.epoch == best)
+            .and_then(|r| r.val)
     }
 }
 
@@ -234,7 +241,11 @@ pub fn position_normalization(samples: &[Sample]) -> ([f32; 3], f32) {
     }
     let ms: f64 = samples
         .iter()
-        .map(|s| (0..3).map(|i| (s.pose.position[i] - c[i]).powi(2)).sum::<f64>())
+        .map(|s| {
+            (0..3)
+                .map(|i| (s.pose.position[i] - c[i]).powi(2))
+                .sum::<f64>()
+        })
         .sum::<f64>()
         / n;
     let scale = if ms.sqrt() > 1e-6 { ms.sqrt() } else { 1.0 };
@@ -242,7 +253,12 @@ pub fn position_normalization(samples: &[Sample]) -> ([f32; 3], f32) {
 }
 
 /// [`train_observed`] without an observer.
-pub fn train(spec: &ModelSpec, config: &TrainConfig, data: &TrainData, init: &Init) -> Result<TrainOutcome, TrainError> {
+pub fn train(
+    spec: &ModelSpec,
+    config: &TrainConfig,
+    data: &TrainData,
+    init: &Init,
+) -> Result<TrainOutcome, TrainError> {
     train_observed(spec, config, data, init, &mut |_| ControlFlow::Continue(()))
 }
 
@@ -285,9 +301,12 @@ pub fn train_observed(
         )));
     }
     if config.epochs == 0 || config.batch_size == 0 {
-        return Err(TrainError::Config("epochs and batch size must be at least 1".into()));
+        return Err(TrainError::Config(
+            "epochs and batch size must be at least 1".into(),
+        ));
     }
-    if !(config.beta.is_finite() && config.beta >= 0.0 && config.lr.is_finite() && config.lr > 0.0) {
+    if !(config.beta.is_finite() && config.beta >= 0.0 && config.lr.is_finite() && config.lr > 0.0)
+    {
         return Err(TrainError::Config(format!(
             "beta ({}) must be >= 0 and the learning rate ({}) > 0",
             config.beta, config.lr
@@ -297,17 +316,24 @@ pub fn train_observed(
 
     // Initial weights and the position normalization.
     let (weights, (centre, scale)) = match init {
-        Init::Scratch => (Weights::kaiming(spec, config.seed), position_normalization(&data.train)),
+        Init::Scratch => (
+            Weights::kaiming(spec, config.seed),
+            position_normalization(&data.train),
+        ),
         Init::Model(m) => {
             let mut same = m.spec.clone();
             same.input_width = spec.input_width;
             same.input_height = spec.input_height;
             if &same != spec {
                 return Err(TrainError::Config(
-                    "the --init model has a different architecture than the one being trained".into(),
+                    "the --init model has a different architecture than the one being trained"
+                        .into(),
                 ));
             }
-            (m.weights.clone(), (m.meta.position_centre, m.meta.position_scale))
+            (
+                m.weights.clone(),
+                (m.meta.position_centre, m.meta.position_scale),
+            )
         }
         Init::Trunk(t) => {
             let mut w = Weights::kaiming(spec, config.seed);
@@ -339,7 +365,11 @@ pub fn train_observed(
     let (train_f, val_f) = if head_only {
         (
             Some(features(&net, &data.train, config.batch_size)?),
-            if data.val.is_empty() { None } else { Some(features(&net, &data.val, config.batch_size)?) },
+            if data.val.is_empty() {
+                None
+            } else {
+                Some(features(&net, &data.val, config.batch_size)?)
+            },
         )
     } else {
         (None, None)
@@ -358,7 +388,11 @@ pub fn train_observed(
     let n = data.train.len();
     let batch_size = config.batch_size.min(n);
     // Full mode needs two images per batch for batch statistics: a trailing batch of one is dropped.
-    let batches_per_epoch = if !head_only && n % batch_size == 1 && n > 1 { n / batch_size } else { n.div_ceil(batch_size) };
+    let batches_per_epoch = if !head_only && n % batch_size == 1 && n > 1 {
+        n / batch_size
+    } else {
+        n.div_ceil(batch_size)
+    };
     let rendered = data.train.iter().filter(|s| s.rendered).count();
     let fingerprint = Fingerprint {
         mode: config.mode,
@@ -397,7 +431,10 @@ pub fn train_observed(
         }
     }
 
-    let bar = progress_bar(config, (config.epochs.saturating_sub(start_epoch - 1)) * batches_per_epoch);
+    let bar = progress_bar(
+        config,
+        (config.epochs.saturating_sub(start_epoch - 1)) * batches_per_epoch,
+    );
     let mut stop = StopReason::Completed;
     let mut lr = config.lr;
     for epoch in start_epoch..=config.epochs {
@@ -409,13 +446,20 @@ pub fn train_observed(
         }
         let t0 = Instant::now();
         let mut order: Vec<usize> = (0..n).collect();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(epoch_seed(config.seed, epoch)));
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(epoch_seed(
+            config.seed,
+            epoch,
+        )));
         let mut loss_sum = 0.0;
         for b in 0..batches_per_epoch {
             let idx = &order[b * batch_size..((b + 1) * batch_size).min(n)];
             let progress = (epoch - 1) as f64 + b as f64 / batches_per_epoch as f64;
             lr = config.schedule.rate(config.lr, progress, config.epochs);
-            let ids = Tensor::from_vec(idx.iter().map(|&i| i as u32).collect::<Vec<_>>(), idx.len(), &dev)?;
+            let ids = Tensor::from_vec(
+                idx.iter().map(|&i| i as u32).collect::<Vec<_>>(),
+                idx.len(),
+                &dev,
+            )?;
             let pos_gt = train_split.positions.index_select(&ids, 0)?;
             let rot_gt = train_split.rotations.index_select(&ids, 0)?;
             let (pos, rot, stats) = match &train_split.features {
@@ -539,7 +583,8 @@ pub fn train_observed(
 }
 
 fn epoch_seed(seed: u64, epoch: usize) -> u64 {
-    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(epoch as u64)
+    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(epoch as u64)
 }
 
 fn progress_bar(config: &TrainConfig, steps: usize) -> ProgressBar {
@@ -548,8 +593,10 @@ fn progress_bar(config: &TrainConfig, steps: usize) -> ProgressBar {
     }
     let bar = ProgressBar::with_draw_target(Some(steps as u64), ProgressDrawTarget::stderr());
     bar.set_style(
-        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {percent:>3}% ETA {eta} {msg}")
-            .expect("valid template"),
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {percent:>3}% ETA {eta} {msg}",
+        )
+        .expect("valid template"),
     );
     bar.set_message(format!("epoch 1/{}", config.epochs));
     bar
@@ -585,19 +632,34 @@ fn batch_tensor(
             height: data.height,
             epoch,
             batch,
-            seed: epoch_seed(seed, epoch).wrapping_mul(31).wrapping_add(batch as u64),
+            seed: epoch_seed(seed, epoch)
+                .wrapping_mul(31)
+                .wrapping_add(batch as u64),
         };
         aug.augment(&mut buf, &rendered, &ctx);
     }
-    Ok(Tensor::from_vec(buf, (idx.len(), 3, data.height, data.width), dev)?)
+    Ok(Tensor::from_vec(
+        buf,
+        (idx.len(), 3, data.height, data.width),
+        dev,
+    )?)
 }
 
-fn images_tensor(samples: &[Sample], dev: &Device, width: usize, height: usize) -> Result<Tensor, TrainError> {
+fn images_tensor(
+    samples: &[Sample],
+    dev: &Device,
+    width: usize,
+    height: usize,
+) -> Result<Tensor, TrainError> {
     let mut buf = Vec::with_capacity(samples.len() * 3 * width * height);
     for s in samples {
         buf.extend_from_slice(&s.image);
     }
-    Ok(Tensor::from_vec(buf, (samples.len(), 3, height, width), dev)?)
+    Ok(Tensor::from_vec(
+        buf,
+        (samples.len(), 3, height, width),
+        dev,
+    )?)
 }
 
 /// Cached trunk features `[N, C]` of `samples` (inference-mode BatchNorm).
@@ -648,7 +710,14 @@ fn validate(
     scale: f32,
     config: &TrainConfig,
 ) -> Result<ValMetrics, TrainError> {
-    let preds = predict_world(net, &data.val, split.features.as_ref(), centre, scale, config.batch_size)?;
+    let preds = predict_world(
+        net,
+        &data.val,
+        split.features.as_ref(),
+        centre,
+        scale,
+        config.batch_size,
+    )?;
     let mut errors = Vec::with_capacity(preds.len());
     let mut score = 0.0;
     for (s, (p, q)) in data.val.iter().zip(&preds) {
@@ -670,7 +739,12 @@ fn validate(
 
 /// Recomputes the BatchNorm statistics as the average of batch statistics over the training set
 /// (training-mode forward passes with the final weights, no augmentation).
-fn precise_bn(net: &mut Net, data: &TrainData, batch_size: usize, dev: &Device) -> Result<(), TrainError> {
+fn precise_bn(
+    net: &mut Net,
+    data: &TrainData,
+    batch_size: usize,
+    dev: &Device,
+) -> Result<(), TrainError> {
     let mut sums: Vec<BatchStat> = Vec::new();
     let mut count = 0usize;
     for chunk in data.train.chunks(batch_size.max(2)) {

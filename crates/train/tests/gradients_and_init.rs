@@ -7,7 +7,9 @@ use candle_core::{DType, Device, Tensor};
 use prost::Message;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use squeezepose_model::{ConvLayer, FcLayer, FireLayer, Layer, MaxPoolLayer, ModelMeta, ModelSpec, Weights, write_onnx};
+use squeezepose_model::{
+    ConvLayer, FcLayer, FireLayer, Layer, MaxPoolLayer, ModelMeta, ModelSpec, Weights, write_onnx,
+};
 use squeezepose_train::{BnMode, Init, Net, load_init, posenet_loss};
 use tract_onnx::pb;
 
@@ -71,37 +73,61 @@ fn the_analytic_gradient_matches_finite_differences_on_a_tiny_network() {
     let dev = Device::Cpu;
     let net = Net::new(&spec, &weights, &dev, DType::F64).unwrap();
     let n = 3;
-    let x: Vec<f64> = (0..n * 3 * 33 * 33).map(|_| rng.random_range(-1.5..1.5)).collect();
-    let x = Tensor::from_vec(x, (n, 3, 33, 33), &dev).unwrap();
-    let p = Tensor::from_vec(vec![0.3, -0.2, 0.5, -1.0, 0.4, 0.1, 0.0, 0.8, -0.6], (n, 3), &dev).unwrap();
-    let q: Vec<f64> = [[0.9f64, 0.1, -0.3, 0.2], [0.5, -0.5, 0.5, 0.5], [0.2, 0.9, 0.1, -0.3]]
-        .iter()
-        .flat_map(|q| {
-            let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-            q.map(|v| v / n)
-        })
+    let x: Vec<f64> = (0..n * 3 * 33 * 33)
+        .map(|_| rng.random_range(-1.5..1.5))
         .collect();
+    let x = Tensor::from_vec(x, (n, 3, 33, 33), &dev).unwrap();
+    let p = Tensor::from_vec(
+        vec![0.3, -0.2, 0.5, -1.0, 0.4, 0.1, 0.0, 0.8, -0.6],
+        (n, 3),
+        &dev,
+    )
+    .unwrap();
+    let q: Vec<f64> = [
+        [0.9f64, 0.1, -0.3, 0.2],
+        [0.5, -0.5, 0.5, 0.5],
+        [0.2, 0.9, 0.1, -0.3],
+    ]
+    .iter()
+    .flat_map(|q| {
+        let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+        q.map(|v| v / n)
+    })
+    .collect();
     let q = Tensor::from_vec(q, (n, 4), &dev).unwrap();
     let beta = 3.0;
     let grads = loss_of(&net, &x, &p, &q, beta).backward().unwrap();
     let h = 1e-6;
     let mut checked = 0;
     for (name, var) in net.trainable(false) {
-        let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}"));
+        let g = grads
+            .get(var.as_tensor())
+            .unwrap_or_else(|| panic!("no gradient for {name}"));
         let g = g.flatten_all().unwrap().to_vec1::<f64>().unwrap();
-        let base = var.as_tensor().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let base = var
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
         let shape = var.as_tensor().shape().clone();
         for k in [0, base.len() / 2, base.len() - 1] {
             let at = |delta: f64| {
                 let mut w = base.clone();
                 w[k] += delta;
-                var.set(&Tensor::from_vec(w, shape.clone(), &dev).unwrap()).unwrap();
+                var.set(&Tensor::from_vec(w, shape.clone(), &dev).unwrap())
+                    .unwrap();
                 loss_of(&net, &x, &p, &q, beta).to_scalar::<f64>().unwrap()
             };
             let fd = (at(h) - at(-h)) / (2.0 * h);
-            var.set(&Tensor::from_vec(base.clone(), shape.clone(), &dev).unwrap()).unwrap();
+            var.set(&Tensor::from_vec(base.clone(), shape.clone(), &dev).unwrap())
+                .unwrap();
             let tol = 1e-5 * (1.0 + fd.abs().max(g[k].abs()));
-            assert!((fd - g[k]).abs() < tol, "{name}[{k}]: autograd {} vs finite difference {fd}", g[k]);
+            assert!(
+                (fd - g[k]).abs() < tol,
+                "{name}[{k}]: autograd {} vs finite difference {fd}",
+                g[k]
+            );
             checked += 1;
         }
     }
@@ -137,8 +163,13 @@ fn zoo_squeezenet11(seed: u64) -> (Vec<u8>, Vec<(Vec<usize>, Vec<f32>, Vec<f32>)
     for (i, shape) in shapes.iter().enumerate() {
         let n: usize = shape.iter().product();
         let w: Vec<f32> = (0..n).map(|_| rng.random_range(-0.1f32..0.1)).collect();
-        let b: Vec<f32> = (0..shape[0]).map(|_| rng.random_range(-0.1f32..0.1)).collect();
-        let (wn, bn) = (format!("squeezenet0_conv{i}_weight"), format!("squeezenet0_conv{i}_bias"));
+        let b: Vec<f32> = (0..shape[0])
+            .map(|_| rng.random_range(-0.1f32..0.1))
+            .collect();
+        let (wn, bn) = (
+            format!("squeezenet0_conv{i}_weight"),
+            format!("squeezenet0_conv{i}_bias"),
+        );
         inits.push(initializer(&wn, shape, &w));
         inits.push(initializer(&bn, &shape[..1], &b));
         let out = format!("squeezenet0_conv{i}_fwd");
@@ -188,9 +219,26 @@ fn a_zoo_squeezenet_maps_onto_the_trunk_with_identity_batchnorm_and_fresh_heads(
         let ours = w.get(&format!("{}.weight", c.name)).unwrap();
         assert_eq!(&ours.shape, shape, "{}", c.name);
         assert_eq!(&ours.data, wf, "{}", c.name);
-        assert_eq!(&w.get(&format!("{}.bias", c.name)).unwrap().data, bf, "{}", c.name);
-        assert!(w.get(&format!("{}.bn.gamma", c.name)).unwrap().data.iter().all(|&v| v == 1.0));
-        assert!(w.get(&format!("{}.bn.var", c.name)).unwrap().data.iter().all(|&v| v == 1.0));
+        assert_eq!(
+            &w.get(&format!("{}.bias", c.name)).unwrap().data,
+            bf,
+            "{}",
+            c.name
+        );
+        assert!(
+            w.get(&format!("{}.bn.gamma", c.name))
+                .unwrap()
+                .data
+                .iter()
+                .all(|&v| v == 1.0)
+        );
+        assert!(
+            w.get(&format!("{}.bn.var", c.name))
+                .unwrap()
+                .data
+                .iter()
+                .all(|&v| v == 1.0)
+        );
     }
     for head in ["fc.weight", "position.weight", "rotation.bias"] {
         assert_eq!(w.get(head), fresh.get(head), "{head}");
@@ -198,7 +246,9 @@ fn a_zoo_squeezenet_maps_onto_the_trunk_with_identity_batchnorm_and_fresh_heads(
     // And the candle trunk computes with those weights: the first conv's output equals a direct
     // evaluation of the file's conv1 at one pixel (BN identity, LeakyReLU).
     let net = Net::new(&spec, &w, &Device::Cpu, DType::F32).unwrap();
-    let x: Vec<f32> = (0..3 * 48 * 64).map(|i| ((i * 37) % 17) as f32 / 8.0 - 1.0).collect();
+    let x: Vec<f32> = (0..3 * 48 * 64)
+        .map(|i| ((i * 37) % 17) as f32 / 8.0 - 1.0)
+        .collect();
     let t = Tensor::from_vec(x.clone(), (1, 3, 48, 64), &Device::Cpu).unwrap();
     let conv1 = t
         .conv2d(net.var("conv1.weight").unwrap().as_tensor(), 0, 2, 1, 1)
@@ -213,7 +263,8 @@ fn a_zoo_squeezenet_maps_onto_the_trunk_with_identity_batchnorm_and_fresh_heads(
     for ci in 0..3 {
         for ky in 0..3 {
             for kx in 0..3 {
-                direct += wf[((o * shape[1] + ci) * 3 + ky) * 3 + kx] * x[(ci * 48 + 2 * r + ky) * 64 + 2 * c + kx];
+                direct += wf[((o * shape[1] + ci) * 3 + ky) * 3 + kx]
+                    * x[(ci * 48 + 2 * r + ky) * 64 + 2 * c + kx];
             }
         }
     }

@@ -18,7 +18,11 @@ use squeezepose_train::{
 };
 
 fn pre() -> Preprocessor {
-    Preprocessor::new(common::W as u32, common::H as u32, ResizePolicy::CoverCenterCrop)
+    Preprocessor::new(
+        common::W as u32,
+        common::H as u32,
+        ResizePolicy::CoverCenterCrop,
+    )
 }
 
 fn spec() -> ModelSpec {
@@ -31,12 +35,22 @@ fn plane_samples(dir: &std::path::Path, prefix: &str, poses: &[Pose]) -> Vec<Sam
 }
 
 /// Candle's inference-mode predictions in world units (independent of the crate's own helper).
-fn candle_predict(net: &Net, samples: &[Sample], centre: [f32; 3], scale: f32) -> (Vec<f32>, Vec<Pose>) {
+fn candle_predict(
+    net: &Net,
+    samples: &[Sample],
+    centre: [f32; 3],
+    scale: f32,
+) -> (Vec<f32>, Vec<Pose>) {
     let mut buf = Vec::new();
     for s in samples {
         buf.extend_from_slice(&s.image);
     }
-    let x = Tensor::from_vec(buf.clone(), (samples.len(), 3, common::H, common::W), &Device::Cpu).unwrap();
+    let x = Tensor::from_vec(
+        buf.clone(),
+        (samples.len(), 3, common::H, common::W),
+        &Device::Cpu,
+    )
+    .unwrap();
     let fw = net.forward(&x, BnMode::Inference).unwrap();
     let p = fw.position.to_vec2::<f32>().unwrap();
     let q = fw.rotation.to_vec2::<f32>().unwrap();
@@ -53,7 +67,11 @@ fn candle_predict(net: &Net, samples: &[Sample], centre: [f32; 3], scale: f32) -
 }
 
 fn summary(est: &[Pose], truth: &[Pose]) -> ErrorSummary {
-    let e: Vec<PoseError> = est.iter().zip(truth).map(|(e, t)| PoseError::between(e, t)).collect();
+    let e: Vec<PoseError> = est
+        .iter()
+        .zip(truth)
+        .map(|(e, t)| PoseError::between(e, t))
+        .collect();
     ErrorSummary::of(&e)
 }
 
@@ -91,7 +109,11 @@ fn head_training_fits_the_plane_beats_the_mean_pose_and_exports_what_candle_comp
     let ours = summary(&est, &test_poses);
     let mean_pose = {
         let n = train_poses.len() as f64;
-        let p = train_poses.iter().map(|p| p.position).sum::<squeezepose_geom::Vector3<f64>>() / n;
+        let p = train_poses
+            .iter()
+            .map(|p| p.position)
+            .sum::<squeezepose_geom::Vector3<f64>>()
+            / n;
         // Quaternion mean with signs aligned to the first pose (q and -q are the same rotation).
         let q0 = train_poses[0].orientation.into_inner().coords;
         let q = train_poses
@@ -104,8 +126,14 @@ fn head_training_fits_the_plane_beats_the_mean_pose_and_exports_what_candle_comp
     };
     let baseline = summary(&vec![mean_pose; test_poses.len()], &test_poses);
     eprintln!("held out: {ours:?}\nmean pose: {baseline:?}");
-    assert!(ours.position_error_m.mean < baseline.position_error_m.mean, "{ours:?} vs {baseline:?}");
-    assert!(ours.rotation_error_deg.mean < baseline.rotation_error_deg.mean, "{ours:?} vs {baseline:?}");
+    assert!(
+        ours.position_error_m.mean < baseline.position_error_m.mean,
+        "{ours:?} vs {baseline:?}"
+    );
+    assert!(
+        ours.rotation_error_deg.mean < baseline.rotation_error_deg.mean,
+        "{ours:?} vs {baseline:?}"
+    );
 
     // The exported file, run by tract, gives candle's numbers (world metres, unit quaternions).
     let bytes = out.to_onnx().unwrap();
@@ -113,10 +141,17 @@ fn head_training_fits_the_plane_beats_the_mean_pose_and_exports_what_candle_comp
     let tract = model.engine.infer(&test_input, test_samples.len()).unwrap();
     for (t, e) in tract.iter().zip(&est) {
         for i in 0..3 {
-            assert!((t.position[i] as f64 - e.position[i]).abs() < 1e-4 * (1.0 + e.position[i].abs()), "{t:?} vs {e:?}");
+            assert!(
+                (t.position[i] as f64 - e.position[i]).abs() < 1e-4 * (1.0 + e.position[i].abs()),
+                "{t:?} vs {e:?}"
+            );
         }
         let q = e.orientation;
-        let sign = if (t.orientation[0] as f64) * q.w < 0.0 { -1.0 } else { 1.0 };
+        let sign = if (t.orientation[0] as f64) * q.w < 0.0 {
+            -1.0
+        } else {
+            1.0
+        };
         for (a, b) in t.orientation.iter().zip([q.w, q.i, q.j, q.k]) {
             assert!((*a as f64 - sign * b).abs() < 1e-4, "{t:?} vs {e:?}");
         }
@@ -140,16 +175,27 @@ fn head_training_fits_the_plane_beats_the_mean_pose_and_exports_what_candle_comp
     assert_eq!(report.summary.count, test_poses.len());
     assert!((report.summary.position_error_m.mean - ours.position_error_m.mean).abs() < 1e-3);
     let json = serde_json::to_value(&report).unwrap();
-    for key in ["count", "position_error_m", "rotation_error_deg", "within", "per_image"] {
+    for key in [
+        "count",
+        "position_error_m",
+        "rotation_error_deg",
+        "within",
+        "per_image",
+    ] {
         assert!(json.get(key).is_some(), "{key} missing in {json}");
     }
     assert!(json["within"]["0.5m_5deg"].is_number());
     let plots = dir.path().join("plots");
     let train_positions: Vec<_> = train_poses.iter().map(|p| p.position).collect();
-    let files = squeezepose_train::plots::write_plots(&report, &train_positions, &plots, None).unwrap();
+    let files =
+        squeezepose_train::plots::write_plots(&report, &train_positions, &plots, None).unwrap();
     assert_eq!(files.len(), 8);
     for f in &files {
-        assert!(std::fs::metadata(f).unwrap().len() > 1000, "{}", f.display());
+        assert!(
+            std::fs::metadata(f).unwrap().len() > 1000,
+            "{}",
+            f.display()
+        );
     }
     if let Ok(keep) = std::env::var("SQUEEZEPOSE_TEST_KEEP_PLOTS") {
         for f in &files {
@@ -158,7 +204,12 @@ fn head_training_fits_the_plane_beats_the_mean_pose_and_exports_what_candle_comp
     }
 }
 
-fn small_run(dir: &std::path::Path, mode: Mode, epochs: usize, seed: u64) -> (TrainData, TrainConfig) {
+fn small_run(
+    dir: &std::path::Path,
+    mode: Mode,
+    epochs: usize,
+    seed: u64,
+) -> (TrainData, TrainConfig) {
     let (poses, _) = common::grid_poses(3);
     let samples = plane_samples(dir, "small", &poses);
     let data = TrainData::split(&pre(), samples, None, 0.2, seed).unwrap();
@@ -180,8 +231,17 @@ fn the_same_seed_and_data_give_identical_weights_and_another_seed_does_not() {
     let a = train(&spec(), &config, &data, &Init::Scratch).unwrap();
     let b = train(&spec(), &config, &data, &Init::Scratch).unwrap();
     assert_eq!(a.weights, b.weights);
-    assert_eq!(a.history.iter().map(|r| r.loss).collect::<Vec<_>>(), b.history.iter().map(|r| r.loss).collect::<Vec<_>>());
-    let c = train(&spec(), &TrainConfig { seed: 12, ..config }, &data, &Init::Scratch).unwrap();
+    assert_eq!(
+        a.history.iter().map(|r| r.loss).collect::<Vec<_>>(),
+        b.history.iter().map(|r| r.loss).collect::<Vec<_>>()
+    );
+    let c = train(
+        &spec(),
+        &TrainConfig { seed: 12, ..config },
+        &data,
+        &Init::Scratch,
+    )
+    .unwrap();
     assert_ne!(a.weights, c.weights);
 }
 
@@ -189,7 +249,10 @@ fn the_same_seed_and_data_give_identical_weights_and_another_seed_does_not() {
 fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     let dir = tempfile::tempdir().unwrap();
     let (data, config) = small_run(dir.path(), Mode::Full, 4, 5);
-    let config = TrainConfig { precise_bn: false, ..config };
+    let config = TrainConfig {
+        precise_bn: false,
+        ..config
+    };
     let straight = train(&spec(), &config, &data, &Init::Scratch).unwrap();
     let ck = dir.path().join("run.ckpt");
     let with_ck = TrainConfig {
@@ -198,7 +261,11 @@ fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     };
     // Interrupt after two epochs (the observer cancels), then resume.
     let first = train_observed(&spec(), &with_ck, &data, &Init::Scratch, &mut |r| {
-        if r.epoch == 2 { ControlFlow::Break(()) } else { ControlFlow::Continue(()) }
+        if r.epoch == 2 {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
     })
     .unwrap();
     assert_eq!(first.history.len(), 2);
@@ -206,12 +273,17 @@ fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     assert_eq!(resumed.history.len(), 4);
     // (History goes through JSON in the checkpoint: compare to f32 precision; weights exactly.)
     let losses = |h: &[squeezepose_train::EpochRecord]| {
-        h.iter().map(|r| (r.epoch, r.loss as f32, r.val.map(|v| v.score as f32))).collect::<Vec<_>>()
+        h.iter()
+            .map(|r| (r.epoch, r.loss as f32, r.val.map(|v| v.score as f32)))
+            .collect::<Vec<_>>()
     };
     assert_eq!(losses(&resumed.history), losses(&straight.history));
     assert_eq!(resumed.weights, straight.weights);
     // A checkpoint of another run is refused.
-    let other = TrainConfig { seed: 99, ..with_ck };
+    let other = TrainConfig {
+        seed: 99,
+        ..with_ck
+    };
     let err = train(&spec(), &other, &data, &Init::Scratch).unwrap_err();
     assert!(matches!(err, TrainError::Checkpoint { .. }), "{err}");
 }
@@ -220,10 +292,18 @@ fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
 fn head_mode_trains_only_the_heads_on_cached_features() {
     let dir = tempfile::tempdir().unwrap();
     let (data, config) = small_run(dir.path(), Mode::Head, 30, 3);
-    let out = train(&spec(), &TrainConfig { lr: 1e-2, ..config }, &data, &Init::Scratch).unwrap();
+    let out = train(
+        &spec(),
+        &TrainConfig { lr: 1e-2, ..config },
+        &data,
+        &Init::Scratch,
+    )
+    .unwrap();
     let init = Weights::kaiming(&spec(), 3);
     for (name, t) in out.weights.iter() {
-        let trunk = !(name.starts_with("fc.") || name.starts_with("position.") || name.starts_with("rotation."));
+        let trunk = !(name.starts_with("fc.")
+            || name.starts_with("position.")
+            || name.starts_with("rotation."));
         assert_eq!(trunk, t == init.get(name).unwrap(), "{name}");
     }
     let first = out.history.first().unwrap().loss;
@@ -255,14 +335,19 @@ fn a_loss_that_turns_nan_stops_naming_the_epoch_and_keeps_the_last_good_checkpoi
     };
     let err = train(&spec(), &config, &data, &Init::Scratch).unwrap_err();
     match &err {
-        TrainError::NonFinite { epoch, checkpoint, .. } => {
+        TrainError::NonFinite {
+            epoch, checkpoint, ..
+        } => {
             assert_eq!(*epoch, 3);
             assert_eq!(checkpoint.as_deref(), Some(ck.as_path()));
         }
         other => panic!("unexpected {other}"),
     }
     let message = err.to_string();
-    assert!(message.contains("epoch 3") && message.contains("epoch 2"), "{message}");
+    assert!(
+        message.contains("epoch 3") && message.contains("epoch 2"),
+        "{message}"
+    );
     let kept = squeezepose_train::checkpoint::load(&ck, &Device::Cpu).unwrap();
     assert_eq!(kept.epoch, 2);
     kept.weights.validate(&spec()).unwrap();
@@ -289,11 +374,20 @@ fn bad_inputs_give_clear_errors() {
     // Too small to hold out a validation split.
     let samples = plane_samples(dir.path(), "few", &poses[..3]);
     let err = TrainData::split(&pre(), samples.clone(), None, 0.1, 1).unwrap_err();
-    assert!(matches!(err, TrainError::TooSmallForValidation { images: 3, .. }), "{err}");
+    assert!(
+        matches!(err, TrainError::TooSmallForValidation { images: 3, .. }),
+        "{err}"
+    );
     assert!(err.to_string().contains("--val"), "{err}");
     // An explicit empty validation set, wrong input size.
     assert!(TrainData::split(&pre(), samples.clone(), Some(Vec::new()), 0.1, 1).is_err());
     let data = TrainData::split(&pre(), samples, None, 0.0, 1).unwrap();
-    let err = train(&ModelSpec::squeezenet11(96, 96), &TrainConfig::default(), &data, &Init::Scratch).unwrap_err();
+    let err = train(
+        &ModelSpec::squeezenet11(96, 96),
+        &TrainConfig::default(),
+        &data,
+        &Init::Scratch,
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("64x48"), "{err}");
 }

@@ -20,9 +20,15 @@ pub const F: f64 = 50.0;
 pub fn texture(x: f64, y: f64) -> [f64; 3] {
     let r = 0.5 + 0.25 * (1.3 * x).sin() * (0.7 * y + 0.4).cos() + 0.2 * (3.1 * x + 1.7 * y).sin();
     let g = 0.5 + 0.3 * (0.9 * y - 0.5).sin() + 0.15 * (2.3 * x * y * 0.3).cos() * (2.9 * y).sin();
-    let b = 0.5 + 0.3 * ((x - 1.0).powi(2) + (y + 0.5).powi(2)).sqrt().sin() + 0.15 * (4.1 * x - 2.0 * y).cos();
+    let b = 0.5
+        + 0.3 * ((x - 1.0).powi(2) + (y + 0.5).powi(2)).sqrt().sin()
+        + 0.15 * (4.1 * x - 2.0 * y).cos();
     // A checker that is invisible at large scale but gives texture.
-    let c = if ((x * 2.0).floor() + (y * 2.0).floor()) as i64 % 2 == 0 { 0.08 } else { -0.08 };
+    let c = if ((x * 2.0).floor() + (y * 2.0).floor()) as i64 % 2 == 0 {
+        0.08
+    } else {
+        -0.08
+    };
     [r + c, g - c, b + c].map(|v: f64| v.clamp(0.0, 1.0))
 }
 
@@ -90,7 +96,10 @@ pub fn write_png(path: &Path, pixels: &[u8]) {
     let mut enc = png::Encoder::new(std::io::BufWriter::new(file), W as u32, H as u32);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
-    enc.write_header().unwrap().write_image_data(pixels).unwrap();
+    enc.write_header()
+        .unwrap()
+        .write_image_data(pixels)
+        .unwrap();
 }
 
 /// Renders `poses` into `dir` as PNG files and returns the dataset (paths resolved).
