@@ -9,7 +9,11 @@ fn squeezepose() -> Command {
 
 fn write_colmap(dir: &Path) {
     std::fs::create_dir_all(dir.join("images")).unwrap();
-    std::fs::write(dir.join("cameras.txt"), "1 PINHOLE 640 480 500 500 320 240\n").unwrap();
+    std::fs::write(
+        dir.join("cameras.txt"),
+        "1 PINHOLE 640 480 500 500 320 240\n",
+    )
+    .unwrap();
     // a: nadir 10 m above (3, 4); b: horizontal, looking north from (1, 2, 3).
     let s = std::f64::consts::FRAC_1_SQRT_2;
     std::fs::write(
@@ -26,17 +30,38 @@ fn write_colmap(dir: &Path) {
 fn dataset_info_reports_extent_altitude_and_pitch() {
     let dir = tempfile::tempdir().unwrap();
     write_colmap(dir.path());
-    let out = squeezepose().args(["dataset", "info", "--json"]).arg(dir.path()).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = squeezepose()
+        .args(["dataset", "info", "--json"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["format"], "colmap");
     assert_eq!(v["summary"]["images"], 2);
-    assert_eq!(v["summary"]["altitude_range"], serde_json::json!([3.0, 10.0]));
+    assert_eq!(
+        v["summary"]["altitude_range"],
+        serde_json::json!([3.0, 10.0])
+    );
     let pitch = &v["summary"]["pitch_range_deg"];
-    assert!(pitch[0].as_f64().unwrap().abs() < 1e-6 && (pitch[1].as_f64().unwrap() - 90.0).abs() < 1e-6, "{pitch}");
-    let text = squeezepose().args(["dataset", "info"]).arg(dir.path()).output().unwrap();
+    assert!(
+        pitch[0].as_f64().unwrap().abs() < 1e-6 && (pitch[1].as_f64().unwrap() - 90.0).abs() < 1e-6,
+        "{pitch}"
+    );
+    let text = squeezepose()
+        .args(["dataset", "info"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
     let text = String::from_utf8(text.stdout).unwrap();
-    assert!(text.contains("images: 2") && text.contains("PINHOLE 640x480"), "{text}");
+    assert!(
+        text.contains("images: 2") && text.contains("PINHOLE 640x480"),
+        "{text}"
+    );
 }
 
 #[test]
@@ -45,12 +70,36 @@ fn dataset_convert_to_cambridge_and_back_keeps_poses_and_images() {
     let src = dir.path().join("src");
     write_colmap(&src);
     let cam = dir.path().join("cam");
-    let out = squeezepose().args(["dataset", "convert"]).arg(&src).args(["--to", "cambridge"]).arg(&cam).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(cam.join("dataset_train.txt").is_file() && cam.join("a.png").is_file() && cam.join("cameras.txt").is_file());
+    let out = squeezepose()
+        .args(["dataset", "convert"])
+        .arg(&src)
+        .args(["--to", "cambridge"])
+        .arg(&cam)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        cam.join("dataset_train.txt").is_file()
+            && cam.join("a.png").is_file()
+            && cam.join("cameras.txt").is_file()
+    );
     let back = dir.path().join("back");
-    let out = squeezepose().args(["dataset", "convert"]).arg(cam.join("dataset_train.txt")).args(["--to", "colmap"]).arg(&back).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = squeezepose()
+        .args(["dataset", "convert"])
+        .arg(cam.join("dataset_train.txt"))
+        .args(["--to", "colmap"])
+        .arg(&back)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert_eq!(std::fs::read(back.join("b.png")).unwrap(), b"b.png");
     let images = std::fs::read_to_string(back.join("images.txt")).unwrap();
     let row: Vec<f64> = images
@@ -73,15 +122,34 @@ fn bad_dataset_fails_with_file_and_line_and_writes_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let src = dir.path().join("src");
     write_colmap(&src);
-    std::fs::write(src.join("images.txt"), "1 1 0 0 0 0 0 0 1 a.png\n\n2 1 0 0 0 0 0 nan 1 b.png\n\n").unwrap();
+    std::fs::write(
+        src.join("images.txt"),
+        "1 1 0 0 0 0 0 0 1 a.png\n\n2 1 0 0 0 0 0 nan 1 b.png\n\n",
+    )
+    .unwrap();
     let out_dir = dir.path().join("out");
-    let out = squeezepose().args(["dataset", "convert"]).arg(&src).args(["--to", "colmap"]).arg(&out_dir).output().unwrap();
+    let out = squeezepose()
+        .args(["dataset", "convert"])
+        .arg(&src)
+        .args(["--to", "colmap"])
+        .arg(&out_dir)
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("images.txt:3:") && err.contains("TZ"), "{err}");
-    assert!(!out_dir.exists(), "nothing may be written on a failed import");
+    assert!(
+        !out_dir.exists(),
+        "nothing may be written on a failed import"
+    );
     // --skip-bad converts the good row and lists the bad one.
-    let out = squeezepose().args(["dataset", "convert", "--skip-bad"]).arg(&src).args(["--to", "colmap"]).arg(&out_dir).output().unwrap();
+    let out = squeezepose()
+        .args(["dataset", "convert", "--skip-bad"])
+        .arg(&src)
+        .args(["--to", "colmap"])
+        .arg(&out_dir)
+        .output()
+        .unwrap();
     assert!(out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("skipped"));
     assert!(out_dir.join("a.png").is_file() && !out_dir.join("b.png").exists());

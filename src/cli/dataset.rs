@@ -4,7 +4,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use clap::{Args, Subcommand, ValueEnum};
-use squeezepose_dataset::{Dataset, LoadOptions, cambridge, camera_from_arg, colmap, copy_images, load};
+use squeezepose_dataset::{
+    Dataset, LoadOptions, cambridge, camera_from_arg, colmap, copy_images, load,
+};
 
 /// Subcommands of `squeezepose dataset`.
 #[derive(Debug, Subcommand)]
@@ -82,7 +84,11 @@ impl LoadArgs {
 
 pub(crate) fn run(cmd: DatasetCommand) -> anyhow::Result<()> {
     match cmd {
-        DatasetCommand::Info { dataset, load, json } => info(&dataset, &load, json),
+        DatasetCommand::Info {
+            dataset,
+            load,
+            json,
+        } => info(&dataset, &load, json),
         DatasetCommand::Convert {
             dataset,
             to,
@@ -130,7 +136,10 @@ fn info(path: &Path, args: &LoadArgs, json: bool) -> anyhow::Result<()> {
             y1 - y0,
             z1 - z0
         );
-        println!("altitude (z): {:.3} … {:.3} m", s.altitude_range[0], s.altitude_range[1]);
+        println!(
+            "altitude (z): {:.3} … {:.3} m",
+            s.altitude_range[0], s.altitude_range[1]
+        );
         println!(
             "pitch below horizon: {:.1}° … {:.1}° (0 horizontal, 90 nadir)",
             s.pitch_range_deg[0], s.pitch_range_deg[1]
@@ -142,7 +151,13 @@ fn info(path: &Path, args: &LoadArgs, json: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn convert(path: &Path, to: TargetFormat, out: &Path, args: &LoadArgs, no_images: bool) -> anyhow::Result<()> {
+fn convert(
+    path: &Path,
+    to: TargetFormat,
+    out: &Path,
+    args: &LoadArgs,
+    no_images: bool,
+) -> anyhow::Result<()> {
     let dataset = args.load(path)?;
     if dataset.is_empty() {
         bail!("{}: the dataset has no images", path.display());
@@ -150,7 +165,10 @@ fn convert(path: &Path, to: TargetFormat, out: &Path, args: &LoadArgs, no_images
     let (poses_written, image_dir) = match to {
         TargetFormat::Colmap => {
             if dataset.cameras.is_empty() {
-                bail!("{}: no camera intrinsics to write cameras.txt; pass --camera", path.display());
+                bail!(
+                    "{}: no camera intrinsics to write cameras.txt; pass --camera",
+                    path.display()
+                );
             }
             colmap::write(out, &dataset)?;
             (out.to_path_buf(), out.to_path_buf())

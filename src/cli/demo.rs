@@ -22,7 +22,11 @@ pub(crate) struct DemoArgs {
     #[arg(long, env = "SQUEEZEPOSE_DEMO_SEED", default_value_t = 1)]
     seed: u64,
     /// Where the environment, flights, models and report are written.
-    #[arg(long, env = "SQUEEZEPOSE_DEMO_DIR", default_value = "squeezepose-data/demo")]
+    #[arg(
+        long,
+        env = "SQUEEZEPOSE_DEMO_DIR",
+        default_value = "squeezepose-data/demo"
+    )]
     dir: PathBuf,
 }
 
@@ -37,11 +41,18 @@ pub(crate) fn run(args: DemoArgs) -> anyhow::Result<()> {
     println!("{}", format_report(&report));
     println!("report: {}", report.report_txt.display());
     println!("report JSON: {}", config.dir.join("report.json").display());
-    println!("eval JSON and plots: {}", config.dir.join("reports").display());
+    println!(
+        "eval JSON and plots: {}",
+        config.dir.join("reports").display()
+    );
     if !args.no_serve {
         println!(
             "(serving the trained model comes with the service issue; the model is at {})",
-            report.models.last().map(|p| p.display().to_string()).unwrap_or_default()
+            report
+                .models
+                .last()
+                .map(|p| p.display().to_string())
+                .unwrap_or_default()
         );
     }
     Ok(())

@@ -1,11 +1,11 @@
 //! One module per subcommand: argument structs (clap, with env-var twins) and a `run` function that
 //! calls the library crates and prints.
 
+pub(crate) mod bench;
 pub(crate) mod dataset;
 pub(crate) mod demo;
-pub(crate) mod render;
+pub(crate) mod eval;
 pub(crate) mod model;
 pub(crate) mod predict;
-pub(crate) mod bench;
+pub(crate) mod render;
 pub(crate) mod train;
-pub(crate) mod eval;
