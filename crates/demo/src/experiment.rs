@@ -166,12 +166,11 @@ fn flight(
     fresh: bool,
     what: &str,
 ) -> anyhow::Result<Dataset> {
-    if !fresh {
-        if let Ok(d) = load_flight(dir) {
-            if d.len() == poses.len() {
-                return Ok(d);
-            }
-        }
+    if !fresh
+        && let Ok(d) = load_flight(dir)
+        && d.len() == poses.len()
+    {
+        return Ok(d);
     }
     capture::capture(
         mesh,
@@ -260,7 +259,7 @@ pub fn run(config: &DemoConfig) -> anyhow::Result<DemoReport> {
             let poses = squeezepose_render::sampler::volume(
                 &mesh,
                 &camera,
-                &f.train.iter().copied().collect::<Vec<_>>(),
+                &f.train,
                 plan.rendered_views,
                 &VolumeConfig::default(),
                 config.seed ^ 0x0e0d,
