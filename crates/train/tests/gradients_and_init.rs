@@ -1,3 +1,4 @@
+#![allow(clippy::type_complexity)]
 //! The loss's analytic gradient (candle autograd through the whole network, BatchNorm in training
 //! mode, ceil-mode max pooling) against central finite differences on a tiny network in f64; and the
 //! `--init` paths: a SqueezeNet classification ONNX in the model zoo's layout (built here with
