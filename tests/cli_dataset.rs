@@ -43,9 +43,11 @@ fn dataset_info_reports_extent_altitude_and_pitch() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["format"], "colmap");
     assert_eq!(v["summary"]["images"], 2);
-    assert_eq!(
-        v["summary"]["altitude_range"],
-        serde_json::json!([3.0, 10.0])
+    let altitude = &v["summary"]["altitude_range"];
+    assert!(
+        (altitude[0].as_f64().unwrap() - 3.0).abs() < 1e-9
+            && (altitude[1].as_f64().unwrap() - 10.0).abs() < 1e-9,
+        "{altitude}"
     );
     let pitch = &v["summary"]["pitch_range_deg"];
     assert!(
