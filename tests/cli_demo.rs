@@ -1,0 +1,56 @@
+//! `squeezepose demo --quick --no-serve` end to end, as a newcomer runs it, checking its report.
+
+use std::process::Command;
+
+#[test]
+#[ignore = "the demo has not yet been run end to end on this machine; un-ignore once `demo --quick` is validated (issue 7)"]
+fn quick_demo_runs_end_to_end_and_augmentation_helps() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("demo");
+    let out = Command::new(env!("CARGO_BIN_EXE_squeezepose"))
+        .args(["demo", "--quick", "--no-serve", "--dir"])
+        .arg(&data)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "demo failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("report:") && stdout.contains("paper"),
+        "{stdout}"
+    );
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data.join("report.json")).unwrap()).unwrap();
+    for cell in [
+        "baseline_medium",
+        "baseline_low",
+        "augmented_medium",
+        "augmented_low",
+    ] {
+        let c = &report[cell];
+        assert!(c["position_mean_m"].as_f64().unwrap() > 0.0, "{cell}: {c}");
+        assert!(
+            c["rotation_mean_deg"].as_f64().unwrap() > 0.0,
+            "{cell}: {c}"
+        );
+        // Each figure comes from an eval JSON written in this run.
+        let eval: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(c["eval_json"].as_str().unwrap()).unwrap())
+                .unwrap();
+        assert_eq!(eval["position_error_m"]["mean"], c["position_mean_m"]);
+        assert!(
+            eval["per_image"].as_array().unwrap().len() as u64 == eval["count"].as_u64().unwrap()
+        );
+    }
+    // The paper's point: rendered views help where the training flight had no coverage.
+    let low = report["improvement_low_position_pct"].as_f64().unwrap();
+    assert!(
+        low > 0.0,
+        "augmentation did not lower the low-coverage position error: {report}"
+    );
+    assert!(data.join("scene/atrium.obj").is_file());
+    assert!(data.join("models/augmented.onnx").is_file());
+}
