@@ -58,6 +58,22 @@ pub trait Augment: Send + Sync {
     fn augment(&self, batch: &mut [f32], rendered: &[bool], ctx: &AugmentContext);
 }
 
+/// Reads the file of a dataset image, naming the image and the file when it cannot.
+pub(crate) fn read_image_bytes(
+    img: &squeezepose_dataset::PosedImage,
+) -> Result<Vec<u8>, TrainError> {
+    let path = img.path.as_ref().ok_or_else(|| TrainError::MissingImage {
+        name: img.name.clone(),
+        path: "(not resolved)".into(),
+        message: "the dataset was loaded without resolving image files".into(),
+    })?;
+    std::fs::read(path).map_err(|e| TrainError::MissingImage {
+        name: img.name.clone(),
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })
+}
+
 /// Inverts the ImageNet normalization of one `[3, H, W]` tensor back to 8-bit interleaved RGB (exact
 /// for tensors made by the preprocessor, which started from 8-bit pixels).
 pub fn tensor_to_rgb(tensor: &[f32], width: usize, height: usize) -> RgbImage {
@@ -92,19 +108,7 @@ pub fn load_samples(dataset: &Dataset, pre: &Preprocessor) -> Result<Vec<Sample>
                     images
                         .iter()
                         .map(|img| {
-                            let path =
-                                img.path.as_ref().ok_or_else(|| TrainError::MissingImage {
-                                    name: img.name.clone(),
-                                    path: "(not resolved)".into(),
-                                    message: "the dataset was loaded without resolving image files"
-                                        .into(),
-                                })?;
-                            let bytes =
-                                std::fs::read(path).map_err(|e| TrainError::MissingImage {
-                                    name: img.name.clone(),
-                                    path: path.display().to_string(),
-                                    message: e.to_string(),
-                                })?;
+                            let bytes = crate::data::read_image_bytes(img)?;
                             let image = pre.run(&bytes).map_err(|source| TrainError::Image {
                                 name: img.name.clone(),
                                 source,

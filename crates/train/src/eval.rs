@@ -95,19 +95,7 @@ pub fn evaluate_model(model: &PoseModel, dataset: &Dataset) -> Result<EvalReport
                 scope.spawn(move || {
                     imgs.iter()
                         .map(|img| {
-                            let path =
-                                img.path.as_ref().ok_or_else(|| TrainError::MissingImage {
-                                    name: img.name.clone(),
-                                    path: "(not resolved)".into(),
-                                    message: "the dataset was loaded without resolving image files"
-                                        .into(),
-                                })?;
-                            let bytes =
-                                std::fs::read(path).map_err(|e| TrainError::MissingImage {
-                                    name: img.name.clone(),
-                                    path: path.display().to_string(),
-                                    message: e.to_string(),
-                                })?;
+                            let bytes = crate::data::read_image_bytes(img)?;
                             let p = model.predict(&bytes)?;
                             let estimate =
                                 pose_from(p.position.map(f64::from), p.orientation.map(f64::from));
