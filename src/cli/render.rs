@@ -149,25 +149,11 @@ fn load_dataset(path: &Path, camera: Option<Camera>) -> anyhow::Result<Dataset> 
         .with_context(|| format!("reading dataset {}", path.display()))
 }
 
-/// `--camera`: a dataset path (its first camera), else `fx,fy,cx,cy,w,h`.
-fn camera_arg(arg: &str) -> anyhow::Result<Camera> {
-    if Path::new(arg).exists() {
-        let dataset = load_dataset(Path::new(arg), None)?;
-        return dataset
-            .cameras
-            .values()
-            .next()
-            .copied()
-            .with_context(|| format!("dataset {arg} has no camera intrinsics"));
-    }
-    Camera::parse_intrinsics(arg).with_context(|| {
-        format!("--camera {arg:?} is neither an existing dataset nor fx,fy,cx,cy,width,height")
-    })
-}
-
 /// Runs `squeezepose render`.
 pub(crate) fn run(args: RenderArgs) -> anyhow::Result<()> {
-    let camera = camera_arg(&args.camera)?;
+    let camera = squeezepose_dataset::camera_from_arg(&args.camera).with_context(|| {
+        format!("--camera {:?}: an existing dataset or fx,fy,cx,cy,width,height", args.camera)
+    })?;
     let scene = load_scene(
         &args.scene,
         &LoadOptions {
