@@ -70,7 +70,7 @@ fn render_train_eval_predict_pipeline() {
     }
     let info: serde_json::Value =
         serde_json::from_str(&ok(&["dataset", "info", "--json", p(&sampled)])).unwrap();
-    assert_eq!(info["images"], 12, "{info}");
+    assert_eq!(info["summary"]["images"], 12, "{info}");
 
     // 2. Re-rendering at the same poses keeps every image's name and gives the same pixels.
     let again = root.join("again");
