@@ -126,6 +126,19 @@ fn render_train_eval_predict_pipeline() {
     );
     let log = String::from_utf8_lossy(&train_err.stderr);
     assert!(log.contains("rendered 8 views"), "{log}");
+    // Rendered views only ever join training: train + validation = 12 real + 8 rendered, and the
+    // validation images are real ones held out.
+    let line = log
+        .lines()
+        .find(|l| l.starts_with("training on "))
+        .expect("the training summary line");
+    let numbers: Vec<usize> = line
+        .split(|c: char| !c.is_ascii_digit())
+        .filter_map(|t| t.parse().ok())
+        .collect();
+    let (train_n, val_n) = (numbers[0], numbers[1]);
+    assert!(val_n >= 1 && val_n < 12, "{line}");
+    assert_eq!(train_n + val_n, 20, "{line}");
     assert!(model.is_file());
 
     let json = root.join("eval.json");
