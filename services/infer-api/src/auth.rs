@@ -32,7 +32,11 @@ impl Principal {
         } else {
             Err(ApiError::new(
                 ErrorCode::PermissionDenied,
-                format!("this key's role {} does not allow this ({} needed)", self.role.as_str(), role.as_str()),
+                format!(
+                    "this key's role {} does not allow this ({} needed)",
+                    self.role.as_str(),
+                    role.as_str()
+                ),
             ))
         }
     }
@@ -97,7 +101,10 @@ impl Authenticator {
             }
         }
         let Some(record) = self.store.api_keys().verify(key).await? else {
-            return Err(ApiError::new(ErrorCode::Unauthenticated, "invalid or revoked API key"));
+            return Err(ApiError::new(
+                ErrorCode::Unauthenticated,
+                "invalid or revoked API key",
+            ));
         };
         let principal = Principal {
             key_id: record.id,
@@ -129,9 +136,19 @@ mod tests {
 
     #[test]
     fn roles_include_the_ones_below_them() {
-        assert!(principal(Role::Admin, None).require_role(Role::Operator).is_ok());
-        assert!(principal(Role::Operator, None).require_role(Role::Reader).is_ok());
-        let e = principal(Role::Reader, None).require_role(Role::Operator).unwrap_err();
+        assert!(
+            principal(Role::Admin, None)
+                .require_role(Role::Operator)
+                .is_ok()
+        );
+        assert!(
+            principal(Role::Operator, None)
+                .require_role(Role::Reader)
+                .is_ok()
+        );
+        let e = principal(Role::Reader, None)
+            .require_role(Role::Operator)
+            .unwrap_err();
         assert_eq!(e.code, ErrorCode::PermissionDenied);
     }
 
@@ -139,7 +156,10 @@ mod tests {
     fn a_scoped_key_touches_only_its_environment() {
         let p = principal(Role::Reader, Some(7));
         assert!(p.require_environment(7).is_ok());
-        assert_eq!(p.require_environment(8).unwrap_err().code, ErrorCode::PermissionDenied);
+        assert_eq!(
+            p.require_environment(8).unwrap_err().code,
+            ErrorCode::PermissionDenied
+        );
         assert!(principal(Role::Reader, None).require_environment(8).is_ok());
     }
 }

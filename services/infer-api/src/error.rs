@@ -171,10 +171,13 @@ impl From<squeezepose_store::Error> for ApiError {
     fn from(e: squeezepose_store::Error) -> Self {
         use squeezepose_store::Error as E;
         match &e {
-            E::NotFound { what, id } => ApiError::new(ErrorCode::NotFound, format!("{what} {id} not found")),
-            E::AlreadyExists { what, value } => {
-                ApiError::new(ErrorCode::AlreadyExists, format!("{what} {value:?} already exists"))
+            E::NotFound { what, id } => {
+                ApiError::new(ErrorCode::NotFound, format!("{what} {id} not found"))
             }
+            E::AlreadyExists { what, value } => ApiError::new(
+                ErrorCode::AlreadyExists,
+                format!("{what} {value:?} already exists"),
+            ),
             E::InvalidArgument(m) => ApiError::new(ErrorCode::InvalidArgument, m.clone()),
             _ if e.is_transient() => ApiError {
                 code: ErrorCode::Unavailable,
@@ -287,7 +290,10 @@ mod tests {
             let status = code.http_status();
             let server_side = matches!(
                 code,
-                ErrorCode::Overloaded | ErrorCode::Timeout | ErrorCode::Unavailable | ErrorCode::Internal
+                ErrorCode::Overloaded
+                    | ErrorCode::Timeout
+                    | ErrorCode::Unavailable
+                    | ErrorCode::Internal
             );
             assert_eq!(status.is_server_error(), server_side, "{code:?}");
             assert_eq!(status.is_client_error(), !server_side, "{code:?}");

@@ -97,7 +97,8 @@ pub fn to_proto(l: Localization, frame_id: u64) -> pb::LocalizeResponse {
     }
 }
 
-type ResponseStream = Pin<Box<dyn Stream<Item = Result<pb::LocalizeStreamResponse, Status>> + Send>>;
+type ResponseStream =
+    Pin<Box<dyn Stream<Item = Result<pb::LocalizeStreamResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl Localizer for GrpcLocalizer {
@@ -111,8 +112,11 @@ impl Localizer for GrpcLocalizer {
             self.localize_one(&caller, request.into_inner()).await
         }
         .await;
-        let code = result.as_ref().map_or_else(|e| e.code.grpc_code(), |_| tonic::Code::Ok);
-        self.metrics.observe_grpc("Localize", code, started.elapsed());
+        let code = result
+            .as_ref()
+            .map_or_else(|e| e.code.grpc_code(), |_| tonic::Code::Ok);
+        self.metrics
+            .observe_grpc("Localize", code, started.elapsed());
         Ok(Response::new(result?))
     }
 
@@ -135,8 +139,11 @@ impl Localizer for GrpcLocalizer {
                 let frame_id = frame.frame_id;
                 let started = Instant::now();
                 let result = this.localize_one(&caller, frame).await;
-                let code = result.as_ref().map_or_else(|e| e.code.grpc_code(), |_| tonic::Code::Ok);
-                this.metrics.observe_grpc("LocalizeStream", code, started.elapsed());
+                let code = result
+                    .as_ref()
+                    .map_or_else(|e| e.code.grpc_code(), |_| tonic::Code::Ok);
+                this.metrics
+                    .observe_grpc("LocalizeStream", code, started.elapsed());
                 let result = match result {
                     Ok(pose) => pb::localize_stream_response::Result::Pose(pose),
                     Err(e) => {

@@ -64,9 +64,11 @@ pub fn router(state: AppState) -> Router {
         .layer(DefaultBodyLimit::disable())
         .layer(middleware::from_fn_with_state(state.clone(), track_metrics))
         .layer(TraceLayer::new_for_http())
-        .layer(CatchPanicLayer::custom(|_panic: Box<dyn std::any::Any + Send>| {
-            ApiError::internal(anyhow::anyhow!("handler panicked")).into_response()
-        }))
+        .layer(CatchPanicLayer::custom(
+            |_panic: Box<dyn std::any::Any + Send>| {
+                ApiError::internal(anyhow::anyhow!("handler panicked")).into_response()
+            },
+        ))
         .with_state(state)
 }
 
@@ -79,9 +81,12 @@ async fn track_metrics(State(state): State<AppState>, request: Request, next: Ne
         .map_or_else(|| "unmatched".to_owned(), |p| p.as_str().to_owned());
     let method = request.method().as_str().to_owned();
     let response = next.run(request).await;
-    state
-        .metrics
-        .observe_http(&route, &method, response.status().as_u16(), started.elapsed());
+    state.metrics.observe_http(
+        &route,
+        &method,
+        response.status().as_u16(),
+        started.elapsed(),
+    );
     response
 }
 
@@ -132,7 +137,11 @@ pub(crate) async fn readyz(State(state): State<AppState>) -> Response {
 /// Prometheus metrics (OpenMetrics text).
 #[utoipa::path(get, path = "/metrics", tag = "ops", responses((status = 200, description = "OpenMetrics text exposition", content_type = "application/openmetrics-text", body = String)))]
 pub(crate) async fn metrics_text(State(state): State<AppState>) -> Response {
-    ([(header::CONTENT_TYPE, metrics::CONTENT_TYPE)], state.metrics.encode()).into_response()
+    (
+        [(header::CONTENT_TYPE, metrics::CONTENT_TYPE)],
+        state.metrics.encode(),
+    )
+        .into_response()
 }
 
 /// The OpenAPI 3 description of this API.
@@ -157,7 +166,12 @@ fn image_media_type(headers: &HeaderMap) -> Result<(), ApiError> {
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
         .unwrap_or("");
-    let essence = value.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
+    let essence = value
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase();
     match essence.as_str() {
         "image/jpeg" | "image/jpg" | "image/png" => Ok(()),
         "" => Err(ApiError::new(
@@ -172,7 +186,11 @@ fn image_media_type(headers: &HeaderMap) -> Result<(), ApiError> {
 }
 
 /// Reads the whole body, refusing more than `limit` bytes (early from `Content-Length`).
-async fn read_body(headers: &HeaderMap, body: Body, limit: usize) -> Result<bytes::Bytes, ApiError> {
+async fn read_body(
+    headers: &HeaderMap,
+    body: Body,
+    limit: usize,
+) -> Result<bytes::Bytes, ApiError> {
     let too_large = || {
         ApiError::new(
             ErrorCode::PayloadTooLarge,
@@ -190,7 +208,10 @@ async fn read_body(headers: &HeaderMap, body: Body, limit: usize) -> Result<byte
     let mut stream = body.into_data_stream();
     while let Some(chunk) = stream.next().await {
         let chunk = chunk.map_err(|_| {
-            ApiError::new(ErrorCode::InvalidArgument, "could not read the request body")
+            ApiError::new(
+                ErrorCode::InvalidArgument,
+                "could not read the request body",
+            )
         })?;
         if buf.len() + chunk.len() > limit {
             return Err(too_large());
@@ -198,7 +219,10 @@ async fn read_body(headers: &HeaderMap, body: Body, limit: usize) -> Result<byte
         buf.extend_from_slice(&chunk);
     }
     if buf.is_empty() {
-        return Err(ApiError::new(ErrorCode::EmptyBody, "the request body is empty: send one image"));
+        return Err(ApiError::new(
+            ErrorCode::EmptyBody,
+            "the request body is empty: send one image",
+        ));
     }
     Ok(buf.freeze())
 }
@@ -240,7 +264,12 @@ pub(crate) async fn localize(
         read_body(&headers, body, state.max_body_bytes),
     )
     .await
-    .map_err(|_| ApiError::new(ErrorCode::Timeout, "the request body took too long to arrive"))??;
+    .map_err(|_| {
+        ApiError::new(
+            ErrorCode::Timeout,
+            "the request body took too long to arrive",
+        )
+    })??;
     let answer = state.service.localize(&caller, &env, image).await?;
     Ok(Json(answer))
 }
@@ -291,9 +320,14 @@ pub(crate) async fn activate_model(
     Path((env, version)): Path<(String, String)>,
 ) -> Result<Json<ModelSummary>, ApiError> {
     let version: i64 = version.parse().map_err(|_| {
-        ApiError::new(ErrorCode::InvalidArgument, format!("model version {version:?} is not a number"))
+        ApiError::new(
+            ErrorCode::InvalidArgument,
+            format!("model version {version:?} is not a number"),
+        )
     })?;
-    Ok(Json(state.service.activate_model(&caller, &env, version).await?))
+    Ok(Json(
+        state.service.activate_model(&caller, &env, version).await?,
+    ))
 }
 
 async fn not_found() -> ApiError {
@@ -301,5 +335,8 @@ async fn not_found() -> ApiError {
 }
 
 async fn method_not_allowed() -> ApiError {
-    ApiError::new(ErrorCode::MethodNotAllowed, "method not allowed on this route")
+    ApiError::new(
+        ErrorCode::MethodNotAllowed,
+        "method not allowed on this route",
+    )
 }

@@ -58,7 +58,9 @@ pub struct App {
 
 impl std::fmt::Debug for App {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("App").field("config", &self.config).finish_non_exhaustive()
+        f.debug_struct("App")
+            .field("config", &self.config)
+            .finish_non_exhaustive()
     }
 }
 
@@ -180,8 +182,9 @@ impl App {
                     .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
                     .build_v1()
                     .context("building the reflection service")?;
-                let localizer = grpc::GrpcLocalizer::new(self.service.clone(), self.metrics.clone())
-                    .into_server(self.config.max_body_bytes);
+                let localizer =
+                    grpc::GrpcLocalizer::new(self.service.clone(), self.metrics.clone())
+                        .into_server(self.config.max_body_bytes);
                 let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
                 let token = token.clone();
                 Some(

@@ -16,7 +16,11 @@ struct Cli {
     #[arg(long, env = "SQUEEZEPOSE_LISTEN", default_value = "127.0.0.1:8080")]
     listen: SocketAddr,
     /// gRPC address.
-    #[arg(long, env = "SQUEEZEPOSE_GRPC_LISTEN", default_value = "127.0.0.1:50051")]
+    #[arg(
+        long,
+        env = "SQUEEZEPOSE_GRPC_LISTEN",
+        default_value = "127.0.0.1:50051"
+    )]
     grpc_listen: SocketAddr,
     #[command(flatten)]
     config: Config,
@@ -26,8 +30,7 @@ struct Cli {
 async fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .init();
     let cli = Cli::parse();

@@ -73,7 +73,9 @@ impl Metrics {
             http_requests.clone(),
         );
         let http_latency =
-            Family::<RouteLabels, Histogram, fn() -> Histogram>::new_with_constructor(latency_histogram);
+            Family::<RouteLabels, Histogram, fn() -> Histogram>::new_with_constructor(
+                latency_histogram,
+            );
         registry.register(
             "http_request_duration_seconds",
             "HTTP request latency by route template",
@@ -86,7 +88,9 @@ impl Metrics {
             grpc_requests.clone(),
         );
         let grpc_latency =
-            Family::<RouteLabels, Histogram, fn() -> Histogram>::new_with_constructor(latency_histogram);
+            Family::<RouteLabels, Histogram, fn() -> Histogram>::new_with_constructor(
+                latency_histogram,
+            );
         registry.register(
             "grpc_request_duration_seconds",
             "gRPC localization latency by method (per frame for streams)",
@@ -204,10 +208,15 @@ mod tests {
         m.set_models_loaded(2);
         let text = m.encode();
         assert!(
-            text.contains(r#"squeezepose_http_requests_total{route="/healthz",method="GET",status="200"} 2"#),
+            text.contains(
+                r#"squeezepose_http_requests_total{route="/healthz",method="GET",status="200"} 2"#
+            ),
             "{text}"
         );
         assert!(text.contains("squeezepose_models_loaded 2"), "{text}");
-        assert!(text.contains("squeezepose_http_request_duration_seconds_bucket"), "{text}");
+        assert!(
+            text.contains("squeezepose_http_request_duration_seconds_bucket"),
+            "{text}"
+        );
     }
 }

@@ -111,7 +111,12 @@ impl std::fmt::Debug for ModelRegistry {
 
 impl ModelRegistry {
     /// An empty registry over `store` and `blobs`, loading engines with `options`.
-    pub fn new(store: Store, blobs: BlobStore, options: EngineOptions, metrics: Arc<Metrics>) -> Self {
+    pub fn new(
+        store: Store,
+        blobs: BlobStore,
+        options: EngineOptions,
+        metrics: Arc<Metrics>,
+    ) -> Self {
         Self {
             store,
             blobs,

@@ -135,8 +135,10 @@ pub struct Readiness {
 /// adapters over this trait, so they share every check and every error code.
 pub trait PoseService: Send + Sync + 'static {
     /// The caller behind an `Authorization` header (or gRPC metadata) value.
-    fn authenticate<'a>(&'a self, authorization: Option<&'a str>)
-    -> BoxFuture<'a, Result<Principal, ApiError>>;
+    fn authenticate<'a>(
+        &'a self,
+        authorization: Option<&'a str>,
+    ) -> BoxFuture<'a, Result<Principal, ApiError>>;
 
     /// Localizes one encoded image (JPEG or PNG) in environment `environment` for `caller`
     /// (a reader of that environment). CPU work runs on the bounded blocking pool; the call is
@@ -238,7 +240,12 @@ impl InferService {
             .environments()
             .get_by_name(name)
             .await?
-            .ok_or_else(|| ApiError::new(ErrorCode::NotFound, format!("environment {name:?} not found")))?;
+            .ok_or_else(|| {
+                ApiError::new(
+                    ErrorCode::NotFound,
+                    format!("environment {name:?} not found"),
+                )
+            })?;
         caller.require_environment(env.id)?;
         Ok(env)
     }
@@ -386,7 +393,9 @@ impl PoseService for InferService {
         environment: &'a str,
     ) -> BoxFuture<'a, Result<Vec<ModelSummary>, ApiError>> {
         Box::pin(async move {
-            let env = self.environment_for(caller, environment, Role::Reader).await?;
+            let env = self
+                .environment_for(caller, environment, Role::Reader)
+                .await?;
             let models = self.store.models().list(env.id).await?;
             Ok(models.into_iter().map(ModelSummary::from).collect())
         })
@@ -399,7 +408,9 @@ impl PoseService for InferService {
         version: i64,
     ) -> BoxFuture<'a, Result<ModelSummary, ApiError>> {
         Box::pin(async move {
-            let env = self.environment_for(caller, environment, Role::Operator).await?;
+            let env = self
+                .environment_for(caller, environment, Role::Operator)
+                .await?;
             let model = self.store.models().activate(env.id, version).await?;
             self.store
                 .audit_log()

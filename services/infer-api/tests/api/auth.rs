@@ -13,9 +13,18 @@ async fn localize_needs_a_valid_key_of_the_environment() {
     app.register_model(&b, &model_file(2), true).await;
     let image = jpeg(64, 64, 1);
 
-    let r = app.localize("a", None, Some("image/jpeg"), image.clone()).await;
+    let r = app
+        .localize("a", None, Some("image/jpeg"), image.clone())
+        .await;
     assert_eq!(error_code(r).await, (401, "unauthenticated".to_owned()));
-    let r = app.localize("a", Some("sp_0123456789ab_nottherightsecret"), Some("image/jpeg"), image.clone()).await;
+    let r = app
+        .localize(
+            "a",
+            Some("sp_0123456789ab_nottherightsecret"),
+            Some("image/jpeg"),
+            image.clone(),
+        )
+        .await;
     assert_eq!(error_code(r).await, (401, "unauthenticated".to_owned()));
     let r = app
         .client
@@ -29,34 +38,51 @@ async fn localize_needs_a_valid_key_of_the_environment() {
     assert_eq!(error_code(r).await, (401, "unauthenticated".to_owned()));
 
     let key_of_b = app.key(Role::Reader, Some(b.id)).await;
-    let r = app.localize("a", Some(&key_of_b), Some("image/jpeg"), image.clone()).await;
+    let r = app
+        .localize("a", Some(&key_of_b), Some("image/jpeg"), image.clone())
+        .await;
     assert_eq!(error_code(r).await, (403, "permission_denied".to_owned()));
-    let r = app.localize("b", Some(&key_of_b), Some("image/jpeg"), image.clone()).await;
+    let r = app
+        .localize("b", Some(&key_of_b), Some("image/jpeg"), image.clone())
+        .await;
     assert_eq!(r.status(), 200);
 
     for role in [Role::Reader, Role::Operator, Role::Admin] {
         let key = app.key(role, None).await;
-        let r = app.localize("a", Some(&key), Some("image/jpeg"), image.clone()).await;
+        let r = app
+            .localize("a", Some(&key), Some("image/jpeg"), image.clone())
+            .await;
         assert_eq!(r.status(), 200, "{role:?}");
     }
 
     // A revoked key stops working (after the cache's time-to-live at the latest: this one was
     // never used, so at once).
-    let (revoked, record) = app.store.api_keys().create(Role::Reader, None, "gone").await.unwrap();
+    let (revoked, record) = app
+        .store
+        .api_keys()
+        .create(Role::Reader, None, "gone")
+        .await
+        .unwrap();
     app.store.api_keys().revoke(record.id).await.unwrap();
-    let r = app.localize("a", Some(&revoked), Some("image/jpeg"), image).await;
+    let r = app
+        .localize("a", Some(&revoked), Some("image/jpeg"), image)
+        .await;
     assert_eq!(error_code(r).await, (401, "unauthenticated".to_owned()));
     app.stop().await;
 }
 
 #[tokio::test]
-async fn only_operators_of_the_environment_activate_and_this_replica_serves_the_new_version_at_once() {
+async fn only_operators_of_the_environment_activate_and_this_replica_serves_the_new_version_at_once()
+ {
     let app = spawn_app().await;
     let env = app.create_environment("site", None).await;
     let other = app.create_environment("other", None).await;
     let v1 = app.register_model(&env, &model_file(1), true).await;
     let v2 = app.register_model(&env, &model_file(2), false).await;
-    let url = format!("{}/v1/environments/site/models/{}/activate", app.http, v2.version);
+    let url = format!(
+        "{}/v1/environments/site/models/{}/activate",
+        app.http, v2.version
+    );
     let post = |key: Option<String>| {
         let mut r = app.client.post(url.clone());
         if let Some(k) = key {
@@ -74,7 +100,10 @@ async fn only_operators_of_the_environment_activate_and_this_replica_serves_the_
     assert_eq!(error_code(r).await, (403, "permission_denied".to_owned()));
     let r = app
         .client
-        .post(format!("{}/v1/environments/site/models/99/activate", app.http))
+        .post(format!(
+            "{}/v1/environments/site/models/99/activate",
+            app.http
+        ))
         .bearer_auth(app.key(Role::Admin, None).await)
         .send()
         .await
@@ -83,8 +112,12 @@ async fn only_operators_of_the_environment_activate_and_this_replica_serves_the_
 
     // Serve v1 first so the registry has it cached.
     let image = jpeg(64, 64, 3);
-    let r: squeezepose_infer_api::Localization =
-        app.localize("site", Some(&reader), Some("image/jpeg"), image.clone()).await.json().await.unwrap();
+    let r: squeezepose_infer_api::Localization = app
+        .localize("site", Some(&reader), Some("image/jpeg"), image.clone())
+        .await
+        .json()
+        .await
+        .unwrap();
     assert_eq!(r.model_version, v1.version);
 
     let operator = app.key(Role::Operator, Some(env.id)).await;
@@ -94,8 +127,12 @@ async fn only_operators_of_the_environment_activate_and_this_replica_serves_the_
     assert_eq!(body["version"], v2.version);
     assert_eq!(body["status"], "active");
     // No polling needed: the activating replica swapped before answering.
-    let r: squeezepose_infer_api::Localization =
-        app.localize("site", Some(&reader), Some("image/jpeg"), image).await.json().await.unwrap();
+    let r: squeezepose_infer_api::Localization = app
+        .localize("site", Some(&reader), Some("image/jpeg"), image)
+        .await
+        .json()
+        .await
+        .unwrap();
     assert_eq!(r.model_version, v2.version);
 
     let list: serde_json::Value = app
@@ -112,10 +149,26 @@ async fn only_operators_of_the_environment_activate_and_this_replica_serves_the_
         .as_array()
         .unwrap()
         .iter()
-        .map(|m| (m["version"].as_i64().unwrap(), m["status"].as_str().unwrap().to_owned()))
+        .map(|m| {
+            (
+                m["version"].as_i64().unwrap(),
+                m["status"].as_str().unwrap().to_owned(),
+            )
+        })
         .collect();
-    assert_eq!(statuses, vec![(v2.version, "active".into()), (v1.version, "retired".into())]);
-    let audit = app.store.audit_log().list(Some("model.activate"), None, 10).await.unwrap();
+    assert_eq!(
+        statuses,
+        vec![
+            (v2.version, "active".into()),
+            (v1.version, "retired".into())
+        ]
+    );
+    let audit = app
+        .store
+        .audit_log()
+        .list(Some("model.activate"), None, 10)
+        .await
+        .unwrap();
     assert_eq!(audit.len(), 1);
     app.stop().await;
 }

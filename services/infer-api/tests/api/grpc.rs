@@ -37,31 +37,57 @@ async fn grpc_localize_and_stream_answer_what_http_answers() {
         content_type: "image/jpeg".into(),
         frame_id: 0,
     };
-    let answer = client.localize(authorized(request.clone(), &key)).await.unwrap().into_inner();
+    let answer = client
+        .localize(authorized(request.clone(), &key))
+        .await
+        .unwrap()
+        .into_inner();
     let pose = answer.pose.unwrap();
     let (pos, ori) = (pose.position.unwrap(), pose.orientation.unwrap());
-    assert_eq!([pos.x, pos.y, pos.z], [http.pose.position.x, http.pose.position.y, http.pose.position.z]);
+    assert_eq!(
+        [pos.x, pos.y, pos.z],
+        [
+            http.pose.position.x,
+            http.pose.position.y,
+            http.pose.position.z
+        ]
+    );
     assert_eq!(
         [ori.w, ori.x, ori.y, ori.z],
-        [http.pose.orientation.w, http.pose.orientation.x, http.pose.orientation.y, http.pose.orientation.z]
+        [
+            http.pose.orientation.w,
+            http.pose.orientation.x,
+            http.pose.orientation.y,
+            http.pose.orientation.z
+        ]
     );
     assert!((pos.x - p[0]).abs() < 1e-6 && (ori.w - q[0]).abs() < 1e-6);
     assert_eq!(answer.model_version, http.model_version);
     assert_eq!(answer.environment, "yard");
 
     // Unauthenticated and unknown environment map to their gRPC codes.
-    let status = client.localize(Request::new(request.clone())).await.unwrap_err();
+    let status = client
+        .localize(Request::new(request.clone()))
+        .await
+        .unwrap_err();
     assert_eq!(status.code(), tonic::Code::Unauthenticated);
     let mut unknown = request.clone();
     unknown.environment = "nowhere".into();
-    let status = client.localize(authorized(unknown, &key)).await.unwrap_err();
+    let status = client
+        .localize(authorized(unknown, &key))
+        .await
+        .unwrap_err();
     assert_eq!(status.code(), tonic::Code::NotFound);
 
     // A stream: frames answered in order, a bad frame answers its error and the stream goes on.
     let frames: Vec<LocalizeRequest> = (0..5u64)
         .map(|i| LocalizeRequest {
             frame_id: i,
-            image: if i == 2 { b"garbage".to_vec() } else { image.clone() },
+            image: if i == 2 {
+                b"garbage".to_vec()
+            } else {
+                image.clone()
+            },
             ..request.clone()
         })
         .collect();
@@ -82,7 +108,10 @@ async fn grpc_localize_and_stream_answer_what_http_answers() {
             (2, localize_stream_response::Result::Error(e)) => assert_eq!(e.code, "invalid_image"),
             (2, other) => panic!("frame 2 should fail: {other:?}"),
             (_, localize_stream_response::Result::Pose(r)) => {
-                assert_eq!(r.pose.as_ref().unwrap().position.unwrap().x, http.pose.position.x);
+                assert_eq!(
+                    r.pose.as_ref().unwrap().position.unwrap().x,
+                    http.pose.position.x
+                );
                 assert_eq!(r.frame_id, i as u64);
             }
             (_, other) => panic!("frame {i} failed: {other:?}"),
@@ -107,6 +136,9 @@ async fn the_grpc_health_service_reports_the_localizer_serving() {
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(r.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    assert_eq!(
+        r.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
     app.stop().await;
 }

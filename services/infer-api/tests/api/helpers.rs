@@ -15,33 +15,36 @@ use squeezepose_store::models::Model;
 use tokio::task::JoinHandle;
 
 /// A running service and a client's view of it.
-pub struct TestApp {
+pub(crate) struct TestApp {
     /// `http://127.0.0.1:PORT`.
-    pub http: String,
+    pub(crate) http: String,
     /// `http://127.0.0.1:PORT` of the gRPC listener.
-    pub grpc: String,
+    pub(crate) grpc: String,
     /// The store the service uses (to set up fixtures as an operator would).
-    pub store: Store,
+    pub(crate) store: Store,
     /// The blob store the service uses.
-    pub blobs: BlobStore,
+    pub(crate) blobs: BlobStore,
     /// An HTTP client.
-    pub client: reqwest::Client,
+    pub(crate) client: reqwest::Client,
     shutdown: Option<tokio::sync::oneshot::Sender<()>>,
     server: Option<JoinHandle<anyhow::Result<()>>>,
     _dir: tempfile::TempDir,
 }
 
 /// Starts the service with the test defaults.
-pub async fn spawn_app() -> TestApp {
+pub(crate) async fn spawn_app() -> TestApp {
     spawn_app_with(|_| {}).await
 }
 
 /// Starts the service with the test defaults changed by `tweak`.
-pub async fn spawn_app_with(tweak: impl FnOnce(&mut Config)) -> TestApp {
+pub(crate) async fn spawn_app_with(tweak: impl FnOnce(&mut Config)) -> TestApp {
     init_logs();
     let dir = tempfile::tempdir().unwrap();
     let storage = format!("file://{}/blobs", dir.path().display());
-    let mut config = Config::new(format!("sqlite://{}/squeezepose.db", dir.path().display()), &storage);
+    let mut config = Config::new(
+        format!("sqlite://{}/squeezepose.db", dir.path().display()),
+        &storage,
+    );
     config.workers = 2;
     config.model_poll_interval = Duration::from_millis(100);
     tweak(&mut config);
@@ -88,7 +91,11 @@ fn init_logs() {
 impl TestApp {
     async fn wait_ready(&self) {
         for _ in 0..200 {
-            if let Ok(r) = self.client.get(format!("{}/readyz", self.http)).send().await
+            if let Ok(r) = self
+                .client
+                .get(format!("{}/readyz", self.http))
+                .send()
+                .await
                 && r.status() == 200
             {
                 return;
@@ -99,7 +106,7 @@ impl TestApp {
     }
 
     /// Stops the service and waits for it to drain.
-    pub async fn stop(mut self) {
+    pub(crate) async fn stop(mut self) {
         if let Some(tx) = self.shutdown.take() {
             let _ = tx.send(());
         }
@@ -109,7 +116,11 @@ impl TestApp {
     }
 
     /// Creates an environment (optionally geo-referenced).
-    pub async fn create_environment(&self, name: &str, origin: Option<serde_json::Value>) -> Environment {
+    pub(crate) async fn create_environment(
+        &self,
+        name: &str,
+        origin: Option<serde_json::Value>,
+    ) -> Environment {
         self.store
             .environments()
             .create(
@@ -125,8 +136,17 @@ impl TestApp {
     }
 
     /// Stores `onnx` as a new candidate version of `env`, then activates it when asked.
-    pub async fn register_model(&self, env: &Environment, onnx: &[u8], activate: bool) -> Model {
-        let blob = self.blobs.put_bytes(Bytes::copy_from_slice(onnx)).await.unwrap();
+    pub(crate) async fn register_model(
+        &self,
+        env: &Environment,
+        onnx: &[u8],
+        activate: bool,
+    ) -> Model {
+        let blob = self
+            .blobs
+            .put_bytes(Bytes::copy_from_slice(onnx))
+            .await
+            .unwrap();
         let model = self
             .store
             .models()
@@ -134,19 +154,28 @@ impl TestApp {
             .await
             .unwrap();
         if activate {
-            self.store.models().activate(env.id, model.version).await.unwrap()
+            self.store
+                .models()
+                .activate(env.id, model.version)
+                .await
+                .unwrap()
         } else {
             model
         }
     }
 
     /// A new API key.
-    pub async fn key(&self, role: Role, environment: Option<i64>) -> String {
-        self.store.api_keys().create(role, environment, "test").await.unwrap().0
+    pub(crate) async fn key(&self, role: Role, environment: Option<i64>) -> String {
+        self.store
+            .api_keys()
+            .create(role, environment, "test")
+            .await
+            .unwrap()
+            .0
     }
 
     /// `POST /v1/environments/{env}/localize` with `body` as `content_type`.
-    pub async fn localize(
+    pub(crate) async fn localize(
         &self,
         env: &str,
         key: Option<&str>,
@@ -167,13 +196,13 @@ impl TestApp {
     }
 
     /// A gRPC client.
-    pub async fn grpc_client(&self) -> LocalizerClient<tonic::transport::Channel> {
+    pub(crate) async fn grpc_client(&self) -> LocalizerClient<tonic::transport::Channel> {
         LocalizerClient::connect(self.grpc.clone()).await.unwrap()
     }
 }
 
 /// An untrained (Kaiming) model file; different seeds give different predictions.
-pub fn model_file(seed: u64) -> Vec<u8> {
+pub(crate) fn model_file(seed: u64) -> Vec<u8> {
     let spec = ModelSpec::squeezenet11(96, 96);
     let weights = Weights::kaiming(&spec, seed);
     write_onnx(&spec, &weights, &ModelMeta::default()).unwrap()
@@ -181,10 +210,14 @@ pub fn model_file(seed: u64) -> Vec<u8> {
 
 /// What the model crate's engine predicts for `image` (canonical quaternion), as
 /// `squeezepose predict` would print it.
-pub fn engine_prediction(onnx: &[u8], image: &[u8]) -> ([f64; 3], [f64; 4]) {
+pub(crate) fn engine_prediction(onnx: &[u8], image: &[u8]) -> ([f64; 3], [f64; 4]) {
     let model = PoseModel::load(onnx, &Default::default()).unwrap();
     let p = model.predict(image).unwrap();
-    let q = if p.orientation[0] < 0.0 { p.orientation.map(|v| -v) } else { p.orientation };
+    let q = if p.orientation[0] < 0.0 {
+        p.orientation.map(|v| -v)
+    } else {
+        p.orientation
+    };
     (p.position.map(f64::from), q.map(f64::from))
 }
 
@@ -202,17 +235,22 @@ fn pattern(width: u32, height: u32, seed: u32) -> Vec<u8> {
 }
 
 /// A JPEG test image.
-pub fn jpeg(width: u32, height: u32, seed: u32) -> Vec<u8> {
+pub(crate) fn jpeg(width: u32, height: u32, seed: u32) -> Vec<u8> {
     let rgb = pattern(width, height, seed);
     let mut out = Vec::new();
     jpeg_encoder::Encoder::new(&mut out, 90)
-        .encode(&rgb, width as u16, height as u16, jpeg_encoder::ColorType::Rgb)
+        .encode(
+            &rgb,
+            width as u16,
+            height as u16,
+            jpeg_encoder::ColorType::Rgb,
+        )
         .unwrap();
     out
 }
 
 /// A PNG test image.
-pub fn png(width: u32, height: u32, seed: u32) -> Vec<u8> {
+pub(crate) fn png(width: u32, height: u32, seed: u32) -> Vec<u8> {
     let rgb = pattern(width, height, seed);
     let mut out = Vec::new();
     {
@@ -226,7 +264,7 @@ pub fn png(width: u32, height: u32, seed: u32) -> Vec<u8> {
 }
 
 /// A PNG whose header claims `width`×`height` (with a correct CRC) and holds no real pixel data.
-pub fn png_header_only(width: u32, height: u32) -> Vec<u8> {
+pub(crate) fn png_header_only(width: u32, height: u32) -> Vec<u8> {
     let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
     let mut chunk = b"IHDR".to_vec();
     chunk.extend_from_slice(&width.to_be_bytes());
@@ -243,14 +281,18 @@ fn crc32(data: &[u8]) -> u32 {
     for &b in data {
         crc ^= u32::from(b);
         for _ in 0..8 {
-            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+            crc = if crc & 1 != 0 {
+                (crc >> 1) ^ 0xEDB8_8320
+            } else {
+                crc >> 1
+            };
         }
     }
     !crc
 }
 
 /// The `error.code` of a JSON error answer, after checking it is a 4xx with the JSON shape.
-pub async fn error_code(response: reqwest::Response) -> (u16, String) {
+pub(crate) async fn error_code(response: reqwest::Response) -> (u16, String) {
     let status = response.status().as_u16();
     let ct = response
         .headers()
@@ -260,7 +302,10 @@ pub async fn error_code(response: reqwest::Response) -> (u16, String) {
         .to_owned();
     let body: serde_json::Value = response.json().await.expect("a JSON body");
     assert!(ct.starts_with("application/json"), "content-type {ct}");
-    let code = body["error"]["code"].as_str().expect("error.code").to_owned();
+    let code = body["error"]["code"]
+        .as_str()
+        .expect("error.code")
+        .to_owned();
     assert!(body["error"]["message"].is_string(), "{body}");
     (status, code)
 }

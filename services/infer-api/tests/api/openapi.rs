@@ -22,8 +22,14 @@ fn the_committed_openapi_document_is_up_to_date() {
     let doc: serde_json::Value = serde_json::from_str(&generated).unwrap();
     assert!(doc["openapi"].as_str().unwrap().starts_with("3."));
     let localize = &doc["paths"]["/v1/environments/{env}/localize"]["post"];
-    assert!(localize["requestBody"]["content"]["image/jpeg"].is_object(), "{localize}");
-    assert!(localize["requestBody"]["content"]["image/png"].is_object(), "{localize}");
+    assert!(
+        localize["requestBody"]["content"]["image/jpeg"].is_object(),
+        "{localize}"
+    );
+    assert!(
+        localize["requestBody"]["content"]["image/png"].is_object(),
+        "{localize}"
+    );
     assert!(localize["responses"]["409"].is_object());
     assert!(doc["components"]["securitySchemes"]["bearer"].is_object());
 }
@@ -31,8 +37,16 @@ fn the_committed_openapi_document_is_up_to_date() {
 #[tokio::test]
 async fn the_service_serves_the_same_document() {
     let app = spawn_app().await;
-    let r = app.client.get(format!("{}/openapi.json", app.http)).send().await.unwrap();
+    let r = app
+        .client
+        .get(format!("{}/openapi.json", app.http))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 200);
-    assert_eq!(r.text().await.unwrap(), squeezepose_infer_api::openapi::spec_json());
+    assert_eq!(
+        r.text().await.unwrap(),
+        squeezepose_infer_api::openapi::spec_json()
+    );
     app.stop().await;
 }
