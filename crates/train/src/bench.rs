@@ -11,14 +11,17 @@ use squeezepose_model::{ModelSpec, Preprocessor, ResizePolicy, Weights};
 
 use crate::TrainError;
 use crate::data::{Sample, TrainData};
+use crate::native;
 use crate::net::{BnMode, Net};
-use crate::train::{Init, Mode, TrainConfig, train};
+use crate::train::{Engine, Init, Mode, TrainConfig, train};
 
 /// What one measurement gave.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainBench {
     /// `head` or `full`.
     pub mode: String,
+    /// `native` or `candle`.
+    pub engine: String,
     /// Input `WxH`.
     pub input: String,
     /// Mini-batch size.
@@ -63,9 +66,31 @@ pub fn synthetic_samples(width: usize, height: usize, n: usize, seed: u64) -> Ve
         .collect()
 }
 
-/// Trains `epochs` epochs (the first is a warm-up and not counted) of `images` synthetic images at
-/// `width`×`height` in `mode`, and measures inference speed at the same batch size.
+/// [`measure_engine`] with the default (native) engine.
 pub fn measure(
+    mode: Mode,
+    width: usize,
+    height: usize,
+    batch_size: usize,
+    images: usize,
+    epochs: usize,
+) -> Result<TrainBench, TrainError> {
+    measure_engine(
+        Engine::Native,
+        mode,
+        width,
+        height,
+        batch_size,
+        images,
+        epochs,
+    )
+}
+
+/// Trains `epochs` epochs (the first is a warm-up and not counted) of `images` synthetic images at
+/// `width`×`height` in `mode` with `engine`, and measures that engine's inference speed at the same
+/// batch size.
+pub fn measure_engine(
+    engine: Engine,
     mode: Mode,
     width: usize,
     height: usize,
@@ -88,6 +113,7 @@ pub fn measure(
         batch_size,
         patience: None,
         precise_bn: false,
+        engine,
         ..TrainConfig::default()
     };
     let out = train(&spec, &config, &data, &Init::Scratch)?;
@@ -101,16 +127,28 @@ pub fn measure(
     for s in data.train.iter().take(b) {
         buf.extend_from_slice(&s.image);
     }
-    let x = Tensor::from_vec(buf, (b, 3, height, width), &Device::Cpu)?;
-    net.forward(&x, BnMode::Inference)?; // warm-up
+    let run = |buf: &[f32]| -> Result<(), TrainError> {
+        match engine {
+            Engine::Native => {
+                native::forward(&net, buf, b, BnMode::Inference)?;
+            }
+            Engine::Candle => {
+                let x = Tensor::from_slice(buf, (b, 3, height, width), &Device::Cpu)?;
+                net.forward(&x, BnMode::Inference)?;
+            }
+        }
+        Ok(())
+    };
+    run(&buf)?; // warm-up
     let reps = 3;
     let t0 = std::time::Instant::now();
     for _ in 0..reps {
-        net.forward(&x, BnMode::Inference)?;
+        run(&buf)?;
     }
     let forward_images_per_s = (reps * b) as f64 / t0.elapsed().as_secs_f64();
     Ok(TrainBench {
         mode: mode.as_str().into(),
+        engine: engine.as_str().into(),
         input: format!("{width}x{height}"),
         batch_size: b,
         images,

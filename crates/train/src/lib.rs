@@ -35,6 +35,7 @@ pub mod checkpoint;
 pub mod data;
 pub mod eval;
 pub mod loss;
+pub mod native;
 pub mod net;
 pub mod optim;
 pub mod plots;
@@ -46,8 +47,8 @@ pub use loss::posenet_loss;
 pub use net::{BnMode, Net};
 pub use optim::{AdamConfig, LrSchedule};
 pub use train::{
-    EpochRecord, Init, Mode, StopReason, TrainConfig, TrainOutcome, ValMetrics, load_init, train,
-    train_observed,
+    Engine, EpochRecord, Init, Mode, StopReason, TrainConfig, TrainOutcome, ValMetrics, load_init,
+    train, train_observed,
 };
 
 use std::path::PathBuf;

@@ -129,6 +129,13 @@ impl Net {
             .ok_or_else(|| TrainError::Config(format!("no trainable parameter {name}")))
     }
 
+    /// The BatchNorm running statistic named `name` (`{layer}.bn.mean` or `{layer}.bn.var`).
+    pub fn running_stat(&self, name: &str) -> Result<&Tensor, TrainError> {
+        self.stats
+            .get(name)
+            .ok_or_else(|| TrainError::Config(format!("no running statistic {name}")))
+    }
+
     /// Trainable variables as `(name, var)`; with `head_only`, only those of the FC layers after the
     /// trunk (descriptor FC and the two heads).
     pub fn trainable(&self, head_only: bool) -> Vec<(String, Var)> {

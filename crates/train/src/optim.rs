@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 
 use candle_core::backprop::GradStore;
-use candle_core::{Tensor, Var};
+use candle_core::{DType, Tensor, Var, WithDType};
 use serde::{Deserialize, Serialize};
 
 /// Adam hyper-parameters.
@@ -57,12 +57,27 @@ impl Adam {
         }
     }
 
-    /// One update of `vars` from `grads` at learning rate `lr`. Variables without a gradient are
-    /// left alone.
+    /// One update of `vars` from candle autograd's `grads` at learning rate `lr` (see
+    /// [`Adam::step_named`]).
     pub fn step(
         &mut self,
         vars: &[(String, Var)],
         grads: &GradStore,
+        lr: f64,
+    ) -> candle_core::Result<()> {
+        let named: BTreeMap<String, Tensor> = vars
+            .iter()
+            .filter_map(|(name, var)| Some((name.clone(), grads.get(var.as_tensor())?.clone())))
+            .collect();
+        self.step_named(vars, &named, lr)
+    }
+
+    /// One update of `vars` from gradients by parameter name (either engine's) at learning rate
+    /// `lr`. Variables without a gradient are left alone.
+    pub fn step_named(
+        &mut self,
+        vars: &[(String, Var)],
+        grads: &BTreeMap<String, Tensor>,
         lr: f64,
     ) -> candle_core::Result<()> {
         self.t += 1;
@@ -75,31 +90,118 @@ impl Adam {
         let bc1 = 1.0 - beta1.powi(self.t as i32);
         let bc2 = 1.0 - beta2.powi(self.t as i32);
         for (name, var) in vars {
-            let Some(g) = grads.get(var.as_tensor()) else {
+            let Some(g) = grads.get(name) else {
                 continue;
             };
-            let m = match self.m.get(name) {
-                Some(m) => (m.affine(beta1, 0.0)? + g.affine(1.0 - beta1, 0.0)?)?,
-                None => g.affine(1.0 - beta1, 0.0)?,
-            };
-            let g2 = g.sqr()?;
-            let v = match self.v.get(name) {
-                Some(v) => (v.affine(beta2, 0.0)? + g2.affine(1.0 - beta2, 0.0)?)?,
-                None => g2.affine(1.0 - beta2, 0.0)?,
-            };
-            let denom = v.affine(1.0 / bc2, 0.0)?.sqrt()?.affine(1.0, eps)?;
-            let update = m.affine(lr / bc1, 0.0)?.div(&denom)?;
             let w = var.as_tensor();
-            let mut next = (w - update)?;
-            if weight_decay > 0.0 {
-                next = (next - w.affine(lr * weight_decay, 0.0)?)?;
+            let g = g.reshape(w.shape())?;
+            if !w.device().is_cpu() {
+                // GPU tensors: the same update in candle ops.
+                let m = match self.m.get(name) {
+                    Some(m) => (m.affine(beta1, 0.0)? + g.affine(1.0 - beta1, 0.0)?)?,
+                    None => g.affine(1.0 - beta1, 0.0)?,
+                };
+                let g2 = g.sqr()?;
+                let v = match self.v.get(name) {
+                    Some(v) => (v.affine(beta2, 0.0)? + g2.affine(1.0 - beta2, 0.0)?)?,
+                    None => g2.affine(1.0 - beta2, 0.0)?,
+                };
+                let denom = v.affine(1.0 / bc2, 0.0)?.sqrt()?.affine(1.0, eps)?;
+                let update = m.affine(lr / bc1, 0.0)?.div(&denom)?;
+                let mut next = (w - update)?;
+                if weight_decay > 0.0 {
+                    next = (next - w.affine(lr * weight_decay, 0.0)?)?;
+                }
+                var.set(&next)?;
+                self.m.insert(name.clone(), m);
+                self.v.insert(name.clone(), v);
+                continue;
             }
+            let h = Hyper {
+                beta1,
+                beta2,
+                eps,
+                step: lr / bc1,
+                inv_bc2: 1.0 / bc2,
+                decay: lr * weight_decay,
+            };
+            let (next, m, v) = match w.dtype() {
+                DType::F32 => update::<f32>(w, &g, self.m.get(name), self.v.get(name), h)?,
+                DType::F64 => update::<f64>(w, &g, self.m.get(name), self.v.get(name), h)?,
+                other => {
+                    return Err(candle_core::Error::Msg(format!(
+                        "Adam: unsupported dtype {other:?}"
+                    )));
+                }
+            };
             var.set(&next)?;
             self.m.insert(name.clone(), m);
             self.v.insert(name.clone(), v);
         }
         Ok(())
     }
+}
+
+#[derive(Clone, Copy)]
+struct Hyper {
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    /// `lr / (1 − β1^t)`.
+    step: f64,
+    /// `1 / (1 − β2^t)`.
+    inv_bc2: f64,
+    /// `lr · weight_decay`.
+    decay: f64,
+}
+
+/// One element-wise Adam update on the CPU, in `T`, as the candle-op formulation computes it:
+/// `m = β1 m + (1 − β1) g`, `v = β2 v + (1 − β2) g²`, `w −= (lr / bc1) m / (sqrt(v / bc2) + ε)`,
+/// then `w −= lr · wd · w_old`.
+fn update<T: WithDType>(
+    w: &Tensor,
+    g: &Tensor,
+    m: Option<&Tensor>,
+    v: Option<&Tensor>,
+    h: Hyper,
+) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+    let flat = |t: &Tensor| -> candle_core::Result<Vec<T>> { t.flatten_all()?.to_vec1::<T>() };
+    let wv = flat(w)?;
+    let gv = flat(g)?;
+    let zeros = || vec![T::from_f64(0.0); wv.len()];
+    let mv = match m {
+        Some(m) => flat(m)?,
+        None => zeros(),
+    };
+    let vv = match v {
+        Some(v) => flat(v)?,
+        None => zeros(),
+    };
+    let c = T::from_f64;
+    let (b1, b1c, b2, b2c) = (c(h.beta1), c(1.0 - h.beta1), c(h.beta2), c(1.0 - h.beta2));
+    let (step, inv_bc2, eps, decay) = (c(h.step), c(h.inv_bc2), c(h.eps), c(h.decay));
+    let mut next = Vec::with_capacity(wv.len());
+    let mut m_out = Vec::with_capacity(wv.len());
+    let mut v_out = Vec::with_capacity(wv.len());
+    for i in 0..wv.len() {
+        let g = gv[i];
+        let m = mv[i] * b1 + g * b1c;
+        let v = vv[i] * b2 + g * g * b2c;
+        let denom = T::from_f64((v * inv_bc2).to_f64().sqrt()) + eps;
+        let mut x = wv[i] - m * step / denom;
+        if h.decay > 0.0 {
+            x -= wv[i] * decay;
+        }
+        next.push(x);
+        m_out.push(m);
+        v_out.push(v);
+    }
+    let shape = w.shape();
+    Ok((
+        Tensor::from_vec(next, shape, w.device())?,
+        Tensor::from_vec(m_out, shape, w.device())?,
+        Tensor::from_vec(v_out, shape, w.device())?,
+    ))
 }
 
 /// How the learning rate changes over training.

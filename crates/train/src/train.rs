@@ -31,6 +31,7 @@ use crate::TrainError;
 use crate::checkpoint::{self, Checkpoint, Fingerprint};
 use crate::data::{AugmentContext, Sample, TrainData};
 use crate::loss::{posenet_loss, posenet_loss_one};
+use crate::native;
 use crate::net::{BatchStat, BnMode, Net};
 use crate::optim::{Adam, AdamConfig, LrSchedule};
 
@@ -58,6 +59,37 @@ impl Mode {
         match s {
             "head" => Some(Self::Head),
             "full" => Some(Self::Full),
+            _ => None,
+        }
+    }
+}
+
+/// Which implementation computes the forward and backward passes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Engine {
+    /// The native CPU engine ([`crate::native`]): hand-written kernels and one matrix product per
+    /// convolution and direction. Runs on the CPU only (a GPU run uses candle).
+    #[default]
+    Native,
+    /// The candle graph of [`Net`] with candle's autograd (any device).
+    Candle,
+}
+
+impl Engine {
+    /// `native` or `candle`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Native => "native",
+            Self::Candle => "candle",
+        }
+    }
+
+    /// Parses [`Engine::as_str`]'s names.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "native" => Some(Self::Native),
+            "candle" => Some(Self::Candle),
             _ => None,
         }
     }
@@ -100,6 +132,10 @@ pub struct TrainConfig {
     pub version: String,
     /// CUDA device ordinal (needs the `cuda` feature); `None` trains on the CPU.
     pub gpu: Option<usize>,
+    /// Forward/backward implementation (the native engine on the CPU; candle on a GPU whatever
+    /// this says).
+    #[serde(default)]
+    pub engine: Engine,
 }
 
 impl Default for TrainConfig {
@@ -122,6 +158,7 @@ impl Default for TrainConfig {
             environment: String::new(),
             version: "1".into(),
             gpu: None,
+            engine: Engine::Native,
         }
     }
 }
@@ -313,6 +350,7 @@ pub fn train_observed(
         )));
     }
     let dev = device(config)?;
+    let native = config.engine == Engine::Native && dev.is_cpu();
 
     // Initial weights and the position normalization.
     let (weights, (centre, scale)) = match init {
@@ -364,11 +402,11 @@ pub fn train_observed(
     let (val_p, val_q) = labels(&data.val)?;
     let (train_f, val_f) = if head_only {
         (
-            Some(features(&net, &data.train, config.batch_size)?),
+            Some(features(&net, &data.train, config.batch_size, native)?),
             if data.val.is_empty() {
                 None
             } else {
-                Some(features(&net, &data.val, config.batch_size)?)
+                Some(features(&net, &data.val, config.batch_size, native)?)
             },
         )
     } else {
@@ -462,19 +500,41 @@ pub fn train_observed(
             )?;
             let pos_gt = train_split.positions.index_select(&ids, 0)?;
             let rot_gt = train_split.rotations.index_select(&ids, 0)?;
-            let (pos, rot, stats) = match &train_split.features {
-                Some(f) => {
-                    let (p, r) = net.head(&f.index_select(&ids, 0)?)?;
-                    (p, r, Vec::new())
-                }
-                None => {
-                    let x = batch_tensor(data, idx, epoch, b + 1, config.seed, &dev)?;
-                    let fw = net.forward(&x, BnMode::Train)?;
-                    (fw.position, fw.rotation, fw.batch_stats)
-                }
+            let loss_beta = config.beta / scale as f64;
+            let (value, grads, stats) = if native {
+                let pg = pos_gt.flatten_all()?.to_vec1::<f32>()?;
+                let rg = rot_gt.flatten_all()?.to_vec1::<f32>()?;
+                let step = match &train_split.features {
+                    Some(f) => {
+                        let fb = f.index_select(&ids, 0)?.flatten_all()?.to_vec1::<f32>()?;
+                        native::head_step(&net, &fb, idx.len(), &pg, &rg, loss_beta)?
+                    }
+                    None => {
+                        let x = batch_buffer(data, idx, epoch, b + 1, config.seed);
+                        native::train_step(&net, &x, idx.len(), &pg, &rg, loss_beta)?
+                    }
+                };
+                (
+                    step.loss as f32,
+                    StepGrads::Named(step.grads),
+                    step.batch_stats,
+                )
+            } else {
+                let (pos, rot, stats) = match &train_split.features {
+                    Some(f) => {
+                        let (p, r) = net.head(&f.index_select(&ids, 0)?)?;
+                        (p, r, Vec::new())
+                    }
+                    None => {
+                        let x = batch_tensor(data, idx, epoch, b + 1, config.seed, &dev)?;
+                        let fw = net.forward(&x, BnMode::Train)?;
+                        (fw.position, fw.rotation, fw.batch_stats)
+                    }
+                };
+                let loss = posenet_loss(&pos, &rot, &pos_gt, &rot_gt, loss_beta)?;
+                let value = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
+                (value, StepGrads::Candle(loss), stats)
             };
-            let loss = posenet_loss(&pos, &rot, &pos_gt, &rot_gt, config.beta / scale as f64)?;
-            let value = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
             if !value.is_finite() {
                 bar.abandon_with_message(format!("epoch {epoch}: loss is {value}"));
                 return Err(TrainError::NonFinite {
@@ -485,8 +545,10 @@ pub fn train_observed(
                 });
             }
             loss_sum += value as f64;
-            let grads = loss.backward()?;
-            adam.step(&vars, &grads, lr)?;
+            match grads {
+                StepGrads::Named(g) => adam.step_named(&vars, &g, lr)?,
+                StepGrads::Candle(loss) => adam.step(&vars, &loss.backward()?, lr)?,
+            }
             if !stats.is_empty() {
                 net.update_running_stats(&stats, config.bn_momentum)?;
             }
@@ -496,7 +558,9 @@ pub fn train_observed(
         let val = if data.val.is_empty() {
             None
         } else {
-            Some(validate(&net, data, &val_split, centre, scale, config)?)
+            Some(validate(
+                &net, data, &val_split, centre, scale, config, native,
+            )?)
         };
         let record = EpochRecord {
             epoch,
@@ -540,7 +604,7 @@ pub fn train_observed(
         net.load_weights(&w)?;
     }
     if !head_only && config.precise_bn {
-        precise_bn(&mut net, data, batch_size, &dev)?;
+        precise_bn(&mut net, data, batch_size, &dev, native)?;
     }
     let weights = net.to_weights()?;
     let last = history.last();
@@ -561,6 +625,7 @@ pub fn train_observed(
         "seed": config.seed,
         "final_loss": last.map(|r| r.loss),
         "val": kept.and_then(|r| r.val),
+        "engine": if native { Engine::Native } else { Engine::Candle }.as_str(),
         "init": match init { Init::Scratch => "scratch", Init::Model(_) => "model", Init::Trunk(_) => "squeezenet" },
     });
     let meta = ModelMeta {
@@ -610,6 +675,12 @@ fn describe(r: &EpochRecord, epochs: usize) -> String {
     s
 }
 
+/// The gradients of one step: by name (native engine) or through candle's autograd from the loss.
+enum StepGrads {
+    Named(native::Grads),
+    Candle(Tensor),
+}
+
 /// Copies the samples `idx` into one `[n, 3, H, W]` tensor and applies the augmentation.
 fn batch_tensor(
     data: &TrainData,
@@ -619,6 +690,22 @@ fn batch_tensor(
     seed: u64,
     dev: &Device,
 ) -> Result<Tensor, TrainError> {
+    let buf = batch_buffer(data, idx, epoch, batch, seed);
+    Ok(Tensor::from_vec(
+        buf,
+        (idx.len(), 3, data.height, data.width),
+        dev,
+    )?)
+}
+
+/// The samples `idx` as one `[n, 3, H, W]` buffer, augmented.
+fn batch_buffer(
+    data: &TrainData,
+    idx: &[usize],
+    epoch: usize,
+    batch: usize,
+    seed: u64,
+) -> Vec<f32> {
     let len = 3 * data.width * data.height;
     let mut buf = Vec::with_capacity(idx.len() * len);
     for &i in idx {
@@ -638,11 +725,15 @@ fn batch_tensor(
         };
         aug.augment(&mut buf, &rendered, &ctx);
     }
-    Ok(Tensor::from_vec(
-        buf,
-        (idx.len(), 3, data.height, data.width),
-        dev,
-    )?)
+    buf
+}
+
+fn images_buffer(samples: &[Sample]) -> Vec<f32> {
+    let mut buf = Vec::with_capacity(samples.iter().map(|s| s.image.len()).sum());
+    for s in samples {
+        buf.extend_from_slice(&s.image);
+    }
+    buf
 }
 
 fn images_tensor(
@@ -651,23 +742,29 @@ fn images_tensor(
     width: usize,
     height: usize,
 ) -> Result<Tensor, TrainError> {
-    let mut buf = Vec::with_capacity(samples.len() * 3 * width * height);
-    for s in samples {
-        buf.extend_from_slice(&s.image);
-    }
     Ok(Tensor::from_vec(
-        buf,
+        images_buffer(samples),
         (samples.len(), 3, height, width),
         dev,
     )?)
 }
 
-/// Cached trunk features `[N, C]` of `samples` (inference-mode BatchNorm).
-fn features(net: &Net, samples: &[Sample], chunk: usize) -> Result<Tensor, TrainError> {
+/// Cached trunk features `[N, C]` of `samples` (inference-mode BatchNorm), by the native engine or
+/// candle.
+fn features(
+    net: &Net,
+    samples: &[Sample],
+    chunk: usize,
+    native: bool,
+) -> Result<Tensor, TrainError> {
     let (w, h) = (net.spec().input_width, net.spec().input_height);
     let mut parts = Vec::new();
     for c in samples.chunks(chunk.max(1)) {
-        parts.push(net.trunk_features(&images_tensor(c, net.device(), w, h)?)?);
+        parts.push(if native {
+            native::trunk_features(net, &images_buffer(c), c.len())?.to_device(net.device())?
+        } else {
+            net.trunk_features(&images_tensor(c, net.device(), w, h)?)?
+        });
     }
     Ok(Tensor::cat(&parts, 0)?)
 }
@@ -680,12 +777,31 @@ pub(crate) fn predict_world(
     centre: [f32; 3],
     scale: f32,
     chunk: usize,
+    native: bool,
 ) -> Result<Vec<([f64; 3], [f64; 4])>, TrainError> {
     let (w, h) = (net.spec().input_width, net.spec().input_height);
     let mut out = Vec::with_capacity(samples.len());
     for (k, c) in samples.chunks(chunk.max(1)).enumerate() {
         let (p, r) = match cached {
+            Some(f) if native => {
+                let fb = f
+                    .narrow(0, k * chunk, c.len())?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?;
+                let (p, r) = native::head_forward(net, &fb, c.len())?;
+                (
+                    Tensor::from_vec(p, (c.len(), 3), &Device::Cpu)?,
+                    Tensor::from_vec(r, (c.len(), 4), &Device::Cpu)?,
+                )
+            }
             Some(f) => net.head(&f.narrow(0, k * chunk, c.len())?)?,
+            None if native => {
+                let fw = native::forward(net, &images_buffer(c), c.len(), BnMode::Inference)?;
+                (
+                    Tensor::from_vec(fw.position, (c.len(), 3), &Device::Cpu)?,
+                    Tensor::from_vec(fw.rotation, (c.len(), 4), &Device::Cpu)?,
+                )
+            }
             None => {
                 let fw = net.forward(&images_tensor(c, net.device(), w, h)?, BnMode::Inference)?;
                 (fw.position, fw.rotation)
@@ -709,6 +825,7 @@ fn validate(
     centre: [f32; 3],
     scale: f32,
     config: &TrainConfig,
+    native: bool,
 ) -> Result<ValMetrics, TrainError> {
     let preds = predict_world(
         net,
@@ -717,6 +834,7 @@ fn validate(
         centre,
         scale,
         config.batch_size,
+        native,
     )?;
     let mut errors = Vec::with_capacity(preds.len());
     let mut score = 0.0;
@@ -744,6 +862,7 @@ fn precise_bn(
     data: &TrainData,
     batch_size: usize,
     dev: &Device,
+    native: bool,
 ) -> Result<(), TrainError> {
     let mut sums: Vec<BatchStat> = Vec::new();
     let mut count = 0usize;
@@ -751,12 +870,16 @@ fn precise_bn(
         if chunk.len() < 2 {
             continue;
         }
-        let x = images_tensor(chunk, dev, data.width, data.height)?;
-        let fw = net.forward(&x, BnMode::Train)?;
-        if sums.is_empty() {
-            sums = fw.batch_stats;
+        let batch_stats = if native {
+            native::forward(net, &images_buffer(chunk), chunk.len(), BnMode::Train)?.batch_stats
         } else {
-            for (acc, s) in sums.iter_mut().zip(fw.batch_stats) {
+            let x = images_tensor(chunk, dev, data.width, data.height)?;
+            net.forward(&x, BnMode::Train)?.batch_stats
+        };
+        if sums.is_empty() {
+            sums = batch_stats;
+        } else {
+            for (acc, s) in sums.iter_mut().zip(batch_stats) {
                 acc.mean = (&acc.mean + &s.mean)?;
                 acc.var = (&acc.var + &s.var)?;
             }
