@@ -14,6 +14,7 @@
 
 pub mod bench;
 pub mod engine;
+pub mod jpeg_dc;
 pub mod onnx;
 pub mod preprocess;
 pub mod spec;

@@ -4,7 +4,10 @@
 //! 1. Sniff the format (JPEG or PNG) and read the size from the header; refuse images over
 //!    [`MAX_PIXELS`] before any pixel is decoded.
 //! 2. Decode. A JPEG at least twice the needed size is decoded at 1/2, 1/4 or 1/8 scale in the DCT
-//!    domain (the largest reduction that still leaves at least the needed pixels).
+//!    domain (the largest reduction that still leaves at least the needed pixels). At 1/8 a baseline
+//!    JPEG goes through [`crate::jpeg_dc`] (luma from the DC terms, subsampled chroma from a reduced
+//!    IDCT, as libjpeg's scaled decode; several times faster than `jpeg-decoder`); other variants,
+//!    and data that decoder finds corrupt, go through `jpeg-decoder`.
 //! 3. Resize and crop by the model's [`ResizePolicy`] with `fast_image_resize` (SIMD, bilinear
 //!    convolution filter). An image already at the target size is not resampled.
 //! 4. Normalize to `(rgb / 255 − mean) / std` with the ImageNet mean/std, planar `[3, H, W]`.
@@ -86,6 +89,9 @@ pub struct PreprocessInfo {
     pub decoded: (u32, u32),
     /// Whether a resample was needed (false when the decoded image already had the target size).
     pub resampled: bool,
+    /// Whether the JPEG was decoded by the fast 1/8-scale decoder ([`crate::jpeg_dc`]) rather than
+    /// `jpeg-decoder`.
+    pub fast_jpeg: bool,
 }
 
 /// A reusable preprocessing configuration: target size and resize policy (taken from the model).
@@ -153,9 +159,9 @@ impl Preprocessor {
             "output slot has the wrong length"
         );
         let (format, width, height) = read_header(bytes)?;
-        let image = match format {
+        let (image, fast_jpeg) = match format {
             ImageFormat::Jpeg => self.decode_jpeg(bytes, width, height)?,
-            ImageFormat::Png => decode_png(bytes)?,
+            ImageFormat::Png => (decode_png(bytes)?, false),
         };
         let resampled = self.rgb_into(&image, out)?;
         Ok(PreprocessInfo {
@@ -163,6 +169,7 @@ impl Preprocessor {
             original: (width, height),
             decoded: (image.width, image.height),
             resampled,
+            fast_jpeg,
         })
     }
 
@@ -205,58 +212,31 @@ impl Preprocessor {
             .unwrap_or(1)
     }
 
-    fn decode_jpeg(&self, bytes: &[u8], width: u32, height: u32) -> Result<RgbImage, ImageError> {
-        let err = |e: jpeg_decoder::Error| ImageError::Decode {
-            format: "JPEG",
-            message: e.to_string(),
-        };
-        let mut dec = jpeg_decoder::Decoder::new(Cursor::new(bytes));
-        dec.set_max_decoding_buffer_size(4 * MAX_PIXELS as usize);
+    /// Decodes a JPEG at the reduction [`Preprocessor::jpeg_reduction`] picks; the flag tells
+    /// whether the fast 1/8-scale decoder did it.
+    fn decode_jpeg(
+        &self,
+        bytes: &[u8],
+        width: u32,
+        height: u32,
+    ) -> Result<(RgbImage, bool), ImageError> {
         let d = self.jpeg_reduction(width, height);
-        if d > 1 {
-            // Requesting exactly the 1/d size makes the decoder pick that factor.
-            let rw = width.div_ceil(d) as u16;
-            let rh = height.div_ceil(d) as u16;
-            dec.scale(rw, rh).map_err(err)?;
+        if d == 8 {
+            match crate::jpeg_dc::decode(bytes) {
+                Ok(image)
+                    if (image.width, image.height) == (width.div_ceil(8), height.div_ceil(8)) =>
+                {
+                    return Ok((image, true));
+                }
+                Ok(image) => tracing::debug!(
+                    "1/8-scale decode gave {}x{} for a {width}x{height} JPEG; using jpeg-decoder",
+                    image.width,
+                    image.height
+                ),
+                Err(e) => tracing::debug!("{e}; using jpeg-decoder"),
+            }
         }
-        let pixels = dec.decode().map_err(err)?;
-        let info = dec.info().ok_or_else(|| ImageError::Decode {
-            format: "JPEG",
-            message: "no frame header".into(),
-        })?;
-        let (w, h) = (info.width as u32, info.height as u32);
-        let n = w as usize * h as usize;
-        use jpeg_decoder::PixelFormat as P;
-        let data = match info.pixel_format {
-            P::RGB24 => pixels,
-            P::L8 => pixels.iter().flat_map(|&v| [v, v, v]).collect(),
-            P::L16 => pixels
-                .chunks_exact(2)
-                .flat_map(|c| {
-                    let v = c[0]; // big-endian: the high byte
-                    [v, v, v]
-                })
-                .collect(),
-            P::CMYK32 => pixels
-                .chunks_exact(4)
-                .flat_map(|c| {
-                    let k = c[3] as u16;
-                    let f = |v: u8| ((v as u16 * k + 127) / 255) as u8;
-                    [f(c[0]), f(c[1]), f(c[2])]
-                })
-                .collect(),
-        };
-        if data.len() != n * 3 {
-            return Err(ImageError::Decode {
-                format: "JPEG",
-                message: format!("decoder returned {} bytes for {w}x{h}", data.len()),
-            });
-        }
-        Ok(RgbImage {
-            width: w,
-            height: h,
-            data,
-        })
+        decode_jpeg_scaled(bytes, width, height, d).map(|image| (image, false))
     }
 
     /// Resizes/crops `image` into `out`; returns whether a resample happened.
@@ -291,6 +271,65 @@ impl Preprocessor {
         normalize_into(dst.buffer(), out);
         Ok(true)
     }
+}
+
+/// Decodes a JPEG with `jpeg-decoder` at 1/`d` scale (`d` in 1, 2, 4, 8).
+fn decode_jpeg_scaled(
+    bytes: &[u8],
+    width: u32,
+    height: u32,
+    d: u32,
+) -> Result<RgbImage, ImageError> {
+    let err = |e: jpeg_decoder::Error| ImageError::Decode {
+        format: "JPEG",
+        message: e.to_string(),
+    };
+    let mut dec = jpeg_decoder::Decoder::new(Cursor::new(bytes));
+    dec.set_max_decoding_buffer_size(4 * MAX_PIXELS as usize);
+    if d > 1 {
+        // Requesting exactly the 1/d size makes the decoder pick that factor.
+        let rw = width.div_ceil(d) as u16;
+        let rh = height.div_ceil(d) as u16;
+        dec.scale(rw, rh).map_err(err)?;
+    }
+    let pixels = dec.decode().map_err(err)?;
+    let info = dec.info().ok_or_else(|| ImageError::Decode {
+        format: "JPEG",
+        message: "no frame header".into(),
+    })?;
+    let (w, h) = (info.width as u32, info.height as u32);
+    let n = w as usize * h as usize;
+    use jpeg_decoder::PixelFormat as P;
+    let data = match info.pixel_format {
+        P::RGB24 => pixels,
+        P::L8 => pixels.iter().flat_map(|&v| [v, v, v]).collect(),
+        P::L16 => pixels
+            .chunks_exact(2)
+            .flat_map(|c| {
+                let v = c[0]; // big-endian: the high byte
+                [v, v, v]
+            })
+            .collect(),
+        P::CMYK32 => pixels
+            .chunks_exact(4)
+            .flat_map(|c| {
+                let k = c[3] as u16;
+                let f = |v: u8| ((v as u16 * k + 127) / 255) as u8;
+                [f(c[0]), f(c[1]), f(c[2])]
+            })
+            .collect(),
+    };
+    if data.len() != n * 3 {
+        return Err(ImageError::Decode {
+            format: "JPEG",
+            message: format!("decoder returned {} bytes for {w}x{h}", data.len()),
+        });
+    }
+    Ok(RgbImage {
+        width: w,
+        height: h,
+        data,
+    })
 }
 
 /// Preprocesses encoded image bytes for a `width`×`height` model with `policy` (see
@@ -334,9 +373,7 @@ pub fn read_header(bytes: &[u8]) -> Result<(ImageFormat, u32, u32), ImageError> 
 pub fn decode_rgb(bytes: &[u8]) -> Result<RgbImage, ImageError> {
     let (format, w, h) = read_header(bytes)?;
     match format {
-        ImageFormat::Jpeg => {
-            Preprocessor::new(w, h, ResizePolicy::Stretch).decode_jpeg(bytes, w, h)
-        }
+        ImageFormat::Jpeg => decode_jpeg_scaled(bytes, w, h, 1),
         ImageFormat::Png => decode_png(bytes),
     }
 }

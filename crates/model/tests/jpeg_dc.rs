@@ -1,0 +1,630 @@
+//! The fast 1/8-scale JPEG decoder (`jpeg_dc`) against independent computations:
+//! block means of a full-resolution `jpeg-decoder` decode, `jpeg-decoder`'s own 1/8-scale decode,
+//! and the preprocessing tensor of the old path; plus truncated, corrupted and odd input.
+
+mod common;
+
+use squeezepose_model::jpeg_dc::{self, DcError};
+use squeezepose_model::preprocess::decode_rgb;
+use squeezepose_model::{Preprocessor, ResizePolicy, RgbImage};
+
+use jpeg_encoder::{ColorType, Encoder, SamplingFactor};
+
+/// A photo-like test image: smooth gradients, texture at several scales, hard-edged shapes and
+/// pixel noise (deterministic for a seed).
+fn photo(w: u32, h: u32, seed: u64) -> RgbImage {
+    let mut rng = common::Rng::new(seed);
+    let rects: Vec<[f32; 7]> = (0..12)
+        .map(|_| {
+            [
+                rng.range(0.0, w as f32),
+                rng.range(0.0, h as f32),
+                rng.range(10.0, w as f32 / 3.0),
+                rng.range(10.0, h as f32 / 3.0),
+                rng.range(20.0, 235.0),
+                rng.range(20.0, 235.0),
+                rng.range(20.0, 235.0),
+            ]
+        })
+        .collect();
+    let mut data = Vec::with_capacity((w * h * 3) as usize);
+    for y in 0..h {
+        for x in 0..w {
+            let (fx, fy) = (x as f32 / w as f32, y as f32 / h as f32);
+            let texture = 25.0 * (0.11 * x as f32 + 0.07 * y as f32).sin()
+                + 15.0 * (0.031 * x as f32 - 0.043 * y as f32).cos()
+                + 10.0 * (0.5 * x as f32).sin() * (0.37 * y as f32).cos();
+            let mut px = [
+                60.0 + 120.0 * fx + texture,
+                80.0 + 100.0 * fy + 0.6 * texture,
+                128.0 + 70.0 * (6.0 * fx + 3.0 * fy).sin() - 0.4 * texture,
+            ];
+            for r in &rects {
+                if (x as f32) >= r[0]
+                    && (x as f32) < r[0] + r[2]
+                    && (y as f32) >= r[1]
+                    && (y as f32) < r[1] + r[3]
+                {
+                    px = [r[4], r[5], r[6]];
+                }
+            }
+            for v in px {
+                data.push((v + rng.range(-6.0, 6.0)).clamp(0.0, 255.0) as u8);
+            }
+        }
+    }
+    RgbImage {
+        width: w,
+        height: h,
+        data,
+    }
+}
+
+/// Flat areas with sparse dots and thin lines: blocks with long zero runs between coefficients (the
+/// ZRL symbol) and many end-of-block-only blocks.
+fn sparse(w: u32, h: u32, seed: u64) -> RgbImage {
+    let mut rng = common::Rng::new(seed);
+    let mut data = vec![0u8; (w * h * 3) as usize];
+    for y in 0..h {
+        for x in 0..w {
+            let i = ((y * w + x) * 3) as usize;
+            let base = if x < w / 2 {
+                [90, 100, 110]
+            } else {
+                [200, 60, 40]
+            };
+            let dot = rng.next_u64().is_multiple_of(97) || (x + 2 * y).is_multiple_of(71);
+            let px = if dot { [220, 210, 120] } else { base };
+            data[i..i + 3].copy_from_slice(&px);
+        }
+    }
+    RgbImage {
+        width: w,
+        height: h,
+        data,
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Enc {
+    sampling: SamplingFactor,
+    gray: bool,
+    restart: u16,
+    optimized: bool,
+    quality: u8,
+}
+
+fn encode(img: &RgbImage, e: Enc) -> Vec<u8> {
+    let mut buf = Vec::new();
+    let mut enc = Encoder::new(&mut buf, e.quality);
+    enc.set_sampling_factor(e.sampling);
+    enc.set_optimized_huffman_tables(e.optimized);
+    if e.restart > 0 {
+        enc.set_restart_interval(e.restart);
+    }
+    if e.gray {
+        let luma: Vec<u8> = img
+            .data
+            .chunks_exact(3)
+            .map(|p| ((p[0] as u32 * 77 + p[1] as u32 * 150 + p[2] as u32 * 29) >> 8) as u8)
+            .collect();
+        enc.encode(&luma, img.width as u16, img.height as u16, ColorType::Luma)
+            .unwrap();
+    } else {
+        enc.encode(
+            &img.data,
+            img.width as u16,
+            img.height as u16,
+            ColorType::Rgb,
+        )
+        .unwrap();
+    }
+    buf
+}
+
+/// Mean of each 8×8 block (partial blocks at the right and bottom: the pixels that exist).
+fn block_means(img: &RgbImage) -> Vec<f64> {
+    let (w, h) = (img.width as usize, img.height as usize);
+    let (bw, bh) = (w.div_ceil(8), h.div_ceil(8));
+    let mut sums = vec![0f64; bw * bh * 3];
+    let mut counts = vec![0f64; bw * bh];
+    for y in 0..h {
+        for x in 0..w {
+            let b = (y / 8) * bw + x / 8;
+            counts[b] += 1.0;
+            for c in 0..3 {
+                sums[b * 3 + c] += img.data[(y * w + x) * 3 + c] as f64;
+            }
+        }
+    }
+    sums.iter()
+        .enumerate()
+        .map(|(i, s)| s / counts[i / 3])
+        .collect()
+}
+
+/// (mean, max) absolute difference between two equally long sample sequences.
+fn diff(a: impl IntoIterator<Item = f64>, b: impl IntoIterator<Item = f64>) -> (f64, f64) {
+    let (mut sum, mut max, mut n) = (0.0, 0f64, 0usize);
+    for (x, y) in a.into_iter().zip(b) {
+        let d = (x - y).abs();
+        sum += d;
+        max = max.max(d);
+        n += 1;
+    }
+    assert!(n > 0);
+    (sum / n as f64, max)
+}
+
+/// jpeg-decoder's own 1/8-scale decode, as RGB (the path the fast decoder replaces).
+fn jpeg_decoder_eighth(bytes: &[u8]) -> RgbImage {
+    let mut dec = jpeg_decoder::Decoder::new(bytes);
+    dec.read_info().unwrap();
+    let info = dec.info().unwrap();
+    let (w, h) = (info.width.div_ceil(8), info.height.div_ceil(8));
+    dec.scale(w, h).unwrap();
+    let px = dec.decode().unwrap();
+    let info = dec.info().unwrap();
+    assert_eq!((info.width, info.height), (w, h));
+    let data = match info.pixel_format {
+        jpeg_decoder::PixelFormat::RGB24 => px,
+        jpeg_decoder::PixelFormat::L8 => px.iter().flat_map(|&v| [v, v, v]).collect(),
+        other => panic!("unexpected {other:?}"),
+    };
+    RgbImage {
+        width: w as u32,
+        height: h as u32,
+        data,
+    }
+}
+
+fn configs() -> Vec<(&'static str, Enc)> {
+    let base = Enc {
+        sampling: SamplingFactor::R_4_2_0,
+        gray: false,
+        restart: 0,
+        optimized: false,
+        quality: 90,
+    };
+    vec![
+        (
+            "4:4:4",
+            Enc {
+                sampling: SamplingFactor::R_4_4_4,
+                ..base
+            },
+        ),
+        ("4:2:0", base),
+        (
+            "4:2:2",
+            Enc {
+                sampling: SamplingFactor::R_4_2_2,
+                ..base
+            },
+        ),
+        (
+            "4:4:0",
+            Enc {
+                sampling: SamplingFactor::R_4_4_0,
+                ..base
+            },
+        ),
+        (
+            "4:1:1 (generic upsampling)",
+            Enc {
+                sampling: SamplingFactor::R_4_1_1,
+                ..base
+            },
+        ),
+        (
+            "grayscale",
+            Enc {
+                gray: true,
+                sampling: SamplingFactor::R_4_4_4,
+                ..base
+            },
+        ),
+        ("4:2:0 restart 1", Enc { restart: 1, ..base }),
+        ("4:2:0 restart 7", Enc { restart: 7, ..base }),
+        (
+            "4:4:4 restart 5",
+            Enc {
+                sampling: SamplingFactor::R_4_4_4,
+                restart: 5,
+                ..base
+            },
+        ),
+        (
+            "grayscale restart 3",
+            Enc {
+                gray: true,
+                sampling: SamplingFactor::R_4_4_4,
+                restart: 3,
+                ..base
+            },
+        ),
+        (
+            "4:2:0 optimized Huffman",
+            Enc {
+                optimized: true,
+                ..base
+            },
+        ),
+        (
+            "4:2:2 optimized Huffman restart 2",
+            Enc {
+                sampling: SamplingFactor::R_4_2_2,
+                optimized: true,
+                restart: 2,
+                ..base
+            },
+        ),
+        (
+            "4:2:0 quality 100",
+            Enc {
+                quality: 100,
+                ..base
+            },
+        ),
+        (
+            "4:2:0 quality 40",
+            Enc {
+                quality: 40,
+                ..base
+            },
+        ),
+    ]
+}
+
+fn is_subsampled(name: &str) -> bool {
+    !(name.starts_with("4:4:4") || name.starts_with("grayscale"))
+}
+
+#[test]
+fn pixels_match_the_block_means_of_a_full_decode() {
+    // What a 1/8-scale decode should give: the mean of each 8×8 block of the full-resolution
+    // image (jpeg-decoder, full IDCT and upsampling). Sizes that are not multiples of the MCU, so
+    // partial MCUs and edge blocks are covered.
+    let images = [photo(517, 389, 7), sparse(517, 389, 8)];
+    for ((name, e), img) in configs()
+        .into_iter()
+        .flat_map(|c| images.iter().map(move |img| (c, img)))
+        // jpeg-encoder 0.7.1 panics building optimized tables for the sparse image ("Got zero size
+        // code").
+        .filter(|((_, e), img)| !(e.optimized && std::ptr::eq(*img, &images[1])))
+    {
+        let bytes = encode(img, e);
+        if e.restart > 0 {
+            assert!(
+                bytes.windows(2).any(|w| w == [0xFF, 0xD0])
+                    && bytes.windows(2).any(|w| w == [0xFF, 0xD7]),
+                "{name}: the encoder wrote no restart markers"
+            );
+        }
+        let dc = jpeg_dc::decode(&bytes).unwrap_or_else(|err| panic!("{name}: {err}"));
+        assert_eq!((dc.width, dc.height), (65, 49), "{name}");
+        let means = block_means(&decode_rgb(&bytes).unwrap());
+        let (mean, _) = diff(dc.data.iter().map(|&v| v as f64), means.iter().copied());
+        // The maximum over interior blocks (edge blocks hold the encoder's padding in their DCT).
+        let interior = |i: &usize| (i / 3) % 65 < 64 && (i / 3) / 65 < 48;
+        let (_, max) = diff(
+            dc.data
+                .iter()
+                .enumerate()
+                .filter(|(i, _)| interior(i))
+                .map(|(_, &v)| v as f64),
+            means
+                .iter()
+                .enumerate()
+                .filter(|(i, _)| interior(i))
+                .map(|(_, &v)| v),
+        );
+        println!(
+            "{name}: {} bytes, |ours - block mean| mean {mean:.3} max {max:.1}",
+            bytes.len()
+        );
+        // Subsampled chroma: the cell means of the chroma block against the means of the full
+        // decode's interpolated chroma, which differ at sharp colour edges (OpenCV's
+        // IMREAD_REDUCED_COLOR_8 shows the same).
+        let max_limit = if is_subsampled(name) { 12.0 } else { 4.0 };
+        assert!(mean <= 0.8, "{name}: mean |ours - block mean| = {mean}");
+        assert!(max <= max_limit, "{name}: max |ours - block mean| = {max}");
+    }
+}
+
+#[test]
+fn pixels_match_or_beat_jpeg_decoders_eighth_scale_decode() {
+    // Without subsampling jpeg-decoder computes the same (the DC term of each block) up to rounding:
+    // libjpeg rounds `DC·Q₀/8`, jpeg-decoder truncates, and its SIMD colour conversion differs in
+    // the last bit. With subsampling jpeg-decoder upsamples the chroma DC terms, we take the chroma
+    // detail from the coefficients: at least as close to the full decode's block means.
+    let img = photo(301, 203, 11);
+    for (name, e) in configs() {
+        let bytes = encode(&img, e);
+        let ours = jpeg_dc::decode(&bytes).unwrap();
+        let reference = jpeg_decoder_eighth(&bytes);
+        assert_eq!(
+            (ours.width, ours.height),
+            (reference.width, reference.height),
+            "{name}"
+        );
+        let (mean, max) = diff(
+            ours.data.iter().map(|&v| v as f64),
+            reference.data.iter().map(|&v| v as f64),
+        );
+        let means = block_means(&decode_rgb(&bytes).unwrap());
+        let (ours_err, _) = diff(ours.data.iter().map(|&v| v as f64), means.iter().copied());
+        let (their_err, _) = diff(
+            reference.data.iter().map(|&v| v as f64),
+            means.iter().copied(),
+        );
+        println!(
+            "{name}: |ours - jpeg-decoder 1/8| mean {mean:.3} max {max}; |· - block mean| ours {ours_err:.3}, jpeg-decoder {their_err:.3}"
+        );
+        if is_subsampled(name) {
+            assert!(ours_err <= their_err, "{name}: {ours_err} > {their_err}");
+        } else {
+            assert!(mean <= 1.5 && max <= 4.0, "{name}: mean {mean} max {max}");
+        }
+    }
+}
+
+#[test]
+fn preprocessing_a_big_jpeg_takes_the_dct_path_and_agrees_with_the_old_path() {
+    let img = photo(4000, 2250, 3);
+    let bytes = encode(&img, configs()[1].1);
+    let pre = Preprocessor::new(224, 224, ResizePolicy::CoverCenterCrop);
+    let mut fast = vec![0.0; pre.tensor_len()];
+    let info = pre.run_into(&bytes, &mut fast).unwrap();
+    assert!(info.fast_jpeg, "the DCT-domain decoder was not used");
+    assert_eq!(info.decoded, (500, 282));
+    // The old path: jpeg-decoder at 1/8, then the same resize, crop and normalization.
+    let old = pre.run_rgb(&jpeg_decoder_eighth(&bytes)).unwrap();
+    // The ideal: block means of the full-resolution decode, then the same.
+    let full = decode_rgb(&bytes).unwrap();
+    let means = block_means(&full);
+    let ideal = pre
+        .run_rgb(&RgbImage {
+            width: 500,
+            height: 282,
+            data: means.iter().map(|&m| m.round() as u8).collect(),
+        })
+        .unwrap();
+    let f64s = |t: &[f32]| t.iter().map(|&v| v as f64).collect::<Vec<_>>();
+    let (mean, max) = diff(f64s(&fast), f64s(&old));
+    let (fast_err, _) = diff(f64s(&fast), f64s(&ideal));
+    let (old_err, _) = diff(f64s(&old), f64s(&ideal));
+    // One 8-bit level is 1/(255·0.229) ≈ 0.017 in normalized units for red (0.0175, 0.0174 for
+    // green and blue). The old path's chroma is the upsampled DC of each 16×16 chroma block, so it
+    // differs from the new one by tens of levels at colour edges of the texture; the new path is
+    // the closer to the ideal.
+    println!(
+        "tensor |new - old|: mean {mean:.5} max {max:.5}; |· - ideal| new {fast_err:.5} old {old_err:.5}"
+    );
+    assert!(mean <= 0.06, "mean {mean}");
+    assert!(max <= 2.0, "max {max}");
+    assert!(
+        fast_err * 3.0 <= old_err,
+        "new path not clearly closer to the ideal: {fast_err} vs {old_err}"
+    );
+    assert!(
+        fast_err <= 0.012,
+        "mean |new - ideal| = {fast_err} (0.7 levels)"
+    );
+    // Luma is the DC term in both paths: equal up to the rounding of DC·Q₀/8 (the old path
+    // truncates) and of the colour conversions.
+    let luma = |t: &[f32], i: usize| {
+        let plane = t.len() / 3;
+        let level = |c: usize| {
+            (t[c * plane + i] * squeezepose_model::IMAGENET_STD[c]
+                + squeezepose_model::IMAGENET_MEAN[c]) as f64
+                * 255.0
+        };
+        0.299 * level(0) + 0.587 * level(1) + 0.114 * level(2)
+    };
+    let n = fast.len() / 3;
+    let (luma_mean, luma_max) = diff(
+        (0..n).map(|i| luma(&fast, i)),
+        (0..n).map(|i| luma(&old, i)),
+    );
+    println!("luma |new - old|: mean {luma_mean:.3} max {luma_max:.3} levels");
+    assert!(
+        luma_mean <= 0.75 && luma_max <= 3.0,
+        "luma: mean {luma_mean} max {luma_max}"
+    );
+}
+
+#[test]
+fn unsupported_variants_fall_back_to_jpeg_decoder() {
+    let img = photo(640, 480, 5);
+    let mut buf = Vec::new();
+    let mut enc = Encoder::new(&mut buf, 90);
+    enc.set_progressive(true);
+    enc.encode(&img.data, 640, 480, ColorType::Rgb).unwrap();
+    assert!(matches!(
+        jpeg_dc::decode(&buf),
+        Err(DcError::Unsupported(_))
+    ));
+    let pre = Preprocessor::new(64, 48, ResizePolicy::CoverCenterCrop);
+    let mut out = vec![0.0; pre.tensor_len()];
+    let info = pre.run_into(&buf, &mut out).unwrap();
+    assert!(!info.fast_jpeg);
+    assert_eq!(info.decoded, (80, 60));
+    // CMYK: four components.
+    let cmyk: Vec<u8> = img
+        .data
+        .chunks_exact(3)
+        .flat_map(|p| [p[0], p[1], p[2], 30])
+        .collect();
+    let mut buf = Vec::new();
+    Encoder::new(&mut buf, 90)
+        .encode(&cmyk, 640, 480, ColorType::Cmyk)
+        .unwrap();
+    assert!(matches!(
+        jpeg_dc::decode(&buf),
+        Err(DcError::Unsupported(_))
+    ));
+    let info = pre.run_into(&buf, &mut out).unwrap();
+    assert!(!info.fast_jpeg);
+    // A JPEG whose reduction is not 1/8 never takes the fast path.
+    let small = encode(&photo(200, 150, 6), configs()[1].1);
+    let info = pre.run_into(&small, &mut out).unwrap();
+    assert!(!info.fast_jpeg);
+    assert_eq!(info.decoded, (100, 75));
+}
+
+/// Rewrites the component ids of the frame and scan headers.
+fn set_component_ids(bytes: &mut [u8], ids: [u8; 3]) {
+    let mut i = 2;
+    while i + 4 < bytes.len() {
+        assert_eq!(bytes[i], 0xFF);
+        let marker = bytes[i + 1];
+        let len = u16::from_be_bytes([bytes[i + 2], bytes[i + 3]]) as usize;
+        match marker {
+            0xC0 => {
+                for (k, id) in ids.iter().enumerate() {
+                    bytes[i + 10 + 3 * k] = *id;
+                }
+            }
+            0xDA => {
+                for (k, id) in ids.iter().enumerate() {
+                    bytes[i + 5 + 2 * k] = *id;
+                }
+                return;
+            }
+            _ => {}
+        }
+        i += 2 + len;
+    }
+    panic!("no scan header");
+}
+
+#[test]
+fn component_ids_choose_the_colour_transform_as_jpeg_decoder_does() {
+    let img = photo(160, 120, 8);
+    let mut bytes = encode(&img, configs()[0].1);
+    let ycc = jpeg_dc::decode(&bytes).unwrap();
+    // Ids 'R','G','B': the samples are RGB, not YCbCr.
+    set_component_ids(&mut bytes, [82, 71, 66]);
+    let rgb = jpeg_dc::decode(&bytes).unwrap();
+    let reference = jpeg_decoder_eighth(&bytes);
+    let (mean, max) = diff(
+        rgb.data.iter().map(|&v| v as f64),
+        reference.data.iter().map(|&v| v as f64),
+    );
+    // Rounding of DC·Q₀/8 only (no colour conversion): off by one about half the time.
+    assert!(mean <= 0.75 && max <= 1.0, "RGB ids: mean {mean} max {max}");
+    let (mean_ycc, _) = diff(
+        rgb.data.iter().map(|&v| v as f64),
+        ycc.data.iter().map(|&v| v as f64),
+    );
+    assert!(mean_ycc > 10.0, "the transform did not change: {mean_ycc}");
+    // Big-gamut YCbCr (ids 1, 34, 35) is not handled.
+    set_component_ids(&mut bytes, [1, 34, 35]);
+    assert!(matches!(
+        jpeg_dc::decode(&bytes),
+        Err(DcError::Unsupported(_))
+    ));
+}
+
+/// Every outcome is an error or an image of the announced size; never a panic or a hang.
+fn check_no_panic(bytes: &[u8], what: &str) {
+    if let Ok(img) = jpeg_dc::decode(bytes) {
+        assert_eq!(
+            img.data.len(),
+            img.width as usize * img.height as usize * 3,
+            "{what}"
+        );
+    }
+    let pre = Preprocessor::new(32, 32, ResizePolicy::CoverCenterCrop);
+    let _ = pre.run(bytes);
+}
+
+#[test]
+fn truncated_corrupt_and_empty_input_give_an_error_or_an_image() {
+    let img = photo(400, 300, 9);
+    let samples = [
+        encode(&img, configs()[1].1),
+        encode(&img, configs()[6].1),
+        encode(&img, configs()[9].1),
+        encode(&img, configs()[11].1),
+    ];
+    for (s, bytes) in samples.iter().enumerate() {
+        assert!(jpeg_dc::decode(bytes).is_ok());
+        // Truncation at every length in the headers and at many lengths in the data.
+        let header_end = bytes.windows(2).position(|w| w == [0xFF, 0xDA]).unwrap() + 20;
+        let step = (bytes.len() / 97).max(1);
+        let lengths = (0..header_end).chain((header_end..bytes.len()).step_by(step));
+        for len in lengths {
+            let cut = &bytes[..len];
+            let r = jpeg_dc::decode(cut);
+            // Cut inside the entropy-coded data: truncated, never an image.
+            if len > header_end && len + 2 < bytes.len() {
+                assert!(
+                    r.is_err(),
+                    "sample {s} cut at {len} of {} decoded",
+                    bytes.len()
+                );
+            }
+            check_no_panic(cut, &format!("sample {s} cut at {len}"));
+        }
+        // Random byte flips, seeded.
+        let mut rng = common::Rng::new(1000 + s as u64);
+        for round in 0..300 {
+            let mut bad = bytes.clone();
+            let flips = 1 + (rng.next_u64() % 8) as usize;
+            for _ in 0..flips {
+                // Mostly in the entropy data, sometimes in the headers.
+                let at = if rng.next_u64().is_multiple_of(4) {
+                    (rng.next_u64() as usize) % header_end
+                } else {
+                    header_end + (rng.next_u64() as usize) % (bad.len() - header_end)
+                };
+                bad[at] = rng.next_u64() as u8;
+            }
+            check_no_panic(&bad, &format!("sample {s} flip round {round}"));
+        }
+        // Stretches of the data replaced by 0xFF or zeros.
+        for (fill, at) in [(0xFFu8, 0.3), (0x00, 0.5), (0xFF, 0.9)] {
+            let mut bad = bytes.clone();
+            let start = header_end + ((bad.len() - header_end) as f64 * at) as usize;
+            let end = (start + 64).min(bad.len());
+            bad[start..end].fill(fill);
+            check_no_panic(&bad, &format!("sample {s} filled {fill:#x} at {at}"));
+        }
+    }
+    for junk in [
+        &[][..],
+        &[0xFF, 0xD8][..],
+        &[0xFF, 0xD8, 0xFF][..],
+        &[0xFF, 0xD8, 0xFF, 0xD9][..],
+        &[0xFF, 0xD8, 0xFF, 0xC0, 0x00, 0x02][..],
+        &[0u8; 64][..],
+        b"not a jpeg at all",
+    ] {
+        assert!(jpeg_dc::decode(junk).is_err(), "{junk:?}");
+        check_no_panic(junk, "junk");
+    }
+    let mut rng = common::Rng::new(77);
+    for _ in 0..50 {
+        let mut junk = vec![0xFF, 0xD8];
+        junk.extend((0..rng.next_u64() % 4096).map(|_| rng.next_u64() as u8));
+        check_no_panic(&junk, "random bytes after SOI");
+    }
+}
+
+#[test]
+fn a_frame_whose_data_stops_early_is_an_error_not_an_endless_zero_fill() {
+    // A big frame (10000×10000 announced) with the data of a 64×64 image: the decoder must stop at
+    // the first overrun instead of zero-filling 2.3 million blocks.
+    let img = photo(64, 64, 10);
+    let mut bytes = encode(&img, configs()[1].1);
+    let sof = bytes.windows(2).position(|w| w == [0xFF, 0xC0]).unwrap();
+    bytes[sof + 5..sof + 9].copy_from_slice(&[0x27, 0x10, 0x27, 0x10]);
+    let t = std::time::Instant::now();
+    assert!(matches!(jpeg_dc::decode(&bytes), Err(DcError::Corrupt(_))));
+    assert!(t.elapsed().as_secs_f64() < 0.5, "took {:?}", t.elapsed());
+    // Over the pixel limit: refused from the header.
+    bytes[sof + 5..sof + 9].copy_from_slice(&[0xFF, 0xFF, 0xFF, 0xFF]);
+    assert!(matches!(jpeg_dc::decode(&bytes), Err(DcError::Corrupt(_))));
+}
