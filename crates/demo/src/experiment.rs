@@ -10,7 +10,7 @@ use anyhow::Context;
 use serde::Serialize;
 use squeezepose_dataset::{Dataset, LoadOptions};
 use squeezepose_model::{IMAGENET_MEAN, IMAGENET_STD, ModelSpec, Preprocessor, ResizePolicy};
-use squeezepose_render::sampler::VolumeConfig;
+use squeezepose_render::sampler::{PerturbConfig, VolumeConfig};
 use squeezepose_render::{
     LoadOptions as MeshOptions, PhotometricConfig, PhotometricParams, Scene, load_scene,
 };
@@ -253,26 +253,63 @@ pub fn run(config: &DemoConfig) -> anyhow::Result<DemoReport> {
     let t = Instant::now();
     let camera = capture::demo_camera();
     let rendered_dir = dir.join("rendered");
+    // Where the training flight has no coverage: the atrium's whole height (the volume sampler's
+    // own default stops a quarter of the scene's width above the training flight), plus a third of
+    // the views jittered around the training poses, which densifies the ground-level coverage.
+    let train_floor = f
+        .train
+        .iter()
+        .map(|p| p.position.z)
+        .fold(f64::INFINITY, f64::min);
+    let volume_config = VolumeConfig {
+        altitude: Some((train_floor, 0.95 * scene::SIZE[2])),
+        ..VolumeConfig::default()
+    };
+    let perturb_config = PerturbConfig {
+        sigma_position: 1.0,
+        sigma_angle_deg: 8.0,
+    };
+    let n_perturb = plan.rendered_views / 3;
+    let recipe = format!(
+        "volume {} {volume_config:?}; perturb {n_perturb} {perturb_config:?}; seed {}",
+        plan.rendered_views - n_perturb,
+        config.seed
+    );
+    let recipe_file = rendered_dir.join("recipe.txt");
     let rendered_ds = match load_flight(&rendered_dir) {
-        Ok(d) if d.len() == plan.rendered_views && !config.fresh => d,
+        Ok(d)
+            if d.len() == plan.rendered_views
+                && !config.fresh
+                && std::fs::read_to_string(&recipe_file).is_ok_and(|r| r == recipe) =>
+        {
+            d
+        }
         _ => {
-            let poses = squeezepose_render::sampler::volume(
+            let mut poses = squeezepose_render::sampler::volume(
                 &mesh,
                 &camera,
                 &f.train,
-                plan.rendered_views,
-                &VolumeConfig::default(),
+                plan.rendered_views - n_perturb,
+                &volume_config,
                 config.seed ^ 0x0e0d,
             )?;
-            capture::capture(
+            poses.extend(squeezepose_render::sampler::perturb(
+                &f.train,
+                n_perturb,
+                &perturb_config,
+                config.seed ^ 0x9e27,
+            )?);
+            let ds = capture::capture(
                 &mesh,
                 &camera,
                 &poses,
                 &rendered_dir,
                 config.seed,
                 None,
-                "rendered views (volume)",
-            )?
+                "rendered views (volume + perturb)",
+            )?;
+            std::fs::write(&recipe_file, &recipe)?;
+            ds
         }
     };
     step("render", t);
@@ -413,7 +450,7 @@ pub fn format_report(r: &DemoReport) -> String {
         r.train_images, r.medium_images, r.low_images
     ));
     s.push_str(&format!(
-        "input {}×{}, up to {} epochs, {} views rendered from the mesh (volume sampler), seed {}\n\n",
+        "input {}×{}, up to {} epochs, {} views rendered from the mesh (two thirds volume sampler up to the atrium top, one third perturbed training poses), seed {}\n\n",
         r.plan.input_width, r.plan.input_height, r.plan.epochs, r.plan.rendered_views, r.seed
     ));
     s.push_str(&format!(
