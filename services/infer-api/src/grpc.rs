@@ -48,7 +48,14 @@ impl GrpcLocalizer {
         caller: &Principal,
         request: pb::LocalizeRequest,
     ) -> Result<pb::LocalizeResponse, ApiError> {
-        match request.content_type.split(';').next().unwrap_or("").trim() {
+        let essence = request
+            .content_type
+            .split(';')
+            .next()
+            .unwrap_or("")
+            .trim()
+            .to_ascii_lowercase();
+        match essence.as_str() {
             "" | "image/jpeg" | "image/jpg" | "image/png" => {}
             other => {
                 return Err(ApiError::new(
@@ -60,9 +67,15 @@ impl GrpcLocalizer {
         if request.image.is_empty() {
             return Err(ApiError::new(ErrorCode::EmptyBody, "the image is empty"));
         }
+        let admission = self.service.admit()?;
         let answer = self
             .service
-            .localize(caller, &request.environment, request.image.into())
+            .localize(
+                admission,
+                caller,
+                &request.environment,
+                request.image.into(),
+            )
             .await?;
         Ok(to_proto(answer, request.frame_id))
     }

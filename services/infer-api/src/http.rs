@@ -4,10 +4,10 @@
 //! handler itself so that both answer the JSON error body.
 
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use axum::Router;
-use axum::body::Body;
+use axum::body::{Body, BodyDataStream};
 use axum::extract::{DefaultBodyLimit, MatchedPath, Path, Request, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::middleware::{self, Next};
@@ -16,6 +16,7 @@ use axum::routing::{get, post};
 use axum::{Extension, Json};
 use futures::StreamExt;
 use serde::Serialize;
+use tokio::time::Instant;
 use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::trace::TraceLayer;
 use utoipa::ToSchema;
@@ -185,11 +186,37 @@ fn image_media_type(headers: &HeaderMap) -> Result<(), ApiError> {
     }
 }
 
-/// Reads the whole body, refusing more than `limit` bytes (early from `Content-Length`).
+/// How much of a refused upload (too large, or shed) is still read and discarded: an HTTP/1 client
+/// that is still sending when the server answers and closes sees a reset connection instead of
+/// the answer, so the server swallows a bounded amount first.
+const DISCARD_BYTES: usize = 32 * 1024 * 1024;
+
+/// Reads and discards up to `cap` more bytes of `stream`, until `deadline` at the latest.
+async fn discard(stream: &mut BodyDataStream, cap: usize, deadline: Instant) {
+    let mut seen = 0usize;
+    let drain = async {
+        while let Some(Ok(chunk)) = stream.next().await {
+            seen += chunk.len();
+            if seen > cap {
+                break;
+            }
+        }
+    };
+    let _ = tokio::time::timeout_at(deadline, drain).await;
+}
+
+/// Reads and discards the body of a request that will not be served.
+async fn drain_body(body: Body, deadline: Instant) {
+    discard(&mut body.into_data_stream(), DISCARD_BYTES, deadline).await;
+}
+
+/// Reads the whole body by `deadline`, refusing more than `limit` bytes (early from
+/// `Content-Length`).
 async fn read_body(
     headers: &HeaderMap,
     body: Body,
     limit: usize,
+    deadline: Instant,
 ) -> Result<bytes::Bytes, ApiError> {
     let too_large = || {
         ApiError::new(
@@ -201,19 +228,30 @@ async fn read_body(
         .get(header::CONTENT_LENGTH)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse::<u64>().ok());
+    let mut stream = body.into_data_stream();
     if declared.is_some_and(|n| n > limit as u64) {
+        discard(&mut stream, DISCARD_BYTES, deadline).await;
         return Err(too_large());
     }
     let mut buf = bytes::BytesMut::with_capacity(declared.map_or(0, |n| n as usize));
-    let mut stream = body.into_data_stream();
-    while let Some(chunk) = stream.next().await {
-        let chunk = chunk.map_err(|_| {
-            ApiError::new(
-                ErrorCode::InvalidArgument,
-                "could not read the request body",
-            )
-        })?;
+    loop {
+        let chunk = match tokio::time::timeout_at(deadline, stream.next()).await {
+            Err(_) => {
+                return Err(ApiError::new(
+                    ErrorCode::Timeout,
+                    "the request body took too long to arrive",
+                ));
+            }
+            Ok(None) => break,
+            Ok(Some(chunk)) => chunk.map_err(|_| {
+                ApiError::new(
+                    ErrorCode::InvalidArgument,
+                    "could not read the request body",
+                )
+            })?,
+        };
         if buf.len() + chunk.len() > limit {
+            discard(&mut stream, DISCARD_BYTES, deadline).await;
             return Err(too_large());
         }
         buf.extend_from_slice(&chunk);
@@ -259,18 +297,28 @@ pub(crate) async fn localize(
     body: Body,
 ) -> Result<Json<Localization>, ApiError> {
     image_media_type(&headers)?;
-    let image = tokio::time::timeout(
-        state.request_timeout,
-        read_body(&headers, body, state.max_body_bytes),
+    // One deadline for the upload and the localization.
+    let deadline = Instant::now() + state.request_timeout;
+    // Shed before buffering the upload: an overloaded server discards the body as it arrives.
+    let admission = match state.service.admit() {
+        Ok(a) => a,
+        Err(shed) => {
+            drain_body(body, deadline).await;
+            return Err(shed);
+        }
+    };
+    let image = read_body(&headers, body, state.max_body_bytes, deadline).await?;
+    let answer = tokio::time::timeout_at(
+        deadline,
+        state.service.localize(admission, &caller, &env, image),
     )
     .await
     .map_err(|_| {
         ApiError::new(
             ErrorCode::Timeout,
-            "the request body took too long to arrive",
+            format!("the request took longer than {:?}", state.request_timeout),
         )
     })??;
-    let answer = state.service.localize(&caller, &env, image).await?;
     Ok(Json(answer))
 }
 

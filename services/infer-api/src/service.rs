@@ -13,7 +13,7 @@ use squeezepose_store::Store;
 use squeezepose_store::environments::Environment;
 use squeezepose_store::keys::Role;
 use squeezepose_store::models::{Model, ModelStatus};
-use tokio::sync::Semaphore;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use utoipa::ToSchema;
 
 use crate::auth::{Authenticator, Principal};
@@ -140,12 +140,18 @@ pub trait PoseService: Send + Sync + 'static {
         authorization: Option<&'a str>,
     ) -> BoxFuture<'a, Result<Principal, ApiError>>;
 
+    /// A slot for one localization, or [`ErrorCode::Overloaded`] at once when all are taken
+    /// (load shedding: the caller answers 503 with `Retry-After` instead of queueing). Take it
+    /// before reading the image, so a shed request costs no upload.
+    fn admit(&self) -> Result<Admission, ApiError>;
+
     /// Localizes one encoded image (JPEG or PNG) in environment `environment` for `caller`
-    /// (a reader of that environment). CPU work runs on the bounded blocking pool; the call is
-    /// shed with [`ErrorCode::Overloaded`] when too many are in flight and fails with
-    /// [`ErrorCode::Timeout`] past the request timeout.
+    /// (a reader of that environment), in the slot `admission`. Decoding, preprocessing and
+    /// inference run on the bounded blocking pool, never on the async reactor; the call fails
+    /// with [`ErrorCode::Timeout`] past the request timeout.
     fn localize<'a>(
         &'a self,
+        admission: Admission,
         caller: &'a Principal,
         environment: &'a str,
         image: Bytes,
@@ -169,6 +175,12 @@ pub trait PoseService: Send + Sync + 'static {
 
     /// Whether the service is ready to serve.
     fn readiness(&self) -> BoxFuture<'_, Readiness>;
+}
+
+/// A slot of the localize path's admission limit, held until the localization ends.
+#[derive(Debug)]
+pub struct Admission {
+    _permit: OwnedSemaphorePermit,
 }
 
 /// Limits of the localize path.
@@ -355,20 +367,28 @@ impl PoseService for InferService {
         Box::pin(self.auth.authenticate(authorization))
     }
 
+    fn admit(&self) -> Result<Admission, ApiError> {
+        match self.in_flight.clone().try_acquire_owned() {
+            Ok(permit) => Ok(Admission { _permit: permit }),
+            Err(_) => {
+                self.metrics.shed("overloaded");
+                Err(ApiError::new(
+                    ErrorCode::Overloaded,
+                    "too many localizations in flight, retry later",
+                ))
+            }
+        }
+    }
+
     fn localize<'a>(
         &'a self,
+        admission: Admission,
         caller: &'a Principal,
         environment: &'a str,
         image: Bytes,
     ) -> BoxFuture<'a, Result<Localization, ApiError>> {
         Box::pin(async move {
-            let Ok(_admitted) = self.in_flight.clone().try_acquire_owned() else {
-                self.metrics.shed("overloaded");
-                return Err(ApiError::new(
-                    ErrorCode::Overloaded,
-                    "too many localizations in flight, retry later",
-                ));
-            };
+            let _admission = admission;
             match tokio::time::timeout(
                 self.limits.timeout,
                 self.localize_inner(caller, environment, image),
@@ -417,8 +437,8 @@ impl PoseService for InferService {
                 .append(
                     &caller.prefix,
                     "model.activate",
-                    &format!("environments/{}/models/{version}", env.name),
-                    &serde_json::json!({"model_id": model.id}),
+                    &format!("model:{}/{version}", env.id),
+                    &serde_json::json!({"model_id": model.id, "environment": env.name}),
                 )
                 .await?;
             tracing::info!(environment = %env.name, version, actor = %caller.prefix, "model activated");

@@ -1,22 +1,164 @@
-//! Authentication and authorization of `/v1` routes.
+//! Authentication and authorization: every route × no key, reader, operator, admin, keys scoped
+//! to this environment and to another one.
 
 use squeezepose_store::keys::Role;
 
-use crate::helpers::{error_code, jpeg, model_file, spawn_app};
+use crate::helpers::{Db, TestApp, both_backends, error_code, jpeg, model_file};
 
-#[tokio::test]
-async fn localize_needs_a_valid_key_of_the_environment() {
-    let app = spawn_app().await;
+both_backends!(
+    every_route_answers_each_kind_of_key_as_its_role_and_scope_allow,
+    bad_and_revoked_keys_are_unauthenticated,
+    only_operators_of_the_environment_activate_and_this_replica_serves_the_new_version_at_once,
+);
+
+/// Who calls.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Caller {
+    NoKey,
+    Unscoped(Role),
+    /// A key of the environment the route touches.
+    ThisEnvironment(Role),
+    /// A key of another environment (admin: even the strongest role is refused).
+    OtherEnvironment(Role),
+}
+
+/// A route, and the role it needs (`None`: public).
+struct Route {
+    method: &'static str,
+    path: &'static str,
+    needs: Option<Role>,
+}
+
+const ROUTES: &[Route] = &[
+    Route {
+        method: "POST",
+        path: "/v1/environments/site/localize",
+        needs: Some(Role::Reader),
+    },
+    Route {
+        method: "GET",
+        path: "/v1/environments/site/models",
+        needs: Some(Role::Reader),
+    },
+    Route {
+        method: "POST",
+        path: "/v1/environments/site/models/1/activate",
+        needs: Some(Role::Operator),
+    },
+    Route {
+        method: "GET",
+        path: "/healthz",
+        needs: None,
+    },
+    Route {
+        method: "GET",
+        path: "/readyz",
+        needs: None,
+    },
+    Route {
+        method: "GET",
+        path: "/metrics",
+        needs: None,
+    },
+    Route {
+        method: "GET",
+        path: "/openapi.json",
+        needs: None,
+    },
+    Route {
+        method: "GET",
+        path: "/docs",
+        needs: None,
+    },
+];
+
+/// The status `caller` must get on a route needing `needs`, independently of the server's code.
+fn expected(needs: Option<Role>, caller: Caller) -> (u16, Option<&'static str>) {
+    let Some(needs) = needs else {
+        return (200, None);
+    };
+    let role_ok = |r: Role| r >= needs;
+    match caller {
+        Caller::NoKey => (401, Some("unauthenticated")),
+        Caller::OtherEnvironment(_) => (403, Some("permission_denied")),
+        Caller::Unscoped(r) | Caller::ThisEnvironment(r) if role_ok(r) => (200, None),
+        Caller::Unscoped(_) | Caller::ThisEnvironment(_) => (403, Some("permission_denied")),
+    }
+}
+
+async fn call(app: &TestApp, route: &Route, key: Option<&str>, image: &[u8]) -> reqwest::Response {
+    let url = format!("{}{}", app.http, route.path);
+    let mut req = match route.method {
+        "GET" => app.client.get(url),
+        "POST" => app.client.post(url),
+        other => unreachable!("{other}"),
+    };
+    if route.path.ends_with("/localize") {
+        req = req
+            .header("content-type", "image/jpeg")
+            .body(image.to_vec());
+    }
+    if let Some(k) = key {
+        req = req.bearer_auth(k);
+    }
+    req.send().await.unwrap()
+}
+
+async fn every_route_answers_each_kind_of_key_as_its_role_and_scope_allow(db: Db) {
+    let app = crate::helpers::spawn_app(db).await;
+    let site = app.create_environment("site", None).await;
+    let elsewhere = app.create_environment("elsewhere", None).await;
+    app.register_model(&site, &model_file(1), true).await;
+    let image = jpeg(64, 48, 1);
+    let mut callers = vec![Caller::NoKey];
+    for role in [Role::Reader, Role::Operator, Role::Admin] {
+        callers.push(Caller::Unscoped(role));
+        callers.push(Caller::ThisEnvironment(role));
+        callers.push(Caller::OtherEnvironment(role));
+    }
+    let mut checked = 0;
+    for caller in callers {
+        let key = match caller {
+            Caller::NoKey => None,
+            Caller::Unscoped(r) => Some(app.key(r, None).await),
+            Caller::ThisEnvironment(r) => Some(app.key(r, Some(site.id)).await),
+            Caller::OtherEnvironment(r) => Some(app.key(r, Some(elsewhere.id)).await),
+        };
+        for route in ROUTES {
+            let (status, code) = expected(route.needs, caller);
+            let r = call(&app, route, key.as_deref(), &image).await;
+            let what = format!("{} {} as {caller:?}", route.method, route.path);
+            match code {
+                None => assert_eq!(r.status().as_u16(), status, "{what}"),
+                Some(code) => {
+                    assert_eq!(error_code(r).await, (status, code.to_owned()), "{what}")
+                }
+            }
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 10 * ROUTES.len());
+    // Every mutating call that got through is in the audit log, with the key's public prefix.
+    let audit = app
+        .store
+        .audit_log()
+        .list(Some("model.activate"), None, 100)
+        .await
+        .unwrap();
+    // Operator and admin, unscoped and scoped to the site: four activations.
+    assert_eq!(audit.len(), 4, "{audit:?}");
+    assert!(
+        audit.iter().all(|e| e.actor.starts_with("sp_")),
+        "{audit:?}"
+    );
+    app.stop().await;
+}
+
+async fn bad_and_revoked_keys_are_unauthenticated(db: Db) {
+    let app = crate::helpers::spawn_app(db).await;
     let a = app.create_environment("a", None).await;
-    let b = app.create_environment("b", None).await;
     app.register_model(&a, &model_file(1), true).await;
-    app.register_model(&b, &model_file(2), true).await;
     let image = jpeg(64, 64, 1);
-
-    let r = app
-        .localize("a", None, Some("image/jpeg"), image.clone())
-        .await;
-    assert_eq!(error_code(r).await, (401, "unauthenticated".to_owned()));
     let r = app
         .localize(
             "a",
@@ -26,37 +168,34 @@ async fn localize_needs_a_valid_key_of_the_environment() {
         )
         .await;
     assert_eq!(error_code(r).await, (401, "unauthenticated".to_owned()));
-    let r = app
-        .client
-        .post(format!("{}/v1/environments/a/localize", app.http))
-        .header("authorization", "Basic dXNlcjpwdw==")
-        .header("content-type", "image/jpeg")
-        .body(image.clone())
-        .send()
+    for header in ["Basic dXNlcjpwdw==", "Bearer", "Bearer ", "sp_x", ""] {
+        let r = app
+            .client
+            .post(format!("{}/v1/environments/a/localize", app.http))
+            .header("authorization", header)
+            .header("content-type", "image/jpeg")
+            .body(image.clone())
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(
+            error_code(r).await,
+            (401, "unauthenticated".to_owned()),
+            "{header:?}"
+        );
+    }
+    // A valid key works, then stops working once revoked (after the cache's time-to-live at the
+    // latest: this one was never used, so at once).
+    let (good, _) = app
+        .store
+        .api_keys()
+        .create(Role::Reader, None, "kept")
         .await
         .unwrap();
-    assert_eq!(error_code(r).await, (401, "unauthenticated".to_owned()));
-
-    let key_of_b = app.key(Role::Reader, Some(b.id)).await;
     let r = app
-        .localize("a", Some(&key_of_b), Some("image/jpeg"), image.clone())
-        .await;
-    assert_eq!(error_code(r).await, (403, "permission_denied".to_owned()));
-    let r = app
-        .localize("b", Some(&key_of_b), Some("image/jpeg"), image.clone())
+        .localize("a", Some(&good), Some("image/jpeg"), image.clone())
         .await;
     assert_eq!(r.status(), 200);
-
-    for role in [Role::Reader, Role::Operator, Role::Admin] {
-        let key = app.key(role, None).await;
-        let r = app
-            .localize("a", Some(&key), Some("image/jpeg"), image.clone())
-            .await;
-        assert_eq!(r.status(), 200, "{role:?}");
-    }
-
-    // A revoked key stops working (after the cache's time-to-live at the latest: this one was
-    // never used, so at once).
     let (revoked, record) = app
         .store
         .api_keys()
@@ -71,10 +210,10 @@ async fn localize_needs_a_valid_key_of_the_environment() {
     app.stop().await;
 }
 
-#[tokio::test]
-async fn only_operators_of_the_environment_activate_and_this_replica_serves_the_new_version_at_once()
- {
-    let app = spawn_app().await;
+async fn only_operators_of_the_environment_activate_and_this_replica_serves_the_new_version_at_once(
+    db: Db,
+) {
+    let app = crate::helpers::spawn_app(db).await;
     let env = app.create_environment("site", None).await;
     let other = app.create_environment("other", None).await;
     let v1 = app.register_model(&env, &model_file(1), true).await;
@@ -90,28 +229,30 @@ async fn only_operators_of_the_environment_activate_and_this_replica_serves_the_
         }
         r.send()
     };
-    let r = post(None).await.unwrap();
-    assert_eq!(error_code(r).await, (401, "unauthenticated".to_owned()));
     let reader = app.key(Role::Reader, None).await;
     let r = post(Some(reader.clone())).await.unwrap();
     assert_eq!(error_code(r).await, (403, "permission_denied".to_owned()));
     let operator_of_other = app.key(Role::Operator, Some(other.id)).await;
     let r = post(Some(operator_of_other)).await.unwrap();
     assert_eq!(error_code(r).await, (403, "permission_denied".to_owned()));
-    let r = app
-        .client
-        .post(format!(
-            "{}/v1/environments/site/models/99/activate",
-            app.http
-        ))
-        .bearer_auth(app.key(Role::Admin, None).await)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(error_code(r).await, (404, "not_found".to_owned()));
+    let admin = app.key(Role::Admin, None).await;
+    for (path, status, code) in [
+        ("site/models/99/activate", 404, "not_found"),
+        ("site/models/x/activate", 400, "invalid_argument"),
+        ("nowhere/models/1/activate", 404, "not_found"),
+    ] {
+        let r = app
+            .client
+            .post(format!("{}/v1/environments/{path}", app.http))
+            .bearer_auth(&admin)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(error_code(r).await, (status, code.to_owned()), "{path}");
+    }
 
     // Serve v1 first so the registry has it cached.
-    let image = jpeg(64, 64, 3);
+    let image = jpeg(64, 48, 3);
     let r: squeezepose_infer_api::Localization = app
         .localize("site", Some(&reader), Some("image/jpeg"), image.clone())
         .await
@@ -170,5 +311,7 @@ async fn only_operators_of_the_environment_activate_and_this_replica_serves_the_
         .await
         .unwrap();
     assert_eq!(audit.len(), 1);
+    assert_eq!(audit[0].target, format!("model:{}/{}", env.id, v2.version));
+    assert!(audit[0].actor.starts_with("sp_") && !audit[0].actor.contains(&reader));
     app.stop().await;
 }

@@ -1,15 +1,27 @@
-//! Bad input answers a 4xx JSON error, never a 5xx, and the server keeps serving.
+//! Bad input answers a 4xx JSON error, never a 5xx, and the server keeps serving; overload is
+//! shed with 503 and `Retry-After`; a slow request answers 504.
 
 use squeezepose_store::keys::Role;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
-use crate::helpers::{error_code, jpeg, model_file, png_header_only, spawn_app_with};
+use crate::helpers::{
+    Db, both_backends, error_code, jpeg, jpeg_header_only, model_file, png, png_header_only,
+    spawn_app_with,
+};
+
+both_backends!(
+    every_kind_of_bad_input_answers_its_4xx_json_error_and_the_server_keeps_serving,
+    a_chunked_upload_over_the_body_limit_is_refused_while_it_streams,
+    the_pixel_limit_is_configurable_below_100_megapixels,
+    too_many_requests_in_flight_are_shed_with_503_and_retry_after,
+    a_request_past_the_timeout_answers_504_timeout,
+);
 
 /// What, environment, content type, body, expected status and error code.
 type Case<'a> = (&'a str, &'a str, Option<&'a str>, Vec<u8>, u16, &'a str);
 
-#[tokio::test]
-async fn every_kind_of_bad_input_answers_its_4xx_json_error_and_the_server_keeps_serving() {
-    let app = spawn_app_with(|c| c.max_body_bytes = 1024 * 1024).await;
+async fn every_kind_of_bad_input_answers_its_4xx_json_error_and_the_server_keeps_serving(db: Db) {
+    let app = spawn_app_with(db, |c| c.max_body_bytes = 1024 * 1024).await;
     let env = app.create_environment("lab", None).await;
     app.register_model(&env, &model_file(1), true).await;
     app.create_environment("empty", None).await;
@@ -17,12 +29,22 @@ async fn every_kind_of_bad_input_answers_its_4xx_json_error_and_the_server_keeps
     let good = jpeg(120, 90, 1);
     let mut truncated = good.clone();
     truncated.truncate(good.len() / 2);
+    let mut truncated_png = png(64, 64, 2);
+    truncated_png.truncate(truncated_png.len() - 30);
     let cases: Vec<Case<'_>> = vec![
         (
             "wrong content type",
             "lab",
             Some("text/plain"),
             good.clone(),
+            415,
+            "unsupported_media_type",
+        ),
+        (
+            "json content type",
+            "lab",
+            Some("application/json"),
+            b"{}".to_vec(),
             415,
             "unsupported_media_type",
         ),
@@ -59,12 +81,44 @@ async fn every_kind_of_bad_input_answers_its_4xx_json_error_and_the_server_keeps
             "invalid_image",
         ),
         (
-            "over 100 megapixels",
+            "jpeg header without data",
+            "lab",
+            Some("image/jpeg"),
+            jpeg_header_only(640, 480),
+            400,
+            "invalid_image",
+        ),
+        (
+            "truncated png",
+            "lab",
+            Some("image/png"),
+            truncated_png,
+            400,
+            "invalid_image",
+        ),
+        (
+            "png over 100 megapixels",
             "lab",
             Some("image/png"),
             png_header_only(20_000, 10_000),
             413,
             "image_too_large",
+        ),
+        (
+            "jpeg over 100 megapixels",
+            "lab",
+            Some("image/jpeg"),
+            jpeg_header_only(20_000, 10_000),
+            413,
+            "image_too_large",
+        ),
+        (
+            "zero-sized png",
+            "lab",
+            Some("image/png"),
+            png_header_only(0, 10),
+            400,
+            "invalid_image",
         ),
         (
             "oversized body",
@@ -101,6 +155,11 @@ async fn every_kind_of_bad_input_answers_its_4xx_json_error_and_the_server_keeps
             .await;
         assert_eq!(r.status(), 200, "after {what}");
     }
+    // A content type with parameters and in capitals is still an image.
+    let r = app
+        .localize("lab", Some(&key), Some("Image/JPEG; q=1"), good.clone())
+        .await;
+    assert_eq!(r.status(), 200);
     let r = app
         .client
         .get(format!("{}/no/such/route", app.http))
@@ -116,12 +175,88 @@ async fn every_kind_of_bad_input_answers_its_4xx_json_error_and_the_server_keeps
         .await
         .unwrap();
     assert_eq!(error_code(r).await, (405, "method_not_allowed".to_owned()));
+    // No 5xx was ever answered.
+    let text = app
+        .client
+        .get(format!("{}/metrics", app.http))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    // (Only /readyz may have answered 503, while the service started.)
+    let server_errors: Vec<&str> = text
+        .lines()
+        .filter(|l| l.contains("route=\"/v1/") && l.contains("status=\"5"))
+        .collect();
+    assert!(server_errors.is_empty(), "{server_errors:?}");
     app.stop().await;
 }
 
-#[tokio::test]
-async fn too_many_requests_in_flight_are_shed_with_503_and_retry_after() {
-    let app = spawn_app_with(|c| {
+async fn a_chunked_upload_over_the_body_limit_is_refused_while_it_streams(db: Db) {
+    let app = spawn_app_with(db, |c| c.max_body_bytes = 64 * 1024).await;
+    let env = app.create_environment("lab", None).await;
+    app.register_model(&env, &model_file(1), true).await;
+    let key = app.key(Role::Reader, None).await;
+    // No Content-Length: the limit is enforced on the bytes as they arrive.
+    let addr = app.http.trim_start_matches("http://").to_owned();
+    let mut socket = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let head = format!(
+        "POST /v1/environments/lab/localize HTTP/1.1\r\nhost: {addr}\r\nauthorization: Bearer {key}\r\n\
+         content-type: image/jpeg\r\ntransfer-encoding: chunked\r\nconnection: close\r\n\r\n"
+    );
+    let mut request = head.into_bytes();
+    let chunk = vec![0xFFu8; 8 * 1024];
+    for _ in 0..9 {
+        request.extend_from_slice(format!("{:x}\r\n", chunk.len()).as_bytes());
+        request.extend_from_slice(&chunk);
+        request.extend_from_slice(b"\r\n");
+    }
+    request.extend_from_slice(b"0\r\n\r\n");
+    socket.write_all(&request).await.unwrap();
+    let mut answer = Vec::new();
+    let _ = socket.read_to_end(&mut answer).await;
+    let answer = String::from_utf8_lossy(&answer);
+    assert!(answer.starts_with("HTTP/1.1 413"), "{answer}");
+    assert!(answer.contains("\"payload_too_large\""), "{answer}");
+    // Under the limit, chunked is fine.
+    let good = jpeg(64, 48, 1);
+    let mut socket = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let mut request = format!(
+        "POST /v1/environments/lab/localize HTTP/1.1\r\nhost: {addr}\r\nauthorization: Bearer {key}\r\n\
+         content-type: image/jpeg\r\ntransfer-encoding: chunked\r\nconnection: close\r\n\r\n{:x}\r\n",
+        good.len()
+    )
+    .into_bytes();
+    request.extend_from_slice(&good);
+    request.extend_from_slice(b"\r\n0\r\n\r\n");
+    socket.write_all(&request).await.unwrap();
+    let mut answer = Vec::new();
+    socket.read_to_end(&mut answer).await.unwrap();
+    let answer = String::from_utf8_lossy(&answer);
+    assert!(answer.starts_with("HTTP/1.1 200"), "{answer}");
+    app.stop().await;
+}
+
+async fn the_pixel_limit_is_configurable_below_100_megapixels(db: Db) {
+    let app = spawn_app_with(db, |c| c.max_pixels = 1_000_000).await;
+    let env = app.create_environment("lab", None).await;
+    app.register_model(&env, &model_file(1), true).await;
+    let key = app.key(Role::Reader, None).await;
+    let r = app
+        .localize("lab", Some(&key), Some("image/jpeg"), jpeg(1000, 1000, 1))
+        .await;
+    assert_eq!(r.status(), 200, "exactly at the limit");
+    let r = app
+        .localize("lab", Some(&key), Some("image/jpeg"), jpeg(1001, 1000, 1))
+        .await;
+    assert_eq!(error_code(r).await, (413, "image_too_large".to_owned()));
+    app.stop().await;
+}
+
+async fn too_many_requests_in_flight_are_shed_with_503_and_retry_after(db: Db) {
+    let app = spawn_app_with(db, |c| {
         c.workers = 1;
         c.max_in_flight = 1;
     })
@@ -186,15 +321,21 @@ async fn too_many_requests_in_flight_are_shed_with_503_and_retry_after() {
         .await
         .unwrap();
     assert!(
-        text.contains(r#"squeezepose_localize_shed_total{reason="overloaded"}"#),
+        text.contains(&format!(
+            "squeezepose_localize_shed_total{{reason=\"overloaded\"}} {shed}"
+        )),
         "{text}"
     );
+    // Once the burst is over the slot is free again.
+    let r = app
+        .localize("busy", Some(&key), Some("image/jpeg"), jpeg(64, 48, 1))
+        .await;
+    assert_eq!(r.status(), 200);
     app.stop().await;
 }
 
-#[tokio::test]
-async fn a_request_past_the_timeout_answers_504_timeout() {
-    let app = spawn_app_with(|c| {
+async fn a_request_past_the_timeout_answers_504_timeout(db: Db) {
+    let app = spawn_app_with(db, |c| {
         c.workers = 1;
         c.request_timeout = std::time::Duration::from_millis(1);
     })

@@ -1,11 +1,20 @@
-//! The gRPC API: unary and streaming localization, health and reflection.
+//! The gRPC API: unary and streaming localization, bad input, health and reflection.
 
 use squeezepose_infer_api::Localization;
 use squeezepose_proto::v1::{LocalizeRequest, localize_stream_response};
 use squeezepose_store::keys::Role;
 use tonic::Request;
 
-use crate::helpers::{engine_prediction, jpeg, model_file, spawn_app};
+use crate::helpers::{
+    Db, both_backends, engine_prediction, jpeg, jpeg_header_only, model_file, spawn_app,
+    spawn_app_with,
+};
+
+both_backends!(
+    grpc_localize_and_stream_answer_what_http_answers,
+    bad_grpc_input_answers_client_codes_and_the_server_keeps_serving,
+    the_grpc_health_and_reflection_services_list_the_localizer,
+);
 
 fn authorized<T>(message: T, key: &str) -> Request<T> {
     let mut r = Request::new(message);
@@ -14,9 +23,8 @@ fn authorized<T>(message: T, key: &str) -> Request<T> {
     r
 }
 
-#[tokio::test]
-async fn grpc_localize_and_stream_answer_what_http_answers() {
-    let app = spawn_app().await;
+async fn grpc_localize_and_stream_answer_what_http_answers(db: Db) {
+    let app = spawn_app(db).await;
     let env = app.create_environment("yard", None).await;
     let onnx = model_file(4);
     app.register_model(&env, &onnx, true).await;
@@ -120,15 +128,116 @@ async fn grpc_localize_and_stream_answer_what_http_answers() {
     app.stop().await;
 }
 
-#[tokio::test]
-async fn the_grpc_health_service_reports_the_localizer_serving() {
-    let app = spawn_app().await;
+async fn bad_grpc_input_answers_client_codes_and_the_server_keeps_serving(db: Db) {
+    let app = spawn_app_with(db, |c| c.max_body_bytes = 64 * 1024).await;
+    let env = app.create_environment("yard", None).await;
+    app.register_model(&env, &model_file(4), true).await;
+    app.create_environment("bare", None).await;
+    let key = app.key(Role::Reader, None).await;
+    let other = app.create_environment("other", None).await;
+    let key_of_other = app.key(Role::Reader, Some(other.id)).await;
+    let mut client = app.grpc_client().await;
+    let good = LocalizeRequest {
+        environment: "yard".into(),
+        image: jpeg(64, 48, 1),
+        content_type: String::new(),
+        frame_id: 9,
+    };
+    let with = |f: &dyn Fn(&mut LocalizeRequest)| {
+        let mut r = good.clone();
+        f(&mut r);
+        r
+    };
+    let cases: Vec<(&str, LocalizeRequest, &str, tonic::Code)> = vec![
+        (
+            "empty image",
+            with(&|r| r.image.clear()),
+            &key,
+            tonic::Code::InvalidArgument,
+        ),
+        (
+            "garbage",
+            with(&|r| r.image = b"garbage".to_vec()),
+            &key,
+            tonic::Code::InvalidArgument,
+        ),
+        (
+            "wrong content type",
+            with(&|r| r.content_type = "text/plain".into()),
+            &key,
+            tonic::Code::InvalidArgument,
+        ),
+        (
+            "over 100 megapixels",
+            with(&|r| r.image = jpeg_header_only(20_000, 10_000)),
+            &key,
+            tonic::Code::OutOfRange,
+        ),
+        (
+            "unknown environment",
+            with(&|r| r.environment = "nowhere".into()),
+            &key,
+            tonic::Code::NotFound,
+        ),
+        (
+            "no active model",
+            with(&|r| r.environment = "bare".into()),
+            &key,
+            tonic::Code::FailedPrecondition,
+        ),
+        (
+            "key of another environment",
+            good.clone(),
+            &key_of_other,
+            tonic::Code::PermissionDenied,
+        ),
+        (
+            "bad key",
+            good.clone(),
+            "sp_0123456789ab_wrong",
+            tonic::Code::Unauthenticated,
+        ),
+    ];
+    for (what, request, k, code) in cases {
+        let status = client.localize(authorized(request, k)).await.unwrap_err();
+        assert_eq!(status.code(), code, "{what}: {status:?}");
+        assert!(!status.message().is_empty(), "{what}");
+        let answer = client.localize(authorized(good.clone(), &key)).await;
+        assert_eq!(answer.unwrap().into_inner().frame_id, 9, "after {what}");
+    }
+    // Over the message size limit: refused by the transport with a client code.
+    let big = with(&|r| r.image = vec![0xFF; 100 * 1024]);
+    let status = client.localize(authorized(big, &key)).await.unwrap_err();
+    assert!(
+        matches!(
+            status.code(),
+            tonic::Code::OutOfRange | tonic::Code::ResourceExhausted
+        ),
+        "{status:?}"
+    );
+    assert!(
+        client
+            .localize(authorized(good.clone(), &key))
+            .await
+            .is_ok()
+    );
+    // A stream without a key is refused at once.
+    let status = client
+        .localize_stream(Request::new(tokio_stream::iter(vec![good.clone()])))
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), tonic::Code::Unauthenticated);
+    app.stop().await;
+}
+
+async fn the_grpc_health_and_reflection_services_list_the_localizer(db: Db) {
+    let app = spawn_app(db).await;
     let channel = tonic::transport::Channel::from_shared(app.grpc.clone())
         .unwrap()
         .connect()
         .await
         .unwrap();
-    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
     let r = health
         .check(tonic_health::pb::HealthCheckRequest {
             service: squeezepose_proto::LOCALIZER_SERVICE.into(),
@@ -140,5 +249,29 @@ async fn the_grpc_health_service_reports_the_localizer_serving() {
         r.status,
         tonic_health::pb::health_check_response::ServingStatus::Serving as i32
     );
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    let mut reflection = ServerReflectionClient::new(channel);
+    let request = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut answers = reflection
+        .server_reflection_info(tokio_stream::iter(vec![request]))
+        .await
+        .unwrap()
+        .into_inner();
+    let answer = answers.message().await.unwrap().expect("one answer");
+    let Some(MessageResponse::ListServicesResponse(list)) = answer.message_response else {
+        panic!("{answer:?}");
+    };
+    let names: Vec<&str> = list.service.iter().map(|s| s.name.as_str()).collect();
+    assert!(
+        names.contains(&squeezepose_proto::LOCALIZER_SERVICE),
+        "{names:?}"
+    );
+    assert!(names.contains(&"grpc.health.v1.Health"), "{names:?}");
     app.stop().await;
 }

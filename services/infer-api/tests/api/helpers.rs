@@ -1,9 +1,15 @@
-//! `spawn_app()`: the service on 127.0.0.1:0 (HTTP and gRPC) over a fresh SQLite database and
-//! blob folder, plus the store and fixtures a client test needs.
+//! `spawn_app(db)`: the service on 127.0.0.1:0 (HTTP and gRPC) over a fresh database (SQLite in a
+//! temporary folder, or a fresh PostgreSQL database on the server `SQUEEZEPOSE_TEST_POSTGRES`
+//! names) and blob folder, plus the store and fixtures a client test needs. `both_backends!`
+//! runs a test `async fn name(db: Db)` as `name::sqlite` and `name::postgres`; the latter skips
+//! loudly when the variable is unset.
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Duration;
 
 use bytes::Bytes;
+use sqlx::Connection;
 use squeezepose_infer_api::{App, Config, Listeners};
 use squeezepose_model::{ModelMeta, ModelSpec, PoseModel, Weights, write_onnx};
 use squeezepose_proto::v1::localizer_client::LocalizerClient;
@@ -13,6 +19,130 @@ use squeezepose_store::environments::{Environment, EnvironmentFields};
 use squeezepose_store::keys::Role;
 use squeezepose_store::models::Model;
 use tokio::task::JoinHandle;
+
+/// The environment variable naming the PostgreSQL server of the postgres variants.
+pub(crate) const PG_ENV: &str = "SQUEEZEPOSE_TEST_POSTGRES";
+
+/// Which database a test runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Db {
+    Sqlite,
+    Postgres,
+}
+
+/// Runs each `async fn name(db: Db)` on both backends as the tests `name::sqlite` and
+/// `name::postgres`.
+macro_rules! both_backends {
+    ($($name:ident),* $(,)?) => {$(
+        mod $name {
+            #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+            async fn sqlite() {
+                super::$name($crate::helpers::Db::Sqlite).await;
+            }
+
+            #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+            async fn postgres() {
+                if $crate::helpers::postgres_enabled(concat!(module_path!(), "::postgres")) {
+                    super::$name($crate::helpers::Db::Postgres).await;
+                }
+            }
+        }
+    )*};
+}
+pub(crate) use both_backends;
+
+/// Whether the PostgreSQL variants run; prints a loud SKIP line when they do not.
+pub(crate) fn postgres_enabled(test: &str) -> bool {
+    if std::env::var_os(PG_ENV).is_some() {
+        return true;
+    }
+    // Straight to the stderr stream, not eprintln!: the test harness would swallow that.
+    use std::io::Write;
+    let _ = writeln!(
+        std::io::stderr(),
+        "*** SKIP {test}: {PG_ENV} is not set (e.g. postgres://postgres@127.0.0.1:5432/postgres) ***"
+    );
+    false
+}
+
+/// A fresh database and blob folder, removed when the last app using it is dropped.
+pub(crate) struct TestDb {
+    /// The database URL.
+    pub(crate) url: String,
+    /// The blob store URL.
+    pub(crate) storage: String,
+    /// PostgreSQL: the server URL and the database's name, dropped at the end.
+    pg: Option<(String, String)>,
+    _dir: tempfile::TempDir,
+}
+
+static COUNTER: AtomicU32 = AtomicU32::new(0);
+
+impl TestDb {
+    async fn new(db: Db) -> TestDb {
+        let dir = tempfile::tempdir().unwrap();
+        let storage = format!("file://{}/blobs", dir.path().display());
+        match db {
+            Db::Sqlite => TestDb {
+                url: format!("sqlite://{}/squeezepose.db", dir.path().display()),
+                storage,
+                pg: None,
+                _dir: dir,
+            },
+            Db::Postgres => {
+                let server = std::env::var(PG_ENV).expect("postgres_enabled() checked it");
+                let name = format!(
+                    "sp_infer_test_{}_{}",
+                    std::process::id(),
+                    COUNTER.fetch_add(1, Ordering::SeqCst)
+                );
+                let mut admin = sqlx::postgres::PgConnection::connect(&server)
+                    .await
+                    .unwrap_or_else(|e| panic!("{PG_ENV}={server} is set but unreachable: {e}"));
+                sqlx::query(&format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"))
+                    .execute(&mut admin)
+                    .await
+                    .unwrap();
+                sqlx::query(&format!("CREATE DATABASE {name}"))
+                    .execute(&mut admin)
+                    .await
+                    .unwrap();
+                let _ = admin.close().await;
+                let mut url = url::Url::parse(&server).unwrap();
+                url.set_path(&format!("/{name}"));
+                TestDb {
+                    url: url.to_string(),
+                    storage,
+                    pg: Some((server, name)),
+                    _dir: dir,
+                }
+            }
+        }
+    }
+}
+
+impl Drop for TestDb {
+    fn drop(&mut self) {
+        if let Some((server, name)) = self.pg.take() {
+            // Drop may run inside a runtime that must not block: a thread with its own.
+            let _ = std::thread::spawn(move || {
+                let rt = tokio::runtime::Builder::new_current_thread()
+                    .enable_all()
+                    .build()
+                    .unwrap();
+                rt.block_on(async {
+                    if let Ok(mut c) = sqlx::postgres::PgConnection::connect(&server).await {
+                        let _ =
+                            sqlx::query(&format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"))
+                                .execute(&mut c)
+                                .await;
+                    }
+                });
+            })
+            .join();
+        }
+    }
+}
 
 /// A running service and a client's view of it.
 pub(crate) struct TestApp {
@@ -28,29 +158,35 @@ pub(crate) struct TestApp {
     pub(crate) client: reqwest::Client,
     shutdown: Option<tokio::sync::oneshot::Sender<()>>,
     server: Option<JoinHandle<anyhow::Result<()>>>,
-    _dir: tempfile::TempDir,
+    db: Arc<TestDb>,
 }
 
 /// Starts the service with the test defaults.
-pub(crate) async fn spawn_app() -> TestApp {
-    spawn_app_with(|_| {}).await
+pub(crate) async fn spawn_app(db: Db) -> TestApp {
+    spawn_app_with(db, |_| {}).await
 }
 
 /// Starts the service with the test defaults changed by `tweak`.
-pub(crate) async fn spawn_app_with(tweak: impl FnOnce(&mut Config)) -> TestApp {
+pub(crate) async fn spawn_app_with(db: Db, tweak: impl FnOnce(&mut Config)) -> TestApp {
     init_logs();
-    let dir = tempfile::tempdir().unwrap();
-    let storage = format!("file://{}/blobs", dir.path().display());
-    let mut config = Config::new(
-        format!("sqlite://{}/squeezepose.db", dir.path().display()),
-        &storage,
-    );
+    let db = Arc::new(TestDb::new(db).await);
+    spawn_on(db, tweak).await
+}
+
+/// The test defaults: two workers, a fast registry poll.
+fn test_config(db: &TestDb) -> Config {
+    let mut config = Config::new(db.url.clone(), db.storage.clone());
     config.workers = 2;
     config.model_poll_interval = Duration::from_millis(100);
+    config
+}
+
+async fn spawn_on(db: Arc<TestDb>, tweak: impl FnOnce(&mut Config)) -> TestApp {
+    let mut config = test_config(&db);
     tweak(&mut config);
     let app = App::build(config).await.expect("service builds");
     let store = app.store().clone();
-    let blobs = BlobStore::open(&storage).unwrap();
+    let blobs = BlobStore::open(&db.storage).unwrap();
     let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let http_url = format!("http://{}", http.local_addr().unwrap());
@@ -73,7 +209,7 @@ pub(crate) async fn spawn_app_with(tweak: impl FnOnce(&mut Config)) -> TestApp {
         client: reqwest::Client::new(),
         shutdown: Some(tx),
         server: Some(server),
-        _dir: dir,
+        db,
     };
     test_app.wait_ready().await;
     test_app
@@ -89,6 +225,11 @@ fn init_logs() {
 }
 
 impl TestApp {
+    /// A second replica of the service over the same database and blob store.
+    pub(crate) async fn replica(&self, tweak: impl FnOnce(&mut Config)) -> TestApp {
+        spawn_on(self.db.clone(), tweak).await
+    }
+
     async fn wait_ready(&self) {
         for _ in 0..200 {
             if let Ok(r) = self
@@ -273,6 +414,19 @@ pub(crate) fn png_header_only(width: u32, height: u32) -> Vec<u8> {
     out.extend_from_slice(&13u32.to_be_bytes());
     out.extend_from_slice(&chunk);
     out.extend_from_slice(&crc32(&chunk).to_be_bytes());
+    out
+}
+
+/// A JPEG of a start-of-frame claiming `width`×`height` and nothing else (no tables, no scan).
+pub(crate) fn jpeg_header_only(width: u16, height: u16) -> Vec<u8> {
+    let mut out = vec![0xFF, 0xD8, 0xFF, 0xC0, 0x00, 17, 8];
+    out.extend_from_slice(&height.to_be_bytes());
+    out.extend_from_slice(&width.to_be_bytes());
+    out.push(3);
+    for id in 1..=3u8 {
+        out.extend_from_slice(&[id, 0x11, 0]);
+    }
+    out.extend_from_slice(&[0xFF, 0xD9]);
     out
 }
 

@@ -4,15 +4,23 @@ use squeezepose_geom::{EnuFrame, Geodetic, Vector3};
 use squeezepose_infer_api::Localization;
 use squeezepose_store::keys::Role;
 
-use crate::helpers::{engine_prediction, jpeg, model_file, png, spawn_app};
+use crate::helpers::{
+    Db, TestApp, both_backends, engine_prediction, jpeg, model_file, png, spawn_app,
+};
+
+both_backends!(
+    health_and_readiness_answer_ok_and_metrics_are_prometheus_text,
+    a_jpeg_and_a_png_are_localized_with_the_engines_own_prediction,
+    a_geo_referenced_environment_answers_the_wgs84_position_of_the_camera,
+    clients_of_two_replicas_see_no_failure_while_versions_are_activated_and_rolled_back,
+);
 
 fn assert_close(a: f64, b: f64) {
     assert!((a - b).abs() <= 1e-6 * (1.0 + b.abs()), "{a} vs {b}");
 }
 
-#[tokio::test]
-async fn health_and_readiness_answer_ok_and_metrics_are_prometheus_text() {
-    let app = spawn_app().await;
+async fn health_and_readiness_answer_ok_and_metrics_are_prometheus_text(db: Db) {
+    let app = spawn_app(db).await;
     let r = app
         .client
         .get(format!("{}/healthz", app.http))
@@ -60,9 +68,8 @@ async fn health_and_readiness_answer_ok_and_metrics_are_prometheus_text() {
     app.stop().await;
 }
 
-#[tokio::test]
-async fn a_jpeg_and_a_png_are_localized_with_the_engines_own_prediction() {
-    let app = spawn_app().await;
+async fn a_jpeg_and_a_png_are_localized_with_the_engines_own_prediction(db: Db) {
+    let app = spawn_app(db).await;
     let env = app.create_environment("hall", None).await;
     let onnx = model_file(1);
     let model = app.register_model(&env, &onnx, true).await;
@@ -111,9 +118,8 @@ async fn a_jpeg_and_a_png_are_localized_with_the_engines_own_prediction() {
     app.stop().await;
 }
 
-#[tokio::test]
-async fn a_geo_referenced_environment_answers_the_wgs84_position_of_the_camera() {
-    let app = spawn_app().await;
+async fn a_geo_referenced_environment_answers_the_wgs84_position_of_the_camera(db: Db) {
+    let app = spawn_app(db).await;
     let origin = Geodetic {
         lat: 47.3769,
         lon: 8.5417,
@@ -146,85 +152,152 @@ async fn a_geo_referenced_environment_answers_the_wgs84_position_of_the_camera()
     app.stop().await;
 }
 
-#[tokio::test]
-async fn clients_localizing_in_a_loop_see_no_failure_while_another_version_is_activated() {
-    let app = spawn_app().await;
-    let env = app.create_environment("swap", None).await;
-    let v1 = app.register_model(&env, &model_file(10), true).await;
-    let onnx2 = model_file(20);
-    let v2 = app.register_model(&env, &onnx2, false).await;
-    let key = app.key(Role::Reader, None).await;
-    let image = jpeg(128, 96, 9);
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let mut clients = Vec::new();
-    for _ in 0..3 {
-        let (http, client, key, image, stop) = (
-            app.http.clone(),
-            app.client.clone(),
-            key.clone(),
-            image.clone(),
-            stop.clone(),
-        );
-        clients.push(tokio::spawn(async move {
-            let mut versions = Vec::new();
-            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                let r = client
-                    .post(format!("{http}/v1/environments/swap/localize"))
-                    .bearer_auth(&key)
-                    .header("content-type", "image/jpeg")
-                    .body(image.clone())
-                    .send()
-                    .await
-                    .unwrap();
-                assert_eq!(r.status(), 200, "a request failed during the swap");
-                versions.push(r.json::<Localization>().await.unwrap());
+/// What one looping client saw.
+#[derive(Debug, Default)]
+struct Seen {
+    answers: Vec<Localization>,
+    failures: Vec<String>,
+}
+
+/// A client localizing `image` on `app` in a loop until `stop`.
+fn looping_client(
+    app: &TestApp,
+    key: &str,
+    image: &[u8],
+    stop: &std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> tokio::task::JoinHandle<Seen> {
+    let (http, client, key, image, stop) = (
+        app.http.clone(),
+        app.client.clone(),
+        key.to_owned(),
+        image.to_vec(),
+        stop.clone(),
+    );
+    tokio::spawn(async move {
+        let mut seen = Seen::default();
+        while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+            let r = client
+                .post(format!("{http}/v1/environments/swap/localize"))
+                .bearer_auth(&key)
+                .header("content-type", "image/jpeg")
+                .body(image.clone())
+                .send()
+                .await;
+            match r {
+                Ok(r) if r.status() == 200 => seen.answers.push(r.json().await.unwrap()),
+                Ok(r) => seen.failures.push(format!(
+                    "{}: {}",
+                    r.status(),
+                    r.text().await.unwrap_or_default()
+                )),
+                Err(e) => seen.failures.push(e.to_string()),
             }
-            versions
-        }));
-    }
-    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
-    // Activated "by another replica": straight in the store; the registry's polling sees it.
-    app.store
-        .models()
-        .activate(env.id, v2.version)
-        .await
-        .unwrap();
+        }
+        seen
+    })
+}
+
+/// Waits until `app` answers `version` for `image`.
+async fn wait_for_version(app: &TestApp, key: &str, image: &[u8], version: i64) {
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
     loop {
         let r = app
-            .localize("swap", Some(&key), Some("image/jpeg"), image.clone())
+            .localize("swap", Some(key), Some("image/jpeg"), image.to_vec())
             .await;
         assert_eq!(r.status(), 200);
-        if r.json::<Localization>().await.unwrap().model_version == v2.version {
-            break;
+        if r.json::<Localization>().await.unwrap().model_version == version {
+            return;
         }
         assert!(
             std::time::Instant::now() < deadline,
-            "the activation was never seen"
+            "{} never served version {version}",
+            app.http
         );
-        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
     }
+}
+
+async fn clients_of_two_replicas_see_no_failure_while_versions_are_activated_and_rolled_back(
+    db: Db,
+) {
+    let a = spawn_app(db).await;
+    let b = a.replica(|_| {}).await;
+    let env = a.create_environment("swap", None).await;
+    let onnx1 = model_file(10);
+    let onnx2 = model_file(20);
+    let v1 = a.register_model(&env, &onnx1, true).await;
+    let v2 = a.register_model(&env, &onnx2, false).await;
+    let reader = a.key(Role::Reader, None).await;
+    let operator = a.key(Role::Operator, None).await;
+    let image = jpeg(128, 96, 9);
+    let (p1, _) = engine_prediction(&onnx1, &image);
+    let (p2, _) = engine_prediction(&onnx2, &image);
+    assert!(
+        (p1[0] - p2[0]).abs() > 1e-6,
+        "the two versions must answer differently"
+    );
+    wait_for_version(&b, &reader, &image, v1.version).await;
+
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let clients: Vec<_> = [&a, &a, &b, &b]
+        .into_iter()
+        .map(|app| looping_client(app, &reader, &image, &stop))
+        .collect();
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    // Promote v2 through replica a's API: a serves it before answering, b follows.
+    let r = a
+        .client
+        .post(format!(
+            "{}/v1/environments/swap/models/{}/activate",
+            a.http, v2.version
+        ))
+        .bearer_auth(&operator)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    wait_for_version(&a, &reader, &image, v2.version).await;
+    wait_for_version(&b, &reader, &image, v2.version).await;
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    // Roll back to v1 behind both replicas' backs (a worker or a third replica): both follow.
+    a.store.models().activate(env.id, v1.version).await.unwrap();
+    wait_for_version(&a, &reader, &image, v1.version).await;
+    wait_for_version(&b, &reader, &image, v1.version).await;
     tokio::time::sleep(std::time::Duration::from_millis(200)).await;
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let (p2, _) = engine_prediction(&onnx2, &image);
-    let mut seen = std::collections::HashSet::new();
+
+    let mut seen_versions = std::collections::HashSet::new();
     for c in clients {
-        let answers = c.await.unwrap();
-        assert!(!answers.is_empty());
-        // Versions only move forward, and a v2 answer is v2's prediction.
-        let mut last = v1.version;
-        for a in answers {
-            assert!(a.model_version >= last);
-            last = a.model_version;
-            seen.insert(a.model_version);
-            if a.model_version == v2.version {
-                assert!((a.pose.position.x - p2[0]).abs() < 1e-6);
+        let seen = c.await.unwrap();
+        assert!(
+            seen.failures.is_empty(),
+            "failed requests: {:?}",
+            seen.failures
+        );
+        assert!(!seen.answers.is_empty());
+        // Each client sees v1, then v2, then v1 again: versions change at most twice, and each
+        // answer is its version's own prediction (no request mixes two models).
+        let mut changes = 0;
+        for w in seen.answers.windows(2) {
+            if w[0].model_version != w[1].model_version {
+                changes += 1;
             }
+        }
+        assert!(changes <= 2, "{changes} version changes");
+        for a in &seen.answers {
+            seen_versions.insert(a.model_version);
+            let expected = if a.model_version == v2.version {
+                p2
+            } else {
+                p1
+            };
+            assert!((a.pose.position.x - expected[0]).abs() < 1e-6, "{a:?}");
         }
     }
     assert!(
-        seen.contains(&v1.version) && seen.contains(&v2.version),
-        "{seen:?}"
+        seen_versions.contains(&v1.version) && seen_versions.contains(&v2.version),
+        "{seen_versions:?}"
     );
-    app.stop().await;
+    b.stop().await;
+    a.stop().await;
 }

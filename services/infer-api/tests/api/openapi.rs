@@ -36,7 +36,7 @@ fn the_committed_openapi_document_is_up_to_date() {
 
 #[tokio::test]
 async fn the_service_serves_the_same_document() {
-    let app = spawn_app().await;
+    let app = spawn_app(crate::helpers::Db::Sqlite).await;
     let r = app
         .client
         .get(format!("{}/openapi.json", app.http))
