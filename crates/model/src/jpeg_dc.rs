@@ -65,18 +65,18 @@ fn unstuff(bytes: &[u8], pos: usize) -> Result<Segment, DcError> {
     let mut starts = vec![0];
     let mut p = 0;
     let end = loop {
-        // Copy 32-byte runs without 0xFF at once, then byte by byte up to the 0xFF.
+        // Find the next 0xFF, 32 bytes at a time, and copy the run before it at once.
+        let run = p;
         while let Some(chunk) = rest.get(p..p + 32) {
             if chunk.iter().fold(false, |any, &b| any | (b == 0xFF)) {
                 break;
             }
-            data.extend_from_slice(chunk);
             p += 32;
         }
         while p < rest.len() && rest[p] != 0xFF {
-            data.push(rest[p]);
             p += 1;
         }
+        data.extend_from_slice(&rest[run..p]);
         if p >= rest.len() {
             break bytes.len();
         }
@@ -414,21 +414,27 @@ fn extend(mag: u32, size: u32) -> i32 {
 #[inline(always)]
 fn skip_ac(r: &mut BitReader<'_>, t: &AcTable) -> Result<(), DcError> {
     let mut k = 1u32;
-    while k < 64 {
+    loop {
+        // Two lookups per refill: a run of whole symbols takes at most SKIP_BITS of the 56 bits.
         r.refill();
-        let e = t.skip[r.peek(SKIP_BITS) as usize] as u32;
-        let advance = e >> 5;
-        if k + (advance & 127) <= 64 {
-            r.consume(e & 31);
-            k += advance;
-        } else {
-            // Near the end of the block, or a symbol longer than the lookup: one at a time.
-            let e = t.symbol(r)?;
-            r.consume(e & 31);
-            k += packed_advance(e);
+        for _ in 0..2 {
+            let e = t.skip[r.peek(SKIP_BITS) as usize] as u32;
+            let advance = e >> 5;
+            if k + (advance & 127) <= 64 {
+                r.consume(e & 31);
+                k += advance;
+            } else {
+                // Near the end of the block, or a symbol longer than the lookup: one at a time.
+                r.refill();
+                let e = t.symbol(r)?;
+                r.consume(e & 31);
+                k += packed_advance(e);
+            }
+            if k >= 64 {
+                return Ok(());
+            }
         }
     }
-    Ok(())
 }
 
 /// Natural (row-major) index of each zigzag position.

@@ -628,3 +628,109 @@ fn a_frame_whose_data_stops_early_is_an_error_not_an_endless_zero_fill() {
     bytes[sof + 5..sof + 9].copy_from_slice(&[0xFF, 0xFF, 0xFF, 0xFF]);
     assert!(matches!(jpeg_dc::decode(&bytes), Err(DcError::Corrupt(_))));
 }
+
+/// Writes `img` as an 8-bit RGB PNG.
+fn write_png(path: &std::path::Path, img: &RgbImage) {
+    let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    let mut enc = png::Encoder::new(file, img.width, img.height);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header()
+        .unwrap()
+        .write_image_data(&img.data)
+        .unwrap();
+}
+
+/// Reads an 8-bit RGB PNG.
+fn read_png(path: &std::path::Path) -> RgbImage {
+    let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
+    let mut reader = dec.read_info().unwrap();
+    let mut data = vec![0; reader.output_buffer_size().unwrap()];
+    let frame = reader.next_frame(&mut data).unwrap();
+    assert_eq!(frame.color_type, png::ColorType::Rgb);
+    data.truncate(frame.buffer_size());
+    RgbImage {
+        width: frame.width,
+        height: frame.height,
+        data,
+    }
+}
+
+#[test]
+fn files_from_libjpeg_turbo_decode_like_opencvs_reduced_8() {
+    // An independent encoder (libjpeg-turbo through OpenCV, restart markers included) and the
+    // anchor of the benchmark: OpenCV's IMREAD_REDUCED_COLOR_8 of the same file.
+    let Some(py) = common::bench_py("files_from_libjpeg_turbo_decode_like_opencvs_reduced_8")
+    else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    write_png(&dir.path().join("src.png"), &photo(1203, 677, 12));
+    let script = r#"
+import sys, cv2
+d = sys.argv[1]
+im = cv2.imread(d + "/src.png")
+S = cv2.IMWRITE_JPEG_SAMPLING_FACTOR
+cases = {
+    "420_rst": (im, [cv2.IMWRITE_JPEG_QUALITY, 90, cv2.IMWRITE_JPEG_RST_INTERVAL, 4]),
+    "422": (im, [cv2.IMWRITE_JPEG_QUALITY, 85, S, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422]),
+    "444_rst": (im, [cv2.IMWRITE_JPEG_QUALITY, 75, S, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444, cv2.IMWRITE_JPEG_RST_INTERVAL, 1]),
+    "gray": (cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), [cv2.IMWRITE_JPEG_QUALITY, 95]),
+}
+for name, (img, params) in cases.items():
+    ok, buf = cv2.imencode(".jpg", img, params)
+    assert ok
+    open(f"{d}/{name}.jpg", "wb").write(buf.tobytes())
+    cv2.imwrite(f"{d}/{name}_r8.png", cv2.imdecode(buf, cv2.IMREAD_REDUCED_COLOR_8))
+    cv2.imwrite(f"{d}/{name}_full.png", cv2.imdecode(buf, cv2.IMREAD_COLOR))
+"#;
+    let status = std::process::Command::new(py)
+        .arg("-c")
+        .arg(script)
+        .arg(dir.path())
+        .status()
+        .unwrap();
+    assert!(status.success(), "the OpenCV script failed");
+    for name in ["420_rst", "422", "444_rst", "gray"] {
+        let bytes = std::fs::read(dir.path().join(format!("{name}.jpg"))).unwrap();
+        if name.ends_with("rst") {
+            assert!(
+                bytes.windows(2).any(|w| w == [0xFF, 0xD1]),
+                "{name}: no restart markers"
+            );
+        }
+        let ours = jpeg_dc::decode(&bytes).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let opencv = read_png(&dir.path().join(format!("{name}_r8.png")));
+        assert_eq!(
+            (ours.width, ours.height),
+            (opencv.width, opencv.height),
+            "{name}"
+        );
+        let (mean, max) = diff(
+            ours.data.iter().map(|&v| v as f64),
+            opencv.data.iter().map(|&v| v as f64),
+        );
+        let means = block_means(&read_png(&dir.path().join(format!("{name}_full.png"))));
+        let (ours_err, _) = diff(ours.data.iter().map(|&v| v as f64), means.iter().copied());
+        let (opencv_err, _) = diff(opencv.data.iter().map(|&v| v as f64), means.iter().copied());
+        println!(
+            "{name}: {} bytes, |ours - OpenCV reduced 8| mean {mean:.4} max {max}; |· - OpenCV full decode block means| ours {ours_err:.3} OpenCV {opencv_err:.3}",
+            bytes.len()
+        );
+        match name {
+            // Both compute the rounded DC term and libjpeg's colour conversion.
+            "444_rst" | "gray" => {
+                assert!(mean <= 0.01 && max <= 1.0, "{name}: mean {mean} max {max}")
+            }
+            // The same 2×2 reduced IDCT of the chroma, up to float vs. fixed-point rounding.
+            "420_rst" => assert!(mean <= 0.1 && max <= 3.0, "{name}: mean {mean} max {max}"),
+            // libjpeg scales a component's IDCT by the same factor on both axes, so for 4:2:2 it
+            // takes the chroma DC and replicates it; we take the 2×1 reduced IDCT: closer.
+            _ => assert!(ours_err < opencv_err, "{name}: {ours_err} vs {opencv_err}"),
+        }
+        assert!(
+            ours_err <= 0.8,
+            "{name}: mean |ours - block mean| {ours_err}"
+        );
+    }
+}
