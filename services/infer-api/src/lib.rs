@@ -160,6 +160,8 @@ impl App {
             })
         };
 
+        let listen_task = tokio::spawn(self.service.registry().clone().listen(token.clone()));
+
         let http_addr = listeners.http.local_addr()?;
         tracing::info!(%http_addr, "http listening");
         let router = self.router();
@@ -207,6 +209,7 @@ impl App {
         let result = tokio::try_join!(http, grpc);
         token.cancel();
         let _ = registry_task.await;
+        let _ = listen_task.await;
         result.map(|_| ())
     }
 }

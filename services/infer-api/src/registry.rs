@@ -3,22 +3,47 @@
 //!
 //! Each environment's entry is an `Arc` swapped under a short write lock (never held across an
 //! `.await`): a request clones the `Arc` of the model it starts with and finishes on it, so an
-//! activation never fails or mixes requests in flight. Activations made by other replicas are
-//! found by [`ModelRegistry::poll`] (every [`crate::Config::model_poll_interval`]); those made
-//! through this process call [`ModelRegistry::refresh`] directly.
+//! activation never fails or mixes requests in flight. Activations made through this process call
+//! [`ModelRegistry::refresh`] directly; on PostgreSQL they are announced with `NOTIFY` on
+//! [`MODELS_CHANNEL`] ([`announce_activation`]) and every replica's [`ModelRegistry::listen`]
+//! refreshes at once; [`ModelRegistry::poll`] (every [`crate::Config::model_poll_interval`]) finds
+//! everything else (SQLite replicas, activations made without an announcement, lost
+//! notifications).
 
 use std::collections::HashMap;
 use std::sync::{Arc, RwLock};
 
 use squeezepose_geom::{EnuFrame, Geodetic};
 use squeezepose_model::{EngineOptions, PoseModel};
-use squeezepose_store::Store;
 use squeezepose_store::blobs::BlobStore;
 use squeezepose_store::environments::Environment;
 use squeezepose_store::models::Model;
+use squeezepose_store::{Backend, Store};
+use tokio_util::sync::CancellationToken;
 
 use crate::error::{ApiError, ErrorCode};
 use crate::metrics::Metrics;
+
+/// The PostgreSQL `NOTIFY` channel of model activations; the payload is the environment's name.
+pub const MODELS_CHANNEL: &str = "squeezepose_models";
+
+/// Tells every replica listening on PostgreSQL that `environment`'s active model changed (a no-op
+/// on SQLite, whose replicas poll). Call it after [`squeezepose_store::models::Models::activate`]
+/// wherever that runs (this API, a worker promoting a model). A lost notification only delays
+/// the swap until the next poll.
+pub async fn announce_activation(store: &Store, environment: &str) {
+    if store.backend() != Backend::Postgres {
+        return;
+    }
+    let r = sqlx::query("SELECT pg_notify($1, $2)")
+        .bind(MODELS_CHANNEL)
+        .bind(environment)
+        .execute(store.pool())
+        .await;
+    if let Err(e) = r {
+        tracing::warn!(error = %e, environment, "could not announce the activation; replicas will poll");
+    }
+}
 
 /// What the service needs of an environment.
 #[derive(Debug, Clone)]
@@ -238,6 +263,69 @@ impl ModelRegistry {
             }
         }
         Ok(())
+    }
+
+    /// PostgreSQL: refreshes an environment as soon as its activation is announced on
+    /// [`MODELS_CHANNEL`], until `token` is cancelled; reconnects with backoff after a lost
+    /// connection (and polls once then, for what it missed). Returns at once on SQLite.
+    pub async fn listen(self: Arc<Self>, token: CancellationToken) {
+        if self.store.backend() != Backend::Postgres {
+            return;
+        }
+        let mut delay = std::time::Duration::from_millis(100);
+        loop {
+            let connect = async {
+                let mut l = sqlx::postgres::PgListener::connect(self.store.url()).await?;
+                l.listen(MODELS_CHANNEL).await?;
+                Ok::<_, sqlx::Error>(l)
+            };
+            let listener = tokio::select! {
+                () = token.cancelled() => return,
+                r = connect => r,
+            };
+            match listener {
+                Ok(mut listener) => {
+                    delay = std::time::Duration::from_millis(100);
+                    tracing::debug!("listening for model activations");
+                    if let Err(e) = self.poll().await {
+                        tracing::warn!(error = %e, "model registry poll failed");
+                    }
+                    loop {
+                        let received = tokio::select! {
+                            () = token.cancelled() => return,
+                            r = listener.recv() => r,
+                        };
+                        match received {
+                            Ok(n) => {
+                                let name = n.payload().to_owned();
+                                match self.refresh(&name).await {
+                                    Ok(r) => tracing::info!(
+                                        environment = %name,
+                                        version = r.model.as_ref().map(|m| m.version),
+                                        "activation announced"
+                                    ),
+                                    Err(e) => {
+                                        tracing::warn!(environment = %name, error = %e, "refresh after an announcement failed")
+                                    }
+                                }
+                            }
+                            Err(e) => {
+                                tracing::warn!(error = %e, "activation listener lost its connection, reconnecting");
+                                break;
+                            }
+                        }
+                    }
+                }
+                Err(e) => {
+                    tracing::warn!(error = %e, retry_in_ms = delay.as_millis() as u64, "cannot listen for activations; polling meanwhile");
+                    tokio::select! {
+                        () = token.cancelled() => return,
+                        () = tokio::time::sleep(delay) => {}
+                    }
+                    delay = (delay * 2).min(std::time::Duration::from_secs(10));
+                }
+            }
+        }
     }
 
     /// One polling round: refreshes every cached environment whose active model or settings

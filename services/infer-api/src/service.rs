@@ -443,6 +443,7 @@ impl PoseService for InferService {
                 .await?;
             tracing::info!(environment = %env.name, version, actor = %caller.prefix, "model activated");
             self.registry.refresh(&env.name).await?;
+            crate::registry::announce_activation(&self.store, &env.name).await;
             Ok(model.into())
         })
     }

@@ -301,3 +301,43 @@ async fn clients_of_two_replicas_see_no_failure_while_versions_are_activated_and
     b.stop().await;
     a.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn on_postgres_a_replica_hears_an_activation_at_once_without_polling() {
+    if !crate::helpers::postgres_enabled(module_path!()) {
+        return;
+    }
+    let a = spawn_app(Db::Postgres).await;
+    // b polls once an hour: only the NOTIFY can tell it.
+    let b = a
+        .replica(|c| c.model_poll_interval = std::time::Duration::from_secs(3600))
+        .await;
+    let env = a.create_environment("swap", None).await;
+    let v1 = a.register_model(&env, &model_file(10), true).await;
+    let v2 = a.register_model(&env, &model_file(20), false).await;
+    let reader = a.key(Role::Reader, None).await;
+    let operator = a.key(Role::Operator, None).await;
+    let image = jpeg(64, 48, 9);
+    // b loads v1 on first use.
+    wait_for_version(&b, &reader, &image, v1.version).await;
+    let started = std::time::Instant::now();
+    let r = a
+        .client
+        .post(format!(
+            "{}/v1/environments/swap/models/{}/activate",
+            a.http, v2.version
+        ))
+        .bearer_auth(&operator)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    wait_for_version(&b, &reader, &image, v2.version).await;
+    assert!(
+        started.elapsed() < std::time::Duration::from_secs(10),
+        "{:?}",
+        started.elapsed()
+    );
+    b.stop().await;
+    a.stop().await;
+}
