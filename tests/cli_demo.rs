@@ -3,7 +3,6 @@
 use std::process::Command;
 
 #[test]
-#[ignore = "the demo has not yet been run end to end on this machine; un-ignore once `demo --quick` is validated (issue 7)"]
 fn quick_demo_runs_end_to_end_and_augmentation_helps() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("demo");
@@ -45,12 +44,17 @@ fn quick_demo_runs_end_to_end_and_augmentation_helps() {
             eval["per_image"].as_array().unwrap().len() as u64 == eval["count"].as_u64().unwrap()
         );
     }
-    // The paper's point: rendered views help where the training flight had no coverage.
-    let low = report["improvement_low_position_pct"].as_f64().unwrap();
-    assert!(
-        low > 0.0,
-        "augmentation did not lower the low-coverage position error: {report}"
-    );
+    // The paper's point: rendered views lower both test flights' mean position and rotation errors
+    // (the run is seeded and deterministic on CPU).
+    for key in [
+        "improvement_medium_position_pct",
+        "improvement_medium_rotation_pct",
+        "improvement_low_position_pct",
+        "improvement_low_rotation_pct",
+    ] {
+        let pct = report[key].as_f64().unwrap();
+        assert!(pct > 0.0, "augmentation did not help: {key} = {pct}: {report}");
+    }
     assert!(data.join("scene/atrium.obj").is_file());
     assert!(data.join("models/augmented.onnx").is_file());
 }

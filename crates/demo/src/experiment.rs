@@ -194,6 +194,12 @@ fn cell(report: &EvalReport, json: PathBuf) -> Cell {
     }
 }
 
+/// β of the demo's PoseNet loss: the trainer's default (β = 100 was tried on the quick run and gave
+/// no better positions).
+fn base_beta() -> f64 {
+    TrainConfig::default().beta
+}
+
 /// Runs the experiment end to end and writes the report.
 pub fn run(config: &DemoConfig) -> anyhow::Result<DemoReport> {
     let plan = Plan::for_config(config);
@@ -253,16 +259,19 @@ pub fn run(config: &DemoConfig) -> anyhow::Result<DemoReport> {
     let t = Instant::now();
     let camera = capture::demo_camera();
     let rendered_dir = dir.join("rendered");
-    // Where the training flight has no coverage: the atrium's whole height (the volume sampler's
-    // own default stops a quarter of the scene's width above the training flight), plus a third of
-    // the views jittered around the training poses, which densifies the ground-level coverage.
-    let train_floor = f
+    // Where the training flight has no coverage (the paper's higher-altitude, oblique views): from
+    // the training flight's ceiling to the atrium's top, pitched 15–75° below the horizon (the
+    // volume sampler's own default stops a quarter of the scene's width above the training
+    // flight). A third of the views jitter the training poses instead, densifying the ground-level
+    // coverage.
+    let train_ceiling = f
         .train
         .iter()
         .map(|p| p.position.z)
-        .fold(f64::INFINITY, f64::min);
+        .fold(f64::NEG_INFINITY, f64::max);
     let volume_config = VolumeConfig {
-        altitude: Some((train_floor, 0.95 * scene::SIZE[2])),
+        altitude: Some((train_ceiling, 0.95 * scene::SIZE[2])),
+        pitch_deg: (15.0, 75.0),
         ..VolumeConfig::default()
     };
     let perturb_config = PerturbConfig {
@@ -450,8 +459,8 @@ pub fn format_report(r: &DemoReport) -> String {
         r.train_images, r.medium_images, r.low_images
     ));
     s.push_str(&format!(
-        "input {}×{}, up to {} epochs, {} views rendered from the mesh (two thirds volume sampler up to the atrium top, one third perturbed training poses), seed {}\n\n",
-        r.plan.input_width, r.plan.input_height, r.plan.epochs, r.plan.rendered_views, r.seed
+        "input {}×{}, up to {} epochs, β {}, {} views rendered from the mesh (two thirds in the volume above the training flight, one third jittered training poses), seed {}\n\n",
+        r.plan.input_width, r.plan.input_height, r.plan.epochs, base_beta(), r.plan.rendered_views, r.seed
     ));
     s.push_str(&format!(
         "{:<34} {:>10} {:>10} {:>9} {:>9}\n",
