@@ -53,7 +53,10 @@ fn quick_demo_runs_end_to_end_and_augmentation_helps() {
         "improvement_low_rotation_pct",
     ] {
         let pct = report[key].as_f64().unwrap();
-        assert!(pct > 0.0, "augmentation did not help: {key} = {pct}: {report}");
+        assert!(
+            pct > 0.0,
+            "augmentation did not help: {key} = {pct}: {report}"
+        );
     }
     assert!(data.join("scene/atrium.obj").is_file());
     assert!(data.join("models/augmented.onnx").is_file());

@@ -157,11 +157,18 @@ fn render_train_eval_predict_pipeline() {
     let eval: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     assert_eq!(eval["count"], 12, "{eval}");
     assert_eq!(eval["per_image"].as_array().unwrap().len(), 12);
-    assert!(eval["position_error_m"]["mean"].as_f64().unwrap().is_finite());
     assert!(
-        std::fs::read_dir(&plots)
+        eval["position_error_m"]["mean"]
+            .as_f64()
             .unwrap()
-            .any(|e| e.unwrap().path().extension().is_some_and(|x| x == "png"))
+            .is_finite()
+    );
+    assert!(
+        std::fs::read_dir(&plots).unwrap().any(|e| e
+            .unwrap()
+            .path()
+            .extension()
+            .is_some_and(|x| x == "png"))
     );
 
     let first = find(&again, &names[0]);

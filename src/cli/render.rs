@@ -152,7 +152,10 @@ fn load_dataset(path: &Path, camera: Option<Camera>) -> anyhow::Result<Dataset> 
 /// Runs `squeezepose render`.
 pub(crate) fn run(args: RenderArgs) -> anyhow::Result<()> {
     let camera = squeezepose_dataset::camera_from_arg(&args.camera).with_context(|| {
-        format!("--camera {:?}: an existing dataset or fx,fy,cx,cy,width,height", args.camera)
+        format!(
+            "--camera {:?}: an existing dataset or fx,fy,cx,cy,width,height",
+            args.camera
+        )
     })?;
     let scene = load_scene(
         &args.scene,
