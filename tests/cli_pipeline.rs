@@ -137,7 +137,7 @@ fn render_train_eval_predict_pipeline() {
         .filter_map(|t| t.parse().ok())
         .collect();
     let (train_n, val_n) = (numbers[0], numbers[1]);
-    assert!(val_n >= 1 && val_n < 12, "{line}");
+    assert!((1..12).contains(&val_n), "{line}");
     assert_eq!(train_n + val_n, 20, "{line}");
     assert!(model.is_file());
 
