@@ -10,8 +10,14 @@
 //! take and how many coefficient positions they cover, several symbols at a time when they are
 //! short. A subsampled component (the chroma of 4:2:0 or 4:2:2) covers 2 (or 4) output pixels per
 //! block on an axis; its pixels are the means of the block's 8×8 inverse DCT over the 4×4 (or 4×8,
-//! 2×8) cells, computed from the coefficients directly (libjpeg's reduced `jpeg_idct_2x2`/`4x4`:
-//! "averages of four outputs"), so chroma keeps its detail and needs no upsampling.
+//! 2×4, …) cells, computed from the coefficients directly (a linear map of the odd-frequency
+//! coefficients; libjpeg's reduced `jpeg_idct_2x2` computes the same "averages of four outputs"),
+//! so chroma keeps its detail and needs no upsampling.
+//!
+//! Against libjpeg-turbo (OpenCV 4.x) on the same files: bit-identical for 4:4:4 and grayscale,
+//! within 0.02 levels mean (float vs. fixed-point rounding) for 4:2:0. For 4:2:2 libjpeg takes
+//! only the chroma DC (it scales a component's IDCT by one factor on both axes) and replicates it;
+//! the 2×1 cells here are closer to the full decode.
 //!
 //! Handled: baseline and extended sequential Huffman frames (SOF0, SOF1), 8-bit samples, 1 or 3
 //! components with sampling ratios of 1, 2 or 4, interleaved or not, restart intervals. Anything
@@ -155,6 +161,7 @@ impl<'a> BitReader<'a> {
     /// The next `n` (1..=32) bits, not consumed.
     #[inline(always)]
     fn peek(&self, n: u32) -> u32 {
+        debug_assert!(n <= self.nbits);
         (self.buf >> (64 - n)) as u32
     }
 
@@ -179,7 +186,7 @@ const DC_BITS: u32 = 9;
 /// Bits looked up at once for one AC symbol.
 const AC_BITS: u32 = 12;
 /// Bits looked up at once when skipping AC symbols (several symbols per lookup when they fit).
-const SKIP_BITS: u32 = 14;
+const SKIP_BITS: u32 = 13;
 
 /// Canonical Huffman code (Annex C) with the slow decoder for long codes.
 struct Canonical {
@@ -278,6 +285,11 @@ impl DcTable {
 /// end of block (any `(r, 0)` other than ZRL, as libjpeg treats them).
 const EOB_ADVANCE: u32 = 64;
 
+/// Largest magnitude category of an AC coefficient of 8-bit samples (Table F.2); larger ones are
+/// corrupt data. With it an AC symbol takes at most 16 + 10 bits, which the refill schedule of
+/// [`skip_ac`] relies on.
+const MAX_AC_SIZE: u8 = 10;
+
 /// `(bits of code + magnitude, advance)` of AC symbol `sym` with a code of `code_len` bits.
 fn ac_symbol(code_len: u32, sym: u8) -> (u32, u32) {
     let (run, size) = ((sym >> 4) as u32, (sym & 15) as u32);
@@ -306,9 +318,11 @@ struct AcTable {
 
 impl AcTable {
     fn new(canon: Canonical) -> Self {
+        // Symbols of a category over MAX_AC_SIZE stay out of both tables (their slow path
+        // reports them).
         let mut value = Box::new([0u16; 1 << AC_BITS]);
         for (slot, (len, sym)) in value.iter_mut().zip(canon.lookup(AC_BITS)) {
-            if len > 0 {
+            if len > 0 && sym & 15 <= MAX_AC_SIZE {
                 *slot = pack_symbol(len, sym);
             }
         }
@@ -320,7 +334,7 @@ impl AcTable {
             let (mut used, mut adv, mut eob) = (0u32, 0u32, false);
             while used < SKIP_BITS {
                 let (len, sym) = single[((index << used) & mask) as usize];
-                if len == 0 || len > SKIP_BITS - used {
+                if len == 0 || len > SKIP_BITS - used || sym & 15 > MAX_AC_SIZE {
                     break;
                 }
                 let (bits, a) = ac_symbol(len, sym);
@@ -355,8 +369,9 @@ impl AcTable {
             return Ok(e);
         }
         match self.canon.decode_long(r.peek(16), AC_BITS) {
-            Some((len, sym)) => Ok(pack_symbol(len, sym) as u32),
-            None => corrupt("bad Huffman code"),
+            Some((len, sym)) if sym & 15 <= MAX_AC_SIZE => Ok(pack_symbol(len, sym) as u32),
+            Some(_) => corrupt("AC magnitude category over 10"),
+            None => corrupt("bad Huffman code (or AC category over 10)"),
         }
     }
 }
@@ -415,9 +430,10 @@ fn extend(mag: u32, size: u32) -> i32 {
 fn skip_ac(r: &mut BitReader<'_>, t: &AcTable) -> Result<(), DcError> {
     let mut k = 1u32;
     loop {
-        // Two lookups per refill: a run of whole symbols takes at most SKIP_BITS of the 56 bits.
+        // Three lookups per refill: a run of whole symbols takes at most SKIP_BITS (13) of the 56
+        // bits, and a single symbol (which refills first) at most 26, leaving 30 for two more runs.
         r.refill();
-        for _ in 0..2 {
+        for _ in 0..3 {
             let e = t.skip[r.peek(SKIP_BITS) as usize] as u32;
             let advance = e >> 5;
             if k + (advance & 127) <= 64 {
