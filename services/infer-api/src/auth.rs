@@ -74,6 +74,13 @@ impl Authenticator {
         }
     }
 
+    /// Forgets the cached keys scoped to environment `id` (deleted with it), so they stop
+    /// working at once rather than after [`KEY_CACHE_TTL`].
+    pub fn forget_environment(&self, id: i64) {
+        let mut cache = self.cache.lock().unwrap_or_else(|e| e.into_inner());
+        cache.retain(|_, (p, _)| p.environment_id != Some(id));
+    }
+
     /// The principal of an `Authorization` header value; [`ErrorCode::Unauthenticated`] when it
     /// is missing, not `Bearer`, or not a valid unrevoked key.
     pub async fn authenticate(&self, authorization: Option<&str>) -> Result<Principal, ApiError> {

@@ -23,6 +23,7 @@ use utoipa::ToSchema;
 
 use crate::auth::Principal;
 use crate::error::{ApiError, ErrorBody, ErrorCode};
+use crate::manage::{self, Manager};
 use crate::metrics::{self, Metrics};
 use crate::openapi;
 use crate::service::{Localization, ModelSummary, PoseService, Readiness};
@@ -32,6 +33,8 @@ use crate::service::{Localization, ModelSummary, PoseService, Readiness};
 pub struct AppState {
     /// The service behind both APIs.
     pub service: Arc<dyn PoseService>,
+    /// The operator endpoints.
+    pub manager: Arc<Manager>,
     /// Metrics of this instance.
     pub metrics: Arc<Metrics>,
     /// Largest request body, bytes.
@@ -43,8 +46,26 @@ pub struct AppState {
 /// The whole HTTP API.
 pub fn router(state: AppState) -> Router {
     let v1 = Router::new()
+        .route(
+            "/v1/environments",
+            post(manage::create_environment).get(manage::list_environments),
+        )
+        .route(
+            "/v1/environments/{env}",
+            get(manage::get_environment)
+                .patch(manage::update_environment)
+                .delete(manage::delete_environment),
+        )
         .route("/v1/environments/{env}/localize", post(localize))
         .route("/v1/environments/{env}/models", get(list_models))
+        .route(
+            "/v1/environments/{env}/models/{version}",
+            get(manage::get_model),
+        )
+        .route(
+            "/v1/environments/{env}/models/{version}/onnx",
+            get(manage::model_onnx),
+        )
         .route(
             "/v1/environments/{env}/models/{version}/activate",
             post(activate_model),
@@ -212,7 +233,7 @@ async fn drain_body(body: Body, deadline: Instant) {
 
 /// Reads the whole body by `deadline`, refusing more than `limit` bytes (early from
 /// `Content-Length`).
-async fn read_body(
+pub(crate) async fn read_body(
     headers: &HeaderMap,
     body: Body,
     limit: usize,
@@ -367,12 +388,7 @@ pub(crate) async fn activate_model(
     Extension(caller): Extension<Principal>,
     Path((env, version)): Path<(String, String)>,
 ) -> Result<Json<ModelSummary>, ApiError> {
-    let version: i64 = version.parse().map_err(|_| {
-        ApiError::new(
-            ErrorCode::InvalidArgument,
-            format!("model version {version:?} is not a number"),
-        )
-    })?;
+    let version = manage::parse_version(&version)?;
     Ok(Json(
         state.service.activate_model(&caller, &env, version).await?,
     ))

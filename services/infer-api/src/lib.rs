@@ -21,6 +21,7 @@ pub mod config;
 pub mod error;
 pub mod grpc;
 pub mod http;
+pub mod manage;
 pub mod metrics;
 pub mod openapi;
 pub mod registry;
@@ -54,6 +55,7 @@ pub struct App {
     store: Store,
     metrics: Arc<metrics::Metrics>,
     service: Arc<InferService>,
+    manager: Arc<manage::Manager>,
 }
 
 impl std::fmt::Debug for App {
@@ -81,7 +83,7 @@ impl App {
         let metrics = Arc::new(metrics::Metrics::new());
         let registry = Arc::new(registry::ModelRegistry::new(
             store.clone(),
-            blobs,
+            blobs.clone(),
             config.engine_options(),
             metrics.clone(),
         ));
@@ -96,11 +98,18 @@ impl App {
             config.workers,
             config.effective_max_in_flight(),
         ));
+        let manager = Arc::new(manage::Manager::new(
+            store.clone(),
+            blobs,
+            service.registry().clone(),
+            service.authenticator().clone(),
+        ));
         Self {
             config,
             store,
             metrics,
             service,
+            manager,
         }
     }
 
@@ -118,6 +127,7 @@ impl App {
     pub fn router(&self) -> axum::Router {
         http::router(http::AppState {
             service: self.service.clone(),
+            manager: self.manager.clone(),
             metrics: self.metrics.clone(),
             max_body_bytes: self.config.max_body_bytes,
             request_timeout: self.config.request_timeout,

@@ -8,6 +8,7 @@ use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 
 use crate::error::{ErrorBody, ErrorDetail};
 use crate::http::{self, Health};
+use crate::manage::{self, EnvironmentBody, EnvironmentPatch, NewEnvironment};
 use crate::service::{
     GeodeticBody, Localization, ModelSummary, Orientation, PoseBody, Position, Readiness,
 };
@@ -38,8 +39,15 @@ impl Modify for BearerAuth {
         license(name = "Apache-2.0"),
     ),
     paths(
+        manage::create_environment,
+        manage::list_environments,
+        manage::get_environment,
+        manage::update_environment,
+        manage::delete_environment,
         http::localize,
         http::list_models,
+        manage::get_model,
+        manage::model_onnx,
         http::activate_model,
         http::healthz,
         http::readyz,
@@ -49,10 +57,11 @@ impl Modify for BearerAuth {
     ),
     components(schemas(
         Localization, ModelSummary, PoseBody, Position, Orientation, GeodeticBody, Readiness, Health, ErrorBody,
-        ErrorDetail,
+        ErrorDetail, EnvironmentBody, NewEnvironment, EnvironmentPatch,
     )),
     modifiers(&BearerAuth),
     tags(
+        (name = "environments", description = "Mapped environments"),
         (name = "localize", description = "Camera pose from an image"),
         (name = "models", description = "Model versions of an environment"),
         (name = "ops", description = "Health, readiness, metrics and documentation"),

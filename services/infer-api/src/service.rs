@@ -197,7 +197,7 @@ pub struct Limits {
 pub struct InferService {
     store: Store,
     registry: Arc<ModelRegistry>,
-    auth: Authenticator,
+    auth: Arc<Authenticator>,
     metrics: Arc<Metrics>,
     limits: Limits,
     /// Admission: requests running or waiting for a worker.
@@ -218,7 +218,7 @@ impl InferService {
         max_in_flight: usize,
     ) -> Self {
         Self {
-            auth: Authenticator::new(store.clone()),
+            auth: Arc::new(Authenticator::new(store.clone())),
             store,
             registry,
             metrics,
@@ -227,6 +227,11 @@ impl InferService {
             workers: Arc::new(Semaphore::new(workers.max(1))),
             initial_load_done: AtomicBool::new(false),
         }
+    }
+
+    /// The key verifier (shared with the operator endpoints, which invalidate its cache).
+    pub fn authenticator(&self) -> &Arc<Authenticator> {
+        &self.auth
     }
 
     /// The model registry.

@@ -5,6 +5,30 @@ use squeezepose_store::keys::Role;
 
 use crate::helpers::{Db, TestApp, both_backends, error_code, jpeg, model_file};
 
+#[test]
+fn the_matrix_covers_every_route_of_the_openapi_document() {
+    let doc: serde_json::Value =
+        serde_json::from_str(&squeezepose_infer_api::openapi::spec_json()).unwrap();
+    let mut documented: Vec<String> = doc["paths"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .flat_map(|(path, ops)| {
+            ops.as_object()
+                .unwrap()
+                .keys()
+                .map(move |m| format!("{} {path}", m.to_uppercase()))
+        })
+        .collect();
+    let mut tested: Vec<String> = ROUTES
+        .iter()
+        .map(|r| format!("{} {}", r.method, r.path.replace("/1", "/{version}")))
+        .collect();
+    documented.sort();
+    tested.sort();
+    assert_eq!(tested, documented);
+}
+
 both_backends!(
     every_route_answers_each_kind_of_key_as_its_role_and_scope_allow,
     bad_and_revoked_keys_are_unauthenticated,
@@ -22,81 +46,165 @@ enum Caller {
     OtherEnvironment(Role),
 }
 
-/// A route, and the role it needs (`None`: public).
-struct Route {
-    method: &'static str,
-    path: &'static str,
-    needs: Option<Role>,
+/// What a route touches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Target {
+    /// Nothing (public routes).
+    None,
+    /// The environment `site` (with an active model version 1).
+    Site,
+    /// A fresh environment made for this one call (the route destroys it).
+    Fresh,
+    /// The environment collection: allowed to unscoped keys only.
+    Collection,
 }
 
-const ROUTES: &[Route] = &[
-    Route {
-        method: "POST",
-        path: "/v1/environments/site/localize",
-        needs: Some(Role::Reader),
-    },
-    Route {
-        method: "GET",
-        path: "/v1/environments/site/models",
-        needs: Some(Role::Reader),
-    },
-    Route {
-        method: "POST",
-        path: "/v1/environments/site/models/1/activate",
-        needs: Some(Role::Operator),
-    },
-    Route {
-        method: "GET",
-        path: "/healthz",
-        needs: None,
-    },
-    Route {
-        method: "GET",
-        path: "/readyz",
-        needs: None,
-    },
-    Route {
-        method: "GET",
-        path: "/metrics",
-        needs: None,
-    },
-    Route {
-        method: "GET",
-        path: "/openapi.json",
-        needs: None,
-    },
-    Route {
-        method: "GET",
-        path: "/docs",
-        needs: None,
-    },
-];
+/// A route, what it touches and the role it needs (`None`: public).
+struct Route {
+    method: &'static str,
+    /// `{env}` is replaced by the target environment's name.
+    path: &'static str,
+    target: Target,
+    needs: Option<Role>,
+    /// The success status.
+    ok: u16,
+}
 
-/// The status `caller` must get on a route needing `needs`, independently of the server's code.
-fn expected(needs: Option<Role>, caller: Caller) -> (u16, Option<&'static str>) {
-    let Some(needs) = needs else {
-        return (200, None);
-    };
-    let role_ok = |r: Role| r >= needs;
-    match caller {
-        Caller::NoKey => (401, Some("unauthenticated")),
-        Caller::OtherEnvironment(_) => (403, Some("permission_denied")),
-        Caller::Unscoped(r) | Caller::ThisEnvironment(r) if role_ok(r) => (200, None),
-        Caller::Unscoped(_) | Caller::ThisEnvironment(_) => (403, Some("permission_denied")),
+const fn route(
+    method: &'static str,
+    path: &'static str,
+    target: Target,
+    needs: Option<Role>,
+    ok: u16,
+) -> Route {
+    Route {
+        method,
+        path,
+        target,
+        needs,
+        ok,
     }
 }
 
-async fn call(app: &TestApp, route: &Route, key: Option<&str>, image: &[u8]) -> reqwest::Response {
-    let url = format!("{}{}", app.http, route.path);
+const READER: Option<Role> = Some(Role::Reader);
+const OPERATOR: Option<Role> = Some(Role::Operator);
+
+/// Every route of the API.
+const ROUTES: &[Route] = &[
+    route(
+        "POST",
+        "/v1/environments",
+        Target::Collection,
+        OPERATOR,
+        201,
+    ),
+    route("GET", "/v1/environments", Target::Collection, READER, 200),
+    route("GET", "/v1/environments/{env}", Target::Site, READER, 200),
+    route(
+        "PATCH",
+        "/v1/environments/{env}",
+        Target::Site,
+        OPERATOR,
+        200,
+    ),
+    route(
+        "DELETE",
+        "/v1/environments/{env}",
+        Target::Fresh,
+        OPERATOR,
+        204,
+    ),
+    route(
+        "POST",
+        "/v1/environments/{env}/localize",
+        Target::Site,
+        READER,
+        200,
+    ),
+    route(
+        "GET",
+        "/v1/environments/{env}/models",
+        Target::Site,
+        READER,
+        200,
+    ),
+    route(
+        "GET",
+        "/v1/environments/{env}/models/1",
+        Target::Site,
+        READER,
+        200,
+    ),
+    route(
+        "GET",
+        "/v1/environments/{env}/models/1/onnx",
+        Target::Site,
+        READER,
+        200,
+    ),
+    route(
+        "POST",
+        "/v1/environments/{env}/models/1/activate",
+        Target::Site,
+        OPERATOR,
+        200,
+    ),
+    route("GET", "/healthz", Target::None, None, 200),
+    route("GET", "/readyz", Target::None, None, 200),
+    route("GET", "/metrics", Target::None, None, 200),
+    route("GET", "/openapi.json", Target::None, None, 200),
+    route("GET", "/docs", Target::None, None, 200),
+];
+
+/// The status `caller` must get on `route`, independently of the server's code.
+fn expected(route: &Route, caller: Caller) -> (u16, Option<&'static str>) {
+    let Some(needs) = route.needs else {
+        return (route.ok, None);
+    };
+    let denied = (403, Some("permission_denied"));
+    match caller {
+        Caller::NoKey => (401, Some("unauthenticated")),
+        // The collection belongs to no environment: any scoped key may list (its own), none may
+        // create.
+        Caller::ThisEnvironment(r) | Caller::OtherEnvironment(r)
+            if route.target == Target::Collection =>
+        {
+            if needs == Role::Reader && r >= needs {
+                (route.ok, None)
+            } else {
+                denied
+            }
+        }
+        Caller::OtherEnvironment(_) => denied,
+        Caller::Unscoped(r) | Caller::ThisEnvironment(r) if r >= needs => (route.ok, None),
+        Caller::Unscoped(_) | Caller::ThisEnvironment(_) => denied,
+    }
+}
+
+async fn call(
+    app: &TestApp,
+    route: &Route,
+    env: &str,
+    key: Option<&str>,
+    image: &[u8],
+    n: usize,
+) -> reqwest::Response {
+    let url = format!("{}{}", app.http, route.path.replace("{env}", env));
     let mut req = match route.method {
         "GET" => app.client.get(url),
         "POST" => app.client.post(url),
+        "PATCH" => app.client.patch(url),
+        "DELETE" => app.client.delete(url),
         other => unreachable!("{other}"),
     };
     if route.path.ends_with("/localize") {
         req = req
             .header("content-type", "image/jpeg")
             .body(image.to_vec());
+    } else if route.method == "POST" && route.target == Target::Collection {
+        req = req.json(&serde_json::json!({"name": format!("new-{n}")}));
+    } else if route.method == "PATCH" {
+        req = req.json(&serde_json::json!({"description": format!("edit {n}")}));
     }
     if let Some(k) = key {
         req = req.bearer_auth(k);
@@ -117,16 +225,26 @@ async fn every_route_answers_each_kind_of_key_as_its_role_and_scope_allow(db: Db
         callers.push(Caller::OtherEnvironment(role));
     }
     let mut checked = 0;
-    for caller in callers {
-        let key = match caller {
-            Caller::NoKey => None,
-            Caller::Unscoped(r) => Some(app.key(r, None).await),
-            Caller::ThisEnvironment(r) => Some(app.key(r, Some(site.id)).await),
-            Caller::OtherEnvironment(r) => Some(app.key(r, Some(elsewhere.id)).await),
-        };
+    let mut created = 0;
+    let mut deleted = 0;
+    for caller in &callers {
         for route in ROUTES {
-            let (status, code) = expected(route.needs, caller);
-            let r = call(&app, route, key.as_deref(), &image).await;
+            checked += 1;
+            let target = match route.target {
+                Target::Fresh => {
+                    app.create_environment(&format!("doomed-{checked}"), None)
+                        .await
+                }
+                _ => site.clone(),
+            };
+            let key = match *caller {
+                Caller::NoKey => None,
+                Caller::Unscoped(r) => Some(app.key(r, None).await),
+                Caller::ThisEnvironment(r) => Some(app.key(r, Some(target.id)).await),
+                Caller::OtherEnvironment(r) => Some(app.key(r, Some(elsewhere.id)).await),
+            };
+            let (status, code) = expected(route, *caller);
+            let r = call(&app, route, &target.name, key.as_deref(), &image, checked).await;
             let what = format!("{} {} as {caller:?}", route.method, route.path);
             match code {
                 None => assert_eq!(r.status().as_u16(), status, "{what}"),
@@ -134,10 +252,30 @@ async fn every_route_answers_each_kind_of_key_as_its_role_and_scope_allow(db: Db
                     assert_eq!(error_code(r).await, (status, code.to_owned()), "{what}")
                 }
             }
-            checked += 1;
+            if status == 201 {
+                created += 1;
+            }
+            if status == 204 {
+                deleted += 1;
+            }
         }
     }
     assert_eq!(checked, 10 * ROUTES.len());
+    // The refusals had no effect, the successes did: environments created by the two unscoped
+    // writer roles, and the fresh ones deleted by the four writer keys.
+    assert_eq!((created, deleted), (2, 4));
+    let names: Vec<String> = app
+        .store
+        .environments()
+        .list()
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|e| e.name)
+        .collect();
+    let doomed = names.iter().filter(|n| n.starts_with("doomed-")).count();
+    assert_eq!(doomed, callers.len() - 4, "{names:?}");
+    assert_eq!(names.iter().filter(|n| n.starts_with("new-")).count(), 2);
     // Every mutating call that got through is in the audit log, with the key's public prefix.
     let audit = app
         .store
@@ -151,6 +289,21 @@ async fn every_route_answers_each_kind_of_key_as_its_role_and_scope_allow(db: Db
         audit.iter().all(|e| e.actor.starts_with("sp_")),
         "{audit:?}"
     );
+    for action in [
+        "environment.create",
+        "environment.update",
+        "environment.delete",
+    ] {
+        let n = app
+            .store
+            .audit_log()
+            .list(Some(action), None, 100)
+            .await
+            .unwrap()
+            .len();
+        let want = if action == "environment.create" { 2 } else { 4 };
+        assert_eq!(n, want, "{action}");
+    }
     app.stop().await;
 }
 

@@ -445,20 +445,23 @@ fn crc32(data: &[u8]) -> u32 {
     !crc
 }
 
-/// The `error.code` of a JSON error answer, after checking it is a 4xx with the JSON shape.
+/// The status and `error.code` of an error answer, after checking it has the JSON error shape.
 pub(crate) async fn error_code(response: reqwest::Response) -> (u16, String) {
     let status = response.status().as_u16();
+    let url = response.url().clone();
     let ct = response
         .headers()
         .get("content-type")
         .and_then(|v| v.to_str().ok())
         .unwrap_or("")
         .to_owned();
-    let body: serde_json::Value = response.json().await.expect("a JSON body");
+    let text = response.text().await.unwrap();
+    let body: serde_json::Value = serde_json::from_str(&text)
+        .unwrap_or_else(|e| panic!("{status} from {url}: not JSON ({e}): {text}"));
     assert!(ct.starts_with("application/json"), "content-type {ct}");
     let code = body["error"]["code"]
         .as_str()
-        .expect("error.code")
+        .unwrap_or_else(|| panic!("{status} from {url}: no error.code in {body}"))
         .to_owned();
     assert!(body["error"]["message"].is_string(), "{body}");
     (status, code)

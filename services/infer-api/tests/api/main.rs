@@ -5,4 +5,5 @@ mod bad_input;
 mod grpc;
 mod helpers;
 mod localize;
+mod manage;
 mod openapi;
