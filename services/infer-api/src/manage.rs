@@ -1,0 +1,588 @@
+//! Operator endpoints (DESIGN §8): environments (create, list, get, patch, delete) and model
+//! versions (get one, download its ONNX file). Every mutation is checked against the key's role
+//! and environment scope, written to the audit log, and reaches the model registry (this replica
+//! at once, the others through [`crate::registry::announce_activation`] or polling).
+
+use std::sync::Arc;
+
+use axum::Json;
+use axum::body::Body;
+use axum::extract::{Extension, Path, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use bytes::Bytes;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use squeezepose_geom::{Camera, Geodetic};
+use squeezepose_store::Store;
+use squeezepose_store::blobs::BlobStore;
+use squeezepose_store::environments::{Environment, EnvironmentFields};
+use squeezepose_store::keys::Role;
+use utoipa::ToSchema;
+
+use crate::auth::{Authenticator, Principal};
+use crate::error::{ApiError, ErrorBody, ErrorCode};
+use crate::http::AppState;
+use crate::registry::{ModelRegistry, announce_activation};
+use crate::service::{GeodeticBody, ModelSummary};
+
+/// Largest JSON request body, bytes.
+pub const MAX_JSON_BYTES: usize = 1024 * 1024;
+
+/// An environment as the API shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct EnvironmentBody {
+    /// Unique name, used in URLs: 1–128 characters of `[A-Za-z0-9._-]`.
+    pub name: String,
+    /// Free text.
+    pub description: String,
+    /// Camera intrinsics: `{"width","height","model":"PINHOLE","fx","fy","cx","cy"}` (COLMAP
+    /// model names and parameters).
+    #[schema(value_type = Option<Object>)]
+    pub camera: Option<Value>,
+    /// WGS84 origin of the local ENU world frame, when geo-referenced.
+    pub geodetic_origin: Option<GeodeticBody>,
+    /// Bounding box of the mapped area in world metres, free-form JSON.
+    #[schema(value_type = Option<Object>)]
+    pub extent: Option<Value>,
+    /// Creation time, epoch milliseconds.
+    pub created_at: i64,
+    /// Last change, epoch milliseconds.
+    pub updated_at: i64,
+}
+
+impl From<Environment> for EnvironmentBody {
+    fn from(e: Environment) -> Self {
+        Self {
+            geodetic_origin: e
+                .geodetic_origin
+                .and_then(|v| serde_json::from_value::<Geodetic>(v).ok())
+                .map(|g| GeodeticBody {
+                    lat: g.lat,
+                    lon: g.lon,
+                    height: g.height,
+                }),
+            name: e.name,
+            description: e.description,
+            camera: e.camera,
+            extent: e.extent,
+            created_at: e.created_at,
+            updated_at: e.updated_at,
+        }
+    }
+}
+
+/// The body of `POST /v1/environments`.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewEnvironment {
+    /// Unique name: 1–128 characters of `[A-Za-z0-9._-]`.
+    pub name: String,
+    /// Free text.
+    #[serde(default)]
+    pub description: Option<String>,
+    /// Camera intrinsics (see [`EnvironmentBody::camera`]).
+    #[serde(default)]
+    #[schema(value_type = Option<Object>)]
+    pub camera: Option<Value>,
+    /// WGS84 origin of the local ENU world frame.
+    #[serde(default)]
+    pub geodetic_origin: Option<GeodeticBody>,
+    /// Bounding box of the mapped area, free-form JSON.
+    #[serde(default)]
+    #[schema(value_type = Option<Object>)]
+    pub extent: Option<Value>,
+}
+
+/// The body of `PATCH /v1/environments/{env}`: the fields given replace the stored ones, absent
+/// or `null` fields are left as they are.
+#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct EnvironmentPatch {
+    /// Free text.
+    #[serde(default)]
+    pub description: Option<String>,
+    /// Camera intrinsics.
+    #[serde(default)]
+    #[schema(value_type = Option<Object>)]
+    pub camera: Option<Value>,
+    /// WGS84 origin of the local ENU world frame.
+    #[serde(default)]
+    pub geodetic_origin: Option<GeodeticBody>,
+    /// Bounding box of the mapped area.
+    #[serde(default)]
+    #[schema(value_type = Option<Object>)]
+    pub extent: Option<Value>,
+}
+
+/// Validates the typed fields and turns them into the store's.
+fn fields(
+    description: Option<String>,
+    camera: Option<Value>,
+    geodetic_origin: Option<GeodeticBody>,
+    extent: Option<Value>,
+) -> Result<EnvironmentFields, ApiError> {
+    if let Some(c) = &camera {
+        serde_json::from_value::<Camera>(c.clone()).map_err(|e| {
+            ApiError::new(
+                ErrorCode::InvalidArgument,
+                format!("camera: {e} (expected {{\"width\",\"height\",\"model\":\"PINHOLE\",\"fx\",\"fy\",\"cx\",\"cy\"}})"),
+            )
+        })?;
+    }
+    let geodetic_origin = match geodetic_origin {
+        None => None,
+        Some(g) => {
+            let g = Geodetic {
+                lat: g.lat,
+                lon: g.lon,
+                height: g.height,
+            };
+            if !g.is_valid() {
+                return Err(ApiError::new(
+                    ErrorCode::InvalidArgument,
+                    "geodetic_origin: lat must be in [-90, 90], lon in [-180, 360], all finite",
+                ));
+            }
+            Some(serde_json::to_value(g).map_err(ApiError::internal)?)
+        }
+    };
+    Ok(EnvironmentFields {
+        description,
+        camera,
+        geodetic_origin,
+        extent,
+    })
+}
+
+/// The operator side of the service, over the store, the blobs and the registry.
+#[derive(Debug)]
+pub struct Manager {
+    store: Store,
+    blobs: BlobStore,
+    registry: Arc<ModelRegistry>,
+    auth: Arc<Authenticator>,
+}
+
+impl Manager {
+    /// A manager over the service's store, blobs, registry and key verifier.
+    pub fn new(
+        store: Store,
+        blobs: BlobStore,
+        registry: Arc<ModelRegistry>,
+        auth: Arc<Authenticator>,
+    ) -> Self {
+        Self {
+            store,
+            blobs,
+            registry,
+            auth,
+        }
+    }
+
+    /// The environment `name` when `caller` may touch it with `role`: 403 for a missing role or a
+    /// key of another environment, 404 when there is no such environment.
+    async fn environment(
+        &self,
+        caller: &Principal,
+        name: &str,
+        role: Role,
+    ) -> Result<Environment, ApiError> {
+        caller.require_role(role)?;
+        let env = self
+            .store
+            .environments()
+            .get_by_name(name)
+            .await?
+            .ok_or_else(|| {
+                ApiError::new(
+                    ErrorCode::NotFound,
+                    format!("environment {name:?} not found"),
+                )
+            })?;
+        caller.require_environment(env.id)?;
+        Ok(env)
+    }
+
+    async fn audit(
+        &self,
+        caller: &Principal,
+        action: &str,
+        target: String,
+        details: Value,
+    ) -> Result<(), ApiError> {
+        self.store
+            .audit_log()
+            .append(&caller.prefix, action, &target, &details)
+            .await?;
+        tracing::info!(action, target, actor = %caller.prefix, "audited");
+        Ok(())
+    }
+
+    /// Creates an environment (unscoped operators: a scoped key cannot create others).
+    pub async fn create_environment(
+        &self,
+        caller: &Principal,
+        new: NewEnvironment,
+    ) -> Result<EnvironmentBody, ApiError> {
+        caller.require_role(Role::Operator)?;
+        if caller.environment_id.is_some() {
+            return Err(ApiError::new(
+                ErrorCode::PermissionDenied,
+                "a key scoped to one environment cannot create environments",
+            ));
+        }
+        let f = fields(new.description, new.camera, new.geodetic_origin, new.extent)?;
+        let env = self.store.environments().create(&new.name, f).await?;
+        self.audit(
+            caller,
+            "environment.create",
+            format!("env:{}", env.id),
+            serde_json::json!({"name": env.name}),
+        )
+        .await?;
+        Ok(env.into())
+    }
+
+    /// The environments `caller` may see, by name (a scoped key sees its own only).
+    pub async fn list_environments(
+        &self,
+        caller: &Principal,
+    ) -> Result<Vec<EnvironmentBody>, ApiError> {
+        caller.require_role(Role::Reader)?;
+        let all = self.store.environments().list().await?;
+        Ok(all
+            .into_iter()
+            .filter(|e| caller.environment_id.is_none_or(|id| id == e.id))
+            .map(EnvironmentBody::from)
+            .collect())
+    }
+
+    /// One environment.
+    pub async fn get_environment(
+        &self,
+        caller: &Principal,
+        name: &str,
+    ) -> Result<EnvironmentBody, ApiError> {
+        Ok(self.environment(caller, name, Role::Reader).await?.into())
+    }
+
+    /// Changes an environment's fields; the registry picks up a new geodetic origin at once.
+    pub async fn update_environment(
+        &self,
+        caller: &Principal,
+        name: &str,
+        patch: EnvironmentPatch,
+    ) -> Result<EnvironmentBody, ApiError> {
+        let env = self.environment(caller, name, Role::Operator).await?;
+        let f = fields(
+            patch.description,
+            patch.camera,
+            patch.geodetic_origin,
+            patch.extent,
+        )?;
+        let updated = self.store.environments().update(env.id, f).await?;
+        self.audit(
+            caller,
+            "environment.update",
+            format!("env:{}", env.id),
+            serde_json::json!({"name": env.name}),
+        )
+        .await?;
+        self.reload(name).await;
+        Ok(updated.into())
+    }
+
+    /// Deletes an environment with its images, scenes, models, jobs and scoped keys.
+    pub async fn delete_environment(&self, caller: &Principal, name: &str) -> Result<(), ApiError> {
+        let env = self.environment(caller, name, Role::Operator).await?;
+        self.store.environments().delete(env.id).await?;
+        self.auth.forget_environment(env.id);
+        self.audit(
+            caller,
+            "environment.delete",
+            format!("env:{}", env.id),
+            serde_json::json!({"name": env.name}),
+        )
+        .await?;
+        self.reload(name).await;
+        Ok(())
+    }
+
+    /// Refreshes `name` in this replica's registry and tells the others.
+    async fn reload(&self, name: &str) {
+        match self.registry.refresh(name).await {
+            Ok(_) => {}
+            Err(e) if e.code == ErrorCode::NotFound => {}
+            Err(e) => tracing::warn!(environment = name, error = %e, "registry refresh failed"),
+        }
+        announce_activation(&self.store, name).await;
+    }
+
+    async fn model_row(
+        &self,
+        caller: &Principal,
+        name: &str,
+        version: i64,
+    ) -> Result<squeezepose_store::models::Model, ApiError> {
+        let env = self.environment(caller, name, Role::Reader).await?;
+        self.store
+            .models()
+            .get_version(env.id, version)
+            .await?
+            .ok_or_else(|| {
+                ApiError::new(
+                    ErrorCode::NotFound,
+                    format!("model version {version} of environment {name:?} not found"),
+                )
+            })
+    }
+
+    /// One model version.
+    pub async fn get_model(
+        &self,
+        caller: &Principal,
+        name: &str,
+        version: i64,
+    ) -> Result<ModelSummary, ApiError> {
+        Ok(self.model_row(caller, name, version).await?.into())
+    }
+
+    /// The ONNX file of a model version.
+    pub async fn model_onnx(
+        &self,
+        caller: &Principal,
+        name: &str,
+        version: i64,
+    ) -> Result<Bytes, ApiError> {
+        let row = self.model_row(caller, name, version).await?;
+        Ok(self.blobs.get(&row.blob_key).await?)
+    }
+}
+
+/// Parses a JSON request body (`Content-Type: application/json`, at most [`MAX_JSON_BYTES`]) with
+/// a 4xx JSON error for every way it can be wrong.
+async fn json_body<T: serde::de::DeserializeOwned>(
+    headers: &HeaderMap,
+    body: Body,
+    deadline: tokio::time::Instant,
+) -> Result<T, ApiError> {
+    let ct = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    let essence = ct.split(';').next().unwrap_or("").trim();
+    if !essence.eq_ignore_ascii_case("application/json") {
+        return Err(ApiError::new(
+            ErrorCode::UnsupportedMediaType,
+            format!("send Content-Type: application/json (got {ct:?})"),
+        ));
+    }
+    let bytes = crate::http::read_body(headers, body, MAX_JSON_BYTES, deadline).await?;
+    serde_json::from_slice(&bytes).map_err(|e| {
+        ApiError::new(
+            ErrorCode::InvalidArgument,
+            format!("invalid JSON body: {e}"),
+        )
+    })
+}
+
+/// A model version from the path.
+pub(crate) fn parse_version(version: &str) -> Result<i64, ApiError> {
+    version.parse().map_err(|_| {
+        ApiError::new(
+            ErrorCode::InvalidArgument,
+            format!("model version {version:?} is not a number"),
+        )
+    })
+}
+
+fn deadline(state: &AppState) -> tokio::time::Instant {
+    tokio::time::Instant::now() + state.request_timeout
+}
+
+/// Registers an environment (unscoped operators).
+#[utoipa::path(
+    post,
+    path = "/v1/environments",
+    tag = "environments",
+    request_body(content = NewEnvironment, content_type = "application/json"),
+    responses(
+        (status = 201, description = "Created", body = EnvironmentBody),
+        (status = 400, description = "Invalid name, camera, origin or JSON", body = ErrorBody),
+        (status = 401, description = "Missing or invalid key", body = ErrorBody),
+        (status = 403, description = "Not an operator, or a key scoped to an environment", body = ErrorBody),
+        (status = 409, description = "The name is taken", body = ErrorBody),
+        (status = 415, description = "Not application/json", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+pub(crate) async fn create_environment(
+    State(state): State<AppState>,
+    Extension(caller): Extension<Principal>,
+    headers: HeaderMap,
+    body: Body,
+) -> Result<Response, ApiError> {
+    let new: NewEnvironment = json_body(&headers, body, deadline(&state)).await?;
+    let env = state.manager.create_environment(&caller, new).await?;
+    Ok((StatusCode::CREATED, Json(env)).into_response())
+}
+
+/// The environments this key may see, by name.
+#[utoipa::path(
+    get,
+    path = "/v1/environments",
+    tag = "environments",
+    responses(
+        (status = 200, description = "Environments", body = Vec<EnvironmentBody>),
+        (status = 401, description = "Missing or invalid key", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+pub(crate) async fn list_environments(
+    State(state): State<AppState>,
+    Extension(caller): Extension<Principal>,
+) -> Result<Json<Vec<EnvironmentBody>>, ApiError> {
+    Ok(Json(state.manager.list_environments(&caller).await?))
+}
+
+/// One environment.
+#[utoipa::path(
+    get,
+    path = "/v1/environments/{env}",
+    tag = "environments",
+    params(("env" = String, Path, description = "Environment name")),
+    responses(
+        (status = 200, description = "The environment", body = EnvironmentBody),
+        (status = 401, description = "Missing or invalid key", body = ErrorBody),
+        (status = 403, description = "Key of another environment", body = ErrorBody),
+        (status = 404, description = "Unknown environment", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+pub(crate) async fn get_environment(
+    State(state): State<AppState>,
+    Extension(caller): Extension<Principal>,
+    Path(env): Path<String>,
+) -> Result<Json<EnvironmentBody>, ApiError> {
+    Ok(Json(state.manager.get_environment(&caller, &env).await?))
+}
+
+/// Changes an environment's description, camera, geodetic origin or extent.
+#[utoipa::path(
+    patch,
+    path = "/v1/environments/{env}",
+    tag = "environments",
+    params(("env" = String, Path, description = "Environment name")),
+    request_body(content = EnvironmentPatch, content_type = "application/json"),
+    responses(
+        (status = 200, description = "The environment as changed", body = EnvironmentBody),
+        (status = 400, description = "Invalid camera, origin or JSON", body = ErrorBody),
+        (status = 401, description = "Missing or invalid key", body = ErrorBody),
+        (status = 403, description = "Not an operator, or a key of another environment", body = ErrorBody),
+        (status = 404, description = "Unknown environment", body = ErrorBody),
+        (status = 415, description = "Not application/json", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+pub(crate) async fn update_environment(
+    State(state): State<AppState>,
+    Extension(caller): Extension<Principal>,
+    Path(env): Path<String>,
+    headers: HeaderMap,
+    body: Body,
+) -> Result<Json<EnvironmentBody>, ApiError> {
+    let patch: EnvironmentPatch = json_body(&headers, body, deadline(&state)).await?;
+    Ok(Json(
+        state
+            .manager
+            .update_environment(&caller, &env, patch)
+            .await?,
+    ))
+}
+
+/// Deletes an environment with its images, scenes, models, jobs and scoped keys.
+#[utoipa::path(
+    delete,
+    path = "/v1/environments/{env}",
+    tag = "environments",
+    params(("env" = String, Path, description = "Environment name")),
+    responses(
+        (status = 204, description = "Deleted"),
+        (status = 401, description = "Missing or invalid key", body = ErrorBody),
+        (status = 403, description = "Not an operator, or a key of another environment", body = ErrorBody),
+        (status = 404, description = "Unknown environment", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+pub(crate) async fn delete_environment(
+    State(state): State<AppState>,
+    Extension(caller): Extension<Principal>,
+    Path(env): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    state.manager.delete_environment(&caller, &env).await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+/// One model version with its metrics.
+#[utoipa::path(
+    get,
+    path = "/v1/environments/{env}/models/{version}",
+    tag = "models",
+    params(
+        ("env" = String, Path, description = "Environment name"),
+        ("version" = i64, Path, description = "Model version"),
+    ),
+    responses(
+        (status = 200, description = "The version", body = ModelSummary),
+        (status = 400, description = "Version is not a number", body = ErrorBody),
+        (status = 401, description = "Missing or invalid key", body = ErrorBody),
+        (status = 403, description = "Key of another environment", body = ErrorBody),
+        (status = 404, description = "Unknown environment or version", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+pub(crate) async fn get_model(
+    State(state): State<AppState>,
+    Extension(caller): Extension<Principal>,
+    Path((env, version)): Path<(String, String)>,
+) -> Result<Json<ModelSummary>, ApiError> {
+    let version = parse_version(&version)?;
+    Ok(Json(state.manager.get_model(&caller, &env, version).await?))
+}
+
+/// Downloads the ONNX file of a model version (what `squeezepose predict --model` reads).
+#[utoipa::path(
+    get,
+    path = "/v1/environments/{env}/models/{version}/onnx",
+    tag = "models",
+    params(
+        ("env" = String, Path, description = "Environment name"),
+        ("version" = i64, Path, description = "Model version"),
+    ),
+    responses(
+        (status = 200, description = "The ONNX file", content_type = "application/octet-stream", body = Vec<u8>),
+        (status = 400, description = "Version is not a number", body = ErrorBody),
+        (status = 401, description = "Missing or invalid key", body = ErrorBody),
+        (status = 403, description = "Key of another environment", body = ErrorBody),
+        (status = 404, description = "Unknown environment or version", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+pub(crate) async fn model_onnx(
+    State(state): State<AppState>,
+    Extension(caller): Extension<Principal>,
+    Path((env, version)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    let version = parse_version(&version)?;
+    let bytes = state.manager.model_onnx(&caller, &env, version).await?;
+    let disposition = format!("attachment; filename=\"{env}-v{version}.onnx\"");
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/octet-stream".to_owned()),
+            (header::CONTENT_DISPOSITION, disposition),
+        ],
+        bytes,
+    )
+        .into_response())
+}
