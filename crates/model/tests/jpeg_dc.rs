@@ -734,3 +734,45 @@ for name, (img, params) in cases.items():
         );
     }
 }
+
+/// Paired timing of the fast path against the old one (jpeg-decoder at 1/8) on `$JPEG_DC_BENCH`
+/// (or a generated 4000×2250 photo): `cargo test --release -p squeezepose-model --test jpeg_dc --
+/// --ignored --nocapture timing`.
+#[test]
+#[ignore = "timing, run by hand in release"]
+fn timing_against_jpeg_decoder() {
+    let bytes = match std::env::var_os("JPEG_DC_BENCH") {
+        Some(path) => std::fs::read(path).unwrap(),
+        None => encode(&photo(4000, 2250, 3), configs()[1].1),
+    };
+    let pre = Preprocessor::new(224, 224, ResizePolicy::CoverCenterCrop);
+    let mut out = vec![0.0; pre.tensor_len()];
+    let time = |f: &mut dyn FnMut()| {
+        let t = std::time::Instant::now();
+        f();
+        t.elapsed().as_secs_f64() * 1e3
+    };
+    let (mut fast, mut old, mut decode) = (vec![], vec![], vec![]);
+    for _ in 0..30 {
+        fast.push(time(&mut || {
+            assert!(pre.run_into(&bytes, &mut out).unwrap().fast_jpeg)
+        }));
+        old.push(time(&mut || {
+            pre.run_rgb(&jpeg_decoder_eighth(&bytes)).unwrap();
+        }));
+        decode.push(time(&mut || {
+            jpeg_dc::decode(&bytes).unwrap();
+        }));
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    println!(
+        "{} bytes: preprocess median {:.2} ms (decode alone {:.2} ms); old path (jpeg-decoder 1/8 + same resize) {:.2} ms",
+        bytes.len(),
+        median(&mut fast),
+        median(&mut decode),
+        median(&mut old)
+    );
+}
