@@ -159,6 +159,11 @@ pub(crate) async fn readyz(State(state): State<AppState>) -> Response {
 /// Prometheus metrics (OpenMetrics text).
 #[utoipa::path(get, path = "/metrics", tag = "ops", responses((status = 200, description = "OpenMetrics text exposition", content_type = "application/openmetrics-text", body = String)))]
 pub(crate) async fn metrics_text(State(state): State<AppState>) -> Response {
+    // Queue depth comes from the store at scrape time; a failure leaves the last values.
+    match state.manager.job_counts().await {
+        Ok(counts) => state.metrics.set_jobs(&counts),
+        Err(e) => tracing::warn!(error = %e, "could not count jobs for /metrics"),
+    }
     (
         [(header::CONTENT_TYPE, metrics::CONTENT_TYPE)],
         state.metrics.encode(),

@@ -309,6 +309,11 @@ impl Manager {
         Ok(())
     }
 
+    /// Job counts by kind and status (the queue-depth metric).
+    pub async fn job_counts(&self) -> Result<squeezepose_store::jobs::JobCounts, ApiError> {
+        Ok(self.store.jobs().counts(None).await?)
+    }
+
     /// Refreshes `name` in this replica's registry and tells the others.
     async fn reload(&self, name: &str) {
         match self.registry.refresh(name).await {

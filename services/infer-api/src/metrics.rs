@@ -31,6 +31,13 @@ struct GrpcLabels {
     code: String,
 }
 
+/// Labels of a job count.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct JobLabels {
+    kind: String,
+    status: String,
+}
+
 /// Labels of a shed or rejected localization.
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct ReasonLabels {
@@ -54,6 +61,7 @@ pub struct Metrics {
     inference: Histogram,
     models_loaded: Gauge,
     shed: Family<ReasonLabels, Counter>,
+    jobs: Family<JobLabels, Gauge>,
 }
 
 impl Default for Metrics {
@@ -120,6 +128,12 @@ impl Metrics {
             "Localizations refused before running, by reason (overloaded, timeout)",
             shed.clone(),
         );
+        let jobs = Family::<JobLabels, Gauge>::default();
+        registry.register(
+            "jobs",
+            "Jobs in the store's queue by kind and status (read when scraped)",
+            jobs.clone(),
+        );
         Self {
             registry,
             http_requests,
@@ -130,6 +144,7 @@ impl Metrics {
             inference,
             models_loaded,
             shed,
+            jobs,
         }
     }
 
@@ -177,6 +192,21 @@ impl Metrics {
                 reason: reason.to_owned(),
             })
             .inc();
+    }
+
+    /// Sets the job counts, every kind × status pair (0 where there is none).
+    pub fn set_jobs(&self, counts: &squeezepose_store::jobs::JobCounts) {
+        use squeezepose_store::jobs::{JobKind, JobStatus};
+        for kind in JobKind::ALL {
+            for status in JobStatus::ALL {
+                self.jobs
+                    .get_or_create(&JobLabels {
+                        kind: kind.as_str().to_owned(),
+                        status: status.as_str().to_owned(),
+                    })
+                    .set(counts.get(kind, status));
+            }
+        }
     }
 
     /// Sets the number of models loaded.

@@ -53,6 +53,35 @@ async fn health_and_readiness_answer_ok_and_metrics_are_prometheus_text(db: Db) 
         "{text}"
     );
     assert!(text.contains("squeezepose_models_loaded"), "{text}");
+    assert!(
+        text.contains(r#"squeezepose_jobs{kind="render",status="queued"} 0"#),
+        "{text}"
+    );
+    // Queue depth is read from the store when scraped.
+    use squeezepose_store::jobs::{JobKind, NewJob};
+    for kind in [JobKind::Render, JobKind::Render, JobKind::Retrain] {
+        app.store
+            .jobs()
+            .enqueue(NewJob::new(kind, serde_json::json!({})))
+            .await
+            .unwrap();
+    }
+    let text = app
+        .client
+        .get(format!("{}/metrics", app.http))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    for line in [
+        r#"squeezepose_jobs{kind="render",status="queued"} 2"#,
+        r#"squeezepose_jobs{kind="retrain",status="queued"} 1"#,
+        r#"squeezepose_jobs{kind="train",status="queued"} 0"#,
+    ] {
+        assert!(text.contains(line), "{line} in {text}");
+    }
     let r = app
         .client
         .get(format!("{}/docs", app.http))
