@@ -75,6 +75,12 @@ pub struct Config {
     /// Largest request body, bytes.
     #[arg(long, env = "SQUEEZEPOSE_MAX_BODY_BYTES", default_value_t = 64 * 1024 * 1024)]
     pub max_body_bytes: usize,
+    /// Largest upload (dataset archive or scene mesh), bytes.
+    #[arg(long, env = "SQUEEZEPOSE_MAX_UPLOAD_BYTES", default_value_t = 4 * 1024 * 1024 * 1024)]
+    pub max_upload_bytes: usize,
+    /// Time limit of an upload and its import, milliseconds.
+    #[arg(long = "upload-timeout-ms", env = "SQUEEZEPOSE_UPLOAD_TIMEOUT_MS", default_value = "900000", value_parser = parse_duration_ms)]
+    pub upload_timeout: Duration,
     /// Largest image, pixels (from the header, before decoding; at most 100 megapixels).
     #[arg(long, env = "SQUEEZEPOSE_MAX_PIXELS", default_value_t = squeezepose_model::preprocess::MAX_PIXELS)]
     pub max_pixels: u64,
@@ -101,6 +107,8 @@ impl Config {
             workers: default_workers(),
             max_in_flight: 0,
             max_body_bytes: 64 * 1024 * 1024,
+            max_upload_bytes: 4 * 1024 * 1024 * 1024,
+            upload_timeout: Duration::from_secs(900),
             max_pixels: squeezepose_model::preprocess::MAX_PIXELS,
             request_timeout: Duration::from_secs(30),
             model_poll_interval: Duration::from_secs(2),

@@ -34,6 +34,8 @@ pub enum ErrorCode {
     NoActiveModel,
     /// The name is already taken.
     AlreadyExists,
+    /// The environment lacks what the request needs (a scene to render, for instance).
+    FailedPrecondition,
     /// Too many requests in flight: retry later (HTTP answers carry `Retry-After`).
     Overloaded,
     /// The request took longer than the configured timeout.
@@ -60,6 +62,7 @@ impl ErrorCode {
             ErrorCode::MethodNotAllowed => "method_not_allowed",
             ErrorCode::NoActiveModel => "no_active_model",
             ErrorCode::AlreadyExists => "already_exists",
+            ErrorCode::FailedPrecondition => "failed_precondition",
             ErrorCode::Overloaded => "overloaded",
             ErrorCode::Timeout => "timeout",
             ErrorCode::Unavailable => "unavailable",
@@ -79,7 +82,9 @@ impl ErrorCode {
             ErrorCode::PermissionDenied => StatusCode::FORBIDDEN,
             ErrorCode::NotFound => StatusCode::NOT_FOUND,
             ErrorCode::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
-            ErrorCode::NoActiveModel | ErrorCode::AlreadyExists => StatusCode::CONFLICT,
+            ErrorCode::NoActiveModel | ErrorCode::AlreadyExists | ErrorCode::FailedPrecondition => {
+                StatusCode::CONFLICT
+            }
             ErrorCode::Overloaded | ErrorCode::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
             ErrorCode::Timeout => StatusCode::GATEWAY_TIMEOUT,
             ErrorCode::Internal => StatusCode::INTERNAL_SERVER_ERROR,
@@ -98,7 +103,9 @@ impl ErrorCode {
             ErrorCode::PermissionDenied => tonic::Code::PermissionDenied,
             ErrorCode::NotFound => tonic::Code::NotFound,
             ErrorCode::MethodNotAllowed => tonic::Code::Unimplemented,
-            ErrorCode::NoActiveModel => tonic::Code::FailedPrecondition,
+            ErrorCode::NoActiveModel | ErrorCode::FailedPrecondition => {
+                tonic::Code::FailedPrecondition
+            }
             ErrorCode::AlreadyExists => tonic::Code::AlreadyExists,
             ErrorCode::Overloaded => tonic::Code::ResourceExhausted,
             ErrorCode::Timeout => tonic::Code::DeadlineExceeded,
@@ -265,7 +272,7 @@ impl From<ApiError> for tonic::Status {
 mod tests {
     use super::*;
 
-    const ALL: [ErrorCode; 16] = [
+    const ALL: [ErrorCode; 17] = [
         ErrorCode::InvalidArgument,
         ErrorCode::EmptyBody,
         ErrorCode::UnsupportedMediaType,
@@ -278,6 +285,7 @@ mod tests {
         ErrorCode::MethodNotAllowed,
         ErrorCode::NoActiveModel,
         ErrorCode::AlreadyExists,
+        ErrorCode::FailedPrecondition,
         ErrorCode::Overloaded,
         ErrorCode::Timeout,
         ErrorCode::Unavailable,

@@ -12,7 +12,7 @@ use axum::extract::{DefaultBodyLimit, MatchedPath, Path, Request, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{Html, IntoResponse, Response};
-use axum::routing::{get, post};
+use axum::routing::{get, post, put};
 use axum::{Extension, Json};
 use futures::StreamExt;
 use serde::Serialize;
@@ -27,6 +27,7 @@ use crate::manage::{self, Manager};
 use crate::metrics::{self, Metrics};
 use crate::openapi;
 use crate::service::{Localization, ModelSummary, PoseService, Readiness};
+use crate::{data, jobs};
 
 /// What every handler shares.
 #[derive(Clone)]
@@ -41,6 +42,12 @@ pub struct AppState {
     pub max_body_bytes: usize,
     /// Time limit of one request (body upload included).
     pub request_timeout: Duration,
+    /// Largest upload (dataset archive, scene mesh), bytes.
+    pub max_upload_bytes: usize,
+    /// Time limit of an upload and its import.
+    pub upload_timeout: Duration,
+    /// Largest image, pixels.
+    pub max_pixels: u64,
 }
 
 /// The whole HTTP API.
@@ -70,6 +77,19 @@ pub fn router(state: AppState) -> Router {
             "/v1/environments/{env}/models/{version}/activate",
             post(activate_model),
         )
+        .route(
+            "/v1/environments/{env}/datasets",
+            post(data::import_dataset),
+        )
+        .route(
+            "/v1/environments/{env}/images",
+            post(data::add_image).get(data::list_images),
+        )
+        .route("/v1/environments/{env}/scene", put(data::put_scene))
+        .route("/v1/environments/{env}/jobs", post(jobs::start_job))
+        .route("/v1/jobs", get(jobs::list_jobs))
+        .route("/v1/jobs/{id}", get(jobs::get_job))
+        .route("/v1/jobs/{id}/cancel", post(jobs::cancel_job))
         .route_layer(middleware::from_fn_with_state(state.clone(), require_key));
     let ops = Router::new()
         .route("/healthz", get(healthz))

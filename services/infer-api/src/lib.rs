@@ -3,6 +3,9 @@
 //! - HTTP on axum ([`http::router`]): `POST /v1/environments/{env}/localize` (body `image/jpeg`
 //!   or `image/png`, `Authorization: Bearer <key>`), `/healthz`, `/readyz`, Prometheus `/metrics`,
 //!   OpenAPI 3 at `/openapi.json` and a self-contained docs page at `/docs`.
+//! - Operator endpoints: environments and model versions ([`manage`]); dataset archives, posed
+//!   images and the scene mesh ([`data`]); render, train, evaluate and retrain jobs ([`jobs`], run by
+//!   `services/render-worker` and `services/trainer-worker`).
 //! - gRPC on tonic ([`grpc::GrpcLocalizer`]): `squeezepose.v1.Localizer` (`Localize`,
 //!   `LocalizeStream`), `grpc.health.v1.Health` and reflection.
 //! - Both are thin adapters over one trait, [`service::PoseService`], implemented by
@@ -18,11 +21,14 @@
 
 pub mod auth;
 pub mod config;
+pub mod data;
 pub mod error;
 pub mod grpc;
 pub mod http;
+pub mod jobs;
 pub mod manage;
 pub mod metrics;
+pub mod multipart;
 pub mod openapi;
 pub mod registry;
 pub mod service;
@@ -131,6 +137,9 @@ impl App {
             metrics: self.metrics.clone(),
             max_body_bytes: self.config.max_body_bytes,
             request_timeout: self.config.request_timeout,
+            max_upload_bytes: self.config.max_upload_bytes,
+            upload_timeout: self.config.upload_timeout,
+            max_pixels: self.config.max_pixels,
         })
     }
 

@@ -158,8 +158,8 @@ fn fields(
 /// The operator side of the service, over the store, the blobs and the registry.
 #[derive(Debug)]
 pub struct Manager {
-    store: Store,
-    blobs: BlobStore,
+    pub(crate) store: Store,
+    pub(crate) blobs: BlobStore,
     registry: Arc<ModelRegistry>,
     auth: Arc<Authenticator>,
 }
@@ -182,7 +182,7 @@ impl Manager {
 
     /// The environment `name` when `caller` may touch it with `role`: 403 for a missing role or a
     /// key of another environment, 404 when there is no such environment.
-    async fn environment(
+    pub(crate) async fn environment(
         &self,
         caller: &Principal,
         name: &str,
@@ -204,7 +204,7 @@ impl Manager {
         Ok(env)
     }
 
-    async fn audit(
+    pub(crate) async fn audit(
         &self,
         caller: &Principal,
         action: &str,
@@ -367,7 +367,7 @@ impl Manager {
 
 /// Parses a JSON request body (`Content-Type: application/json`, at most [`MAX_JSON_BYTES`]) with
 /// a 4xx JSON error for every way it can be wrong.
-async fn json_body<T: serde::de::DeserializeOwned>(
+pub(crate) async fn json_body<T: serde::de::DeserializeOwned>(
     headers: &HeaderMap,
     body: Body,
     deadline: tokio::time::Instant,
@@ -402,7 +402,7 @@ pub(crate) fn parse_version(version: &str) -> Result<i64, ApiError> {
     })
 }
 
-fn deadline(state: &AppState) -> tokio::time::Instant {
+pub(crate) fn deadline(state: &AppState) -> tokio::time::Instant {
     tokio::time::Instant::now() + state.request_timeout
 }
 

@@ -6,8 +6,10 @@ use utoipa::Modify;
 use utoipa::OpenApi;
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 
+use crate::data::{self, ImageBody, ImportSummary, SceneBody};
 use crate::error::{ErrorBody, ErrorDetail};
 use crate::http::{self, Health};
+use crate::jobs::{self, JobBody, NewJobBody};
 use crate::manage::{self, EnvironmentBody, EnvironmentPatch, NewEnvironment};
 use crate::service::{
     GeodeticBody, Localization, ModelSummary, Orientation, PoseBody, Position, Readiness,
@@ -49,6 +51,14 @@ impl Modify for BearerAuth {
         manage::get_model,
         manage::model_onnx,
         http::activate_model,
+        data::import_dataset,
+        data::add_image,
+        data::list_images,
+        data::put_scene,
+        jobs::start_job,
+        jobs::get_job,
+        jobs::cancel_job,
+        jobs::list_jobs,
         http::healthz,
         http::readyz,
         http::metrics_text,
@@ -57,11 +67,14 @@ impl Modify for BearerAuth {
     ),
     components(schemas(
         Localization, ModelSummary, PoseBody, Position, Orientation, GeodeticBody, Readiness, Health, ErrorBody,
-        ErrorDetail, EnvironmentBody, NewEnvironment, EnvironmentPatch,
+        ErrorDetail, EnvironmentBody, NewEnvironment, EnvironmentPatch, ImportSummary, ImageBody,
+        SceneBody, NewJobBody, JobBody,
     )),
     modifiers(&BearerAuth),
     tags(
         (name = "environments", description = "Mapped environments"),
+        (name = "data", description = "Datasets, posed images and the scene mesh of an environment"),
+        (name = "jobs", description = "Render, train, evaluate and retrain jobs"),
         (name = "localize", description = "Camera pose from an image"),
         (name = "models", description = "Model versions of an environment"),
         (name = "ops", description = "Health, readiness, metrics and documentation"),

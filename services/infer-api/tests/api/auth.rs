@@ -22,7 +22,13 @@ fn the_matrix_covers_every_route_of_the_openapi_document() {
         .collect();
     let mut tested: Vec<String> = ROUTES
         .iter()
-        .map(|r| format!("{} {}", r.method, r.path.replace("/1", "/{version}")))
+        .map(|r| {
+            format!(
+                "{} {}",
+                r.method,
+                r.path.replace("/1", "/{version}").replace("{job}", "{id}")
+            )
+        })
         .collect();
     documented.sort();
     tested.sort();
@@ -149,6 +155,44 @@ const ROUTES: &[Route] = &[
         OPERATOR,
         200,
     ),
+    route(
+        "POST",
+        "/v1/environments/{env}/datasets",
+        Target::Site,
+        OPERATOR,
+        201,
+    ),
+    route(
+        "POST",
+        "/v1/environments/{env}/images",
+        Target::Site,
+        OPERATOR,
+        201,
+    ),
+    route(
+        "GET",
+        "/v1/environments/{env}/images",
+        Target::Site,
+        READER,
+        200,
+    ),
+    route(
+        "PUT",
+        "/v1/environments/{env}/scene",
+        Target::Site,
+        OPERATOR,
+        201,
+    ),
+    route(
+        "POST",
+        "/v1/environments/{env}/jobs",
+        Target::Site,
+        OPERATOR,
+        201,
+    ),
+    route("GET", "/v1/jobs", Target::Collection, READER, 200),
+    route("GET", "/v1/jobs/{job}", Target::Site, READER, 200),
+    route("POST", "/v1/jobs/{job}/cancel", Target::Site, OPERATOR, 200),
     route("GET", "/healthz", Target::None, None, 200),
     route("GET", "/readyz", Target::None, None, 200),
     route("GET", "/metrics", Target::None, None, 200),
@@ -185,19 +229,37 @@ async fn call(
     app: &TestApp,
     route: &Route,
     env: &str,
+    job: i64,
     key: Option<&str>,
     image: &[u8],
     n: usize,
 ) -> reqwest::Response {
-    let url = format!("{}{}", app.http, route.path.replace("{env}", env));
+    let url = format!(
+        "{}{}",
+        app.http,
+        route
+            .path
+            .replace("{env}", env)
+            .replace("{job}", &job.to_string())
+    );
     let mut req = match route.method {
         "GET" => app.client.get(url),
         "POST" => app.client.post(url),
+        "PUT" => app.client.put(url),
         "PATCH" => app.client.patch(url),
         "DELETE" => app.client.delete(url),
         other => unreachable!("{other}"),
     };
-    if route.path.ends_with("/localize") {
+    if route.path.ends_with("/datasets") {
+        req = req.body(crate::helpers::colmap_archive(&format!("m{n}-"), 1));
+    } else if route.path.ends_with("/images") && route.method == "POST" {
+        let (ct, body) = crate::helpers::image_form(&format!("single-{n}.jpg"), image);
+        req = req.header("content-type", ct).body(body);
+    } else if route.path.ends_with("/scene") {
+        req = req.body(crate::helpers::plane_scene_zip());
+    } else if route.path.ends_with("/jobs") && route.method == "POST" {
+        req = req.json(&serde_json::json!({"kind": "train", "params": {"epochs": 1}}));
+    } else if route.path.ends_with("/localize") {
         req = req
             .header("content-type", "image/jpeg")
             .body(image.to_vec());
@@ -217,6 +279,20 @@ async fn every_route_answers_each_kind_of_key_as_its_role_and_scope_allow(db: Db
     let site = app.create_environment("site", None).await;
     let elsewhere = app.create_environment("elsewhere", None).await;
     app.register_model(&site, &model_file(1), true).await;
+    let job = app
+        .store
+        .jobs()
+        .enqueue(
+            squeezepose_store::jobs::NewJob::new(
+                squeezepose_store::jobs::JobKind::Train,
+                serde_json::json!({}),
+            )
+            .environment(site.id),
+        )
+        .await
+        .unwrap()
+        .job
+        .id;
     let image = jpeg(64, 48, 1);
     let mut callers = vec![Caller::NoKey];
     for role in [Role::Reader, Role::Operator, Role::Admin] {
@@ -244,7 +320,16 @@ async fn every_route_answers_each_kind_of_key_as_its_role_and_scope_allow(db: Db
                 Caller::OtherEnvironment(r) => Some(app.key(r, Some(elsewhere.id)).await),
             };
             let (status, code) = expected(route, *caller);
-            let r = call(&app, route, &target.name, key.as_deref(), &image, checked).await;
+            let r = call(
+                &app,
+                route,
+                &target.name,
+                job,
+                key.as_deref(),
+                &image,
+                checked,
+            )
+            .await;
             let what = format!("{} {} as {caller:?}", route.method, route.path);
             match code {
                 None => assert_eq!(r.status().as_u16(), status, "{what}"),
@@ -252,7 +337,7 @@ async fn every_route_answers_each_kind_of_key_as_its_role_and_scope_allow(db: Db
                     assert_eq!(error_code(r).await, (status, code.to_owned()), "{what}")
                 }
             }
-            if status == 201 {
+            if status == 201 && route.path == "/v1/environments" {
                 created += 1;
             }
             if status == 204 {

@@ -466,3 +466,63 @@ pub(crate) async fn error_code(response: reqwest::Response) -> (u16, String) {
     assert!(body["error"]["message"].is_string(), "{body}");
     (status, code)
 }
+
+/// A COLMAP model of `n` posed 64×48 JPEG images named `{prefix}{i}.jpg` (beside `images/`),
+/// as a tar archive.
+pub(crate) fn colmap_archive(prefix: &str, n: usize) -> Vec<u8> {
+    let (cameras, images, files) = colmap_files(prefix, n);
+    let mut entries: Vec<(String, Vec<u8>)> = vec![
+        ("model/cameras.txt".into(), cameras.into_bytes()),
+        ("model/images.txt".into(), images.into_bytes()),
+    ];
+    entries.extend(
+        files
+            .into_iter()
+            .map(|(n, b)| (format!("model/images/{n}"), b)),
+    );
+    let refs: Vec<(&str, &[u8])> = entries
+        .iter()
+        .map(|(n, b)| (n.as_str(), b.as_slice()))
+        .collect();
+    squeezepose_render_worker::archive::tar_of(&refs)
+}
+
+/// `cameras.txt`, `images.txt` and the image files of [`colmap_archive`].
+pub(crate) fn colmap_files(prefix: &str, n: usize) -> (String, String, Vec<(String, Vec<u8>)>) {
+    let cameras = "# one camera\n1 PINHOLE 64 48 50 50 32 24\n".to_owned();
+    let mut images = "# IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME\n".to_owned();
+    let mut files = Vec::new();
+    for i in 0..n {
+        let name = format!("{prefix}{i}.jpg");
+        images.push_str(&format!(
+            "{} 1 0 0 0 {} 0.5 2 1 {name}\n\n",
+            i + 1,
+            i as f64 * 0.1
+        ));
+        files.push((name, jpeg(64, 48, i as u32)));
+    }
+    (cameras, images, files)
+}
+
+/// A `multipart/form-data` body with one image, its pose and its name: `(content type, body)`.
+pub(crate) fn image_form(name: &str, image: &[u8]) -> (String, Vec<u8>) {
+    let pose = br#"{"position":{"x":1,"y":2,"z":3},"orientation":{"w":1,"x":0,"y":0,"z":0}}"#;
+    let body = squeezepose_infer_api::multipart::build(
+        "sp-boundary-1234",
+        &[
+            ("pose", None, pose),
+            ("name", None, name.as_bytes()),
+            ("image", Some("x.jpg"), image),
+        ],
+    );
+    (
+        "multipart/form-data; boundary=sp-boundary-1234".to_owned(),
+        body,
+    )
+}
+
+/// A zip holding a unit square as an OBJ (no material).
+pub(crate) fn plane_scene_zip() -> Vec<u8> {
+    let obj = b"v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3\nf 1 3 4\n";
+    squeezepose_render_worker::archive::zip_of(&[("plane/plane.obj", obj)])
+}

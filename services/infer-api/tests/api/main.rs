@@ -2,6 +2,7 @@
 
 mod auth;
 mod bad_input;
+mod data;
 mod grpc;
 mod helpers;
 mod localize;

@@ -1,0 +1,680 @@
+//! `squeezepose-trainer-worker`: claims `train`, `evaluate` and `retrain` jobs from the store's
+//! queue (DESIGN §5, §7).
+//!
+//! - **train** ([`TrainParams`]): trains SqueezePoseNet on the environment's training split (real
+//!   images, plus its rendered views unless `rendered: false`; its validation split when it has
+//!   one, else a held-out share), evaluates the exported file on the test split, and stores a new
+//!   candidate model version with the metrics (the DESIGN §9 `eval --json` summary plus a training
+//!   summary). The version is keyed by the job id, so a re-run after a crash finds it instead of
+//!   publishing a second one.
+//! - **evaluate** ([`EvaluateParams`]): evaluates a version (given, else the one its parent train
+//!   job stored, else the active one) on the current test split and, with `compare_with_active`,
+//!   the active version on the same images; the result says whether the candidate is better.
+//! - **retrain**: the last job of the pipeline render → train → evaluate → retrain that the API
+//!   enqueues (see [`retrain_chain`]); it promotes the evaluated candidate when it is better than
+//!   the active model (lower median position error, then lower median rotation error), or when
+//!   there is no active model.
+//!
+//! CPU work (preprocessing, training, inference) runs on blocking threads; progress goes out with
+//! the heartbeats; a cancelled job stops at the next epoch.
+
+use std::ops::ControlFlow;
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+use squeezepose_geom::{ErrorSummary, Pose, PoseError};
+use squeezepose_model::{EngineOptions, ModelSpec, PoseModel, Preprocessor, ResizePolicy};
+use squeezepose_render_worker::RenderParams;
+use squeezepose_store::Store;
+use squeezepose_store::blobs::BlobStore;
+use squeezepose_store::images::{ImageFilter, Source, Split};
+use squeezepose_store::jobs::{JobKind, NewJob};
+use squeezepose_store::worker::{JobContext, JobError, Outcome, Worker, WorkerConfig};
+use squeezepose_train::{EvalReport, ImageResult, Init, Mode, Sample, TrainConfig, TrainData};
+use tokio_util::sync::CancellationToken;
+
+/// The kinds this worker claims.
+pub const KINDS: [JobKind; 3] = [JobKind::Train, JobKind::Evaluate, JobKind::Retrain];
+
+/// The PostgreSQL channel on which model activations are announced (the API's registry listens on
+/// it: `squeezepose_infer_api::registry::MODELS_CHANNEL`).
+pub const MODELS_CHANNEL: &str = "squeezepose_models";
+
+/// Training mode of a job.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TrainMode {
+    /// Train the FC heads on cached trunk features (fast).
+    Head,
+    /// Train every layer.
+    #[default]
+    Full,
+}
+
+/// The payload of a `train` job (every field optional).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainParams {
+    /// `head` or `full`.
+    pub mode: TrainMode,
+    /// Maximum epochs (1–10000).
+    pub epochs: usize,
+    /// Network input `WxH` (at least 32x32).
+    pub input: String,
+    /// Images per mini-batch.
+    pub batch_size: usize,
+    /// Base learning rate.
+    pub lr: f64,
+    /// β of the PoseNet loss.
+    pub beta: f64,
+    /// Seed of initialization, split and batch order.
+    pub seed: u64,
+    /// Early-stopping patience in epochs (0: none).
+    pub patience: usize,
+    /// Share of real training images held out for validation when there is no val split.
+    pub val_fraction: f64,
+    /// Add the environment's rendered views to the training split.
+    pub rendered: bool,
+    /// Continue from this model version of the environment instead of from scratch.
+    pub init_version: Option<i64>,
+}
+
+impl Default for TrainParams {
+    fn default() -> Self {
+        Self {
+            mode: TrainMode::Full,
+            epochs: 60,
+            input: "160x120".into(),
+            batch_size: 32,
+            lr: 1e-3,
+            beta: 500.0,
+            seed: 42,
+            patience: 20,
+            val_fraction: 0.1,
+            rendered: true,
+            init_version: None,
+        }
+    }
+}
+
+impl TrainParams {
+    /// The input size, or a message naming the field.
+    pub fn input_size(&self) -> Result<(usize, usize), String> {
+        let bad = || format!("input must be WxH, e.g. 160x120 (got {:?})", self.input);
+        let (w, h) = self.input.split_once(['x', 'X']).ok_or_else(bad)?;
+        let w: usize = w.trim().parse().map_err(|_| bad())?;
+        let h: usize = h.trim().parse().map_err(|_| bad())?;
+        ModelSpec::squeezenet11(w, h)
+            .validate()
+            .map_err(|e| format!("input: {e}"))?;
+        Ok((w, h))
+    }
+
+    /// Checks the ranges; the message names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        self.input_size()?;
+        if !(1..=10_000).contains(&self.epochs) {
+            return Err(format!("epochs must be 1–10000 (got {})", self.epochs));
+        }
+        if !(1..=4096).contains(&self.batch_size) {
+            return Err(format!(
+                "batch_size must be 1–4096 (got {})",
+                self.batch_size
+            ));
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return Err("lr must be a positive number".into());
+        }
+        if !(self.beta.is_finite() && self.beta > 0.0) {
+            return Err("beta must be a positive number".into());
+        }
+        if !(0.0..0.9).contains(&self.val_fraction) {
+            return Err("val_fraction must be in [0, 0.9)".into());
+        }
+        Ok(())
+    }
+}
+
+/// The payload of an `evaluate` job.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvaluateParams {
+    /// The version to evaluate (default: the one the parent train job stored, else the active).
+    pub version: Option<i64>,
+    /// Also evaluate the active version on the same test images and say which is better.
+    pub compare_with_active: bool,
+}
+
+/// The payload of a `retrain` job: the parameters of its render and train steps.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RetrainParams {
+    /// The render step.
+    pub render: RenderParams,
+    /// The train step.
+    pub train: TrainParams,
+}
+
+impl RetrainParams {
+    /// Checks both steps' parameters.
+    pub fn validate(&self) -> Result<(), String> {
+        self.render.validate().map_err(|e| format!("render.{e}"))?;
+        self.train.validate().map_err(|e| format!("train.{e}"))
+    }
+}
+
+/// The pipeline of a retrain: render → train → evaluate (against the active model) → retrain
+/// (promote), each the child of the one before. Enqueue it with
+/// [`squeezepose_store::jobs::Jobs::enqueue_chain`]; the last job is the one to follow. An
+/// idempotency key is suffixed per step.
+pub fn retrain_chain(
+    environment_id: i64,
+    params: &RetrainParams,
+    priority: i64,
+    idempotency_key: Option<&str>,
+) -> Vec<NewJob> {
+    let step = |kind: JobKind, payload: Value, suffix: &str| {
+        let mut job = NewJob::new(kind, payload)
+            .environment(environment_id)
+            .priority(priority);
+        if let Some(k) = idempotency_key {
+            job = job.idempotency_key(format!("{k}{suffix}"));
+        }
+        job
+    };
+    vec![
+        step(
+            JobKind::Render,
+            serde_json::to_value(&params.render).unwrap_or_default(),
+            ":render",
+        ),
+        step(
+            JobKind::Train,
+            serde_json::to_value(&params.train).unwrap_or_default(),
+            ":train",
+        ),
+        step(
+            JobKind::Evaluate,
+            json!({"compare_with_active": true}),
+            ":evaluate",
+        ),
+        step(
+            JobKind::Retrain,
+            serde_json::to_value(params).unwrap_or_default(),
+            "",
+        ),
+    ]
+}
+
+/// One stored image, fetched: name, pose, encoded bytes, rendered or not.
+struct Fetched {
+    name: String,
+    pose: Pose,
+    bytes: bytes::Bytes,
+    rendered: bool,
+}
+
+/// Shared state of a trainer worker.
+#[derive(Debug, Clone)]
+pub struct TrainerWorker {
+    store: Store,
+    blobs: BlobStore,
+}
+
+fn retryable(e: impl std::fmt::Display) -> JobError {
+    JobError::retryable(e)
+}
+
+impl TrainerWorker {
+    /// A worker over the store and blob store.
+    pub fn new(store: Store, blobs: BlobStore) -> Self {
+        Self { store, blobs }
+    }
+
+    /// Handles one claimed job of [`KINDS`].
+    pub async fn handle(&self, ctx: JobContext) -> Result<Value, JobError> {
+        match ctx.job().kind {
+            JobKind::Train => self.train(&ctx).await,
+            JobKind::Evaluate => self.evaluate(&ctx).await,
+            JobKind::Retrain => self.retrain(&ctx).await,
+            JobKind::Render => Err(JobError::permanent(
+                "render jobs belong to the render worker",
+            )),
+        }
+    }
+
+    /// One step: claims a job of [`KINDS`] and handles it.
+    pub async fn run_once(&self, worker: &mut Worker) -> squeezepose_store::Result<Outcome> {
+        let handler = |ctx: JobContext| async move { self.handle(ctx).await };
+        worker.run_once(&KINDS, &handler).await
+    }
+
+    fn environment_id(ctx: &JobContext) -> Result<i64, JobError> {
+        ctx.job()
+            .environment_id
+            .ok_or_else(|| JobError::permanent("the job has no environment"))
+    }
+
+    /// Every image of a split (optionally one source), with its bytes.
+    async fn fetch(
+        &self,
+        env: i64,
+        split: Split,
+        source: Option<Source>,
+    ) -> Result<Vec<Fetched>, JobError> {
+        let mut out = Vec::new();
+        let mut after = None;
+        loop {
+            let page = self
+                .store
+                .images()
+                .list(
+                    env,
+                    &ImageFilter {
+                        split: Some(split),
+                        source,
+                        after_id: after,
+                        limit: Some(1000),
+                    },
+                )
+                .await
+                .map_err(retryable)?;
+            let Some(last) = page.last() else { break };
+            after = Some(last.id);
+            for image in page {
+                let pose: Pose = serde_json::from_value(image.pose.clone()).map_err(|e| {
+                    JobError::permanent(format!("image {:?}: stored pose: {e}", image.name))
+                })?;
+                let bytes = self.blobs.get(&image.blob_key).await.map_err(retryable)?;
+                out.push(Fetched {
+                    name: image.name,
+                    pose,
+                    bytes,
+                    rendered: image.source == Source::Rendered,
+                });
+            }
+        }
+        Ok(out)
+    }
+
+    async fn model_bytes(&self, env: i64, version: i64) -> Result<bytes::Bytes, JobError> {
+        let row = self
+            .store
+            .models()
+            .get_version(env, version)
+            .await
+            .map_err(retryable)?
+            .ok_or_else(|| JobError::permanent(format!("model version {version} not found")))?;
+        self.blobs.get(&row.blob_key).await.map_err(retryable)
+    }
+
+    async fn train(&self, ctx: &JobContext) -> Result<Value, JobError> {
+        let job = ctx.job().clone();
+        let params: TrainParams = job.payload_as()?;
+        params.validate().map_err(JobError::Permanent)?;
+        let env_id = Self::environment_id(ctx)?;
+        if let Some(done) = self
+            .store
+            .models()
+            .get_by_job(job.id)
+            .await
+            .map_err(retryable)?
+        {
+            // A re-run after a crash between storing the model and finishing the job.
+            return Ok(
+                json!({"model_version": done.version, "model_id": done.id, "metrics": done.metrics}),
+            );
+        }
+        let env = self
+            .store
+            .environments()
+            .get(env_id)
+            .await
+            .map_err(retryable)?
+            .ok_or_else(|| JobError::permanent(format!("environment {env_id} is gone")))?;
+        ctx.set_progress(0.0, "fetching images");
+        let mut train_images = self.fetch(env_id, Split::Train, Some(Source::Real)).await?;
+        if train_images.is_empty() {
+            return Err(JobError::permanent(format!(
+                "environment {:?} has no real training images",
+                env.name
+            )));
+        }
+        if params.rendered {
+            train_images.extend(
+                self.fetch(env_id, Split::Train, Some(Source::Rendered))
+                    .await?,
+            );
+        }
+        let val_images = self.fetch(env_id, Split::Val, None).await?;
+        let test_images = self.fetch(env_id, Split::Test, None).await?;
+        let init = match params.init_version {
+            Some(v) => Some(self.model_bytes(env_id, v).await?),
+            None => None,
+        };
+        let (w, h) = params.input_size().map_err(JobError::Permanent)?;
+        let env_name = env.name.clone();
+        let ctx2 = ctx.clone();
+        let params2 = params.clone();
+        let job_id = job.id;
+        let (onnx, summary, training) = tokio::task::spawn_blocking(move || {
+            let spec = ModelSpec::squeezenet11(w, h);
+            let pre = Preprocessor::new(w as u32, h as u32, ResizePolicy::CoverCenterCrop);
+            let samples = preprocess(&train_images, &pre)?;
+            let (real, rendered): (Vec<Sample>, Vec<Sample>) =
+                samples.into_iter().partition(|s| !s.rendered);
+            let val = if val_images.is_empty() {
+                None
+            } else {
+                Some(preprocess(&val_images, &pre)?)
+            };
+            let mut data = TrainData::split(&pre, real, val, params2.val_fraction, params2.seed)
+                .map_err(JobError::permanent)?;
+            let n_rendered = rendered.len();
+            data.add_train(rendered);
+            let init = match &init {
+                Some(bytes) => {
+                    squeezepose_train::load_init(bytes, &spec).map_err(JobError::permanent)?
+                }
+                None => Init::Scratch,
+            };
+            let config = TrainConfig {
+                mode: match params2.mode {
+                    TrainMode::Head => Mode::Head,
+                    TrainMode::Full => Mode::Full,
+                },
+                epochs: params2.epochs,
+                batch_size: params2.batch_size,
+                beta: params2.beta,
+                lr: params2.lr,
+                seed: params2.seed,
+                patience: (params2.patience > 0).then_some(params2.patience),
+                checkpoint: None,
+                progress: false,
+                environment: env_name,
+                version: format!("job-{job_id}"),
+                ..TrainConfig::default()
+            };
+            let epochs = params2.epochs.max(1) as f64;
+            let mut observer = |r: &squeezepose_train::EpochRecord| {
+                ctx2.set_progress(
+                    0.05 + 0.8 * r.epoch as f64 / epochs,
+                    format!("epoch {} loss {:.4}", r.epoch, r.loss),
+                );
+                if ctx2.is_cancelled() {
+                    ControlFlow::Break(())
+                } else {
+                    ControlFlow::Continue(())
+                }
+            };
+            let outcome =
+                squeezepose_train::train_observed(&spec, &config, &data, &init, &mut observer)
+                    .map_err(JobError::permanent)?;
+            let onnx = outcome.to_onnx().map_err(JobError::permanent)?;
+            ctx2.set_progress(0.9, "evaluating on the test split");
+            let summary = if test_images.is_empty() {
+                None
+            } else {
+                Some(evaluate(&onnx, &test_images)?.summary)
+            };
+            let training = json!({
+                "epochs": outcome.history.last().map_or(0, |r| r.epoch),
+                "stop": outcome.stop,
+                "seconds": outcome.seconds,
+                "images": data.train.len(),
+                "rendered_images": n_rendered,
+                "validation_images": data.val.len(),
+                "mode": params2.mode,
+                "input": params2.input,
+                "best_val": outcome.best_val(),
+            });
+            Ok::<_, JobError>((onnx, summary, training))
+        })
+        .await
+        .map_err(|e| JobError::permanent(format!("training failed: {e}")))??;
+        if ctx.is_cancelled() {
+            return Err(JobError::retryable("cancelled"));
+        }
+        let mut metrics = match &summary {
+            Some(s) => serde_json::to_value(s).map_err(JobError::permanent)?,
+            None => json!({}),
+        };
+        metrics["test_images"] = json!(test_images_count(&summary));
+        metrics["training"] = training;
+        let blob = self.blobs.put_bytes(onnx.into()).await.map_err(retryable)?;
+        let model = self
+            .store
+            .models()
+            .create_for_job(env_id, &blob.key, &metrics, Some(job.id))
+            .await
+            .map_err(retryable)?;
+        tracing::info!(job_id = job.id, environment = %env.name, version = model.version, "trained a model version");
+        Ok(json!({"model_version": model.version, "model_id": model.id, "metrics": metrics}))
+    }
+
+    async fn evaluate(&self, ctx: &JobContext) -> Result<Value, JobError> {
+        let job = ctx.job().clone();
+        let params: EvaluateParams = job.payload_as()?;
+        let env_id = Self::environment_id(ctx)?;
+        let active = self
+            .store
+            .models()
+            .active(env_id)
+            .await
+            .map_err(retryable)?;
+        let version = match params.version {
+            Some(v) => v,
+            None => match self.parent_result(ctx).await? {
+                Some(r) if r["model_version"].is_i64() => r["model_version"].as_i64().unwrap_or(0),
+                _ => active
+                    .as_ref()
+                    .map(|m| m.version)
+                    .ok_or_else(|| JobError::permanent("no version given and no active model"))?,
+            },
+        };
+        let test = self.fetch(env_id, Split::Test, None).await?;
+        if test.is_empty() {
+            return Err(JobError::permanent(
+                "the environment has no test images to evaluate on",
+            ));
+        }
+        let candidate = self.model_bytes(env_id, version).await?;
+        let other = match (&active, params.compare_with_active) {
+            (Some(a), true) if a.version != version => {
+                Some((a.version, self.model_bytes(env_id, a.version).await?))
+            }
+            _ => None,
+        };
+        ctx.set_progress(0.1, "evaluating");
+        let test = Arc::new(test);
+        let (mine, theirs) = tokio::task::spawn_blocking(move || {
+            let mine = evaluate(&candidate, &test)?.summary;
+            let theirs = match other {
+                Some((v, bytes)) => Some((v, evaluate(&bytes, &test)?.summary)),
+                None => None,
+            };
+            Ok::<_, JobError>((mine, theirs))
+        })
+        .await
+        .map_err(|e| JobError::permanent(format!("evaluation failed: {e}")))??;
+        let better = match &theirs {
+            None => active.as_ref().is_none_or(|a| a.version != version),
+            Some((_, t)) => is_better(&mine, t),
+        };
+        Ok(json!({
+            "model_version": version,
+            "metrics": mine,
+            "active": theirs.map(|(v, m)| json!({"model_version": v, "metrics": m})),
+            "better": better,
+        }))
+    }
+
+    async fn parent_result(&self, ctx: &JobContext) -> Result<Option<Value>, JobError> {
+        let Some(parent) = ctx.job().parent_id else {
+            return Ok(None);
+        };
+        Ok(self
+            .store
+            .jobs()
+            .require(parent)
+            .await
+            .map_err(retryable)?
+            .result)
+    }
+
+    async fn retrain(&self, ctx: &JobContext) -> Result<Value, JobError> {
+        let env_id = Self::environment_id(ctx)?;
+        let evaluation = self
+            .parent_result(ctx)
+            .await?
+            .ok_or_else(|| JobError::permanent("a retrain job runs after its evaluate step"))?;
+        let version = evaluation["model_version"]
+            .as_i64()
+            .ok_or_else(|| JobError::permanent("the evaluate step named no model version"))?;
+        let better = evaluation["better"].as_bool().unwrap_or(false);
+        let previous = self
+            .store
+            .models()
+            .active(env_id)
+            .await
+            .map_err(retryable)?
+            .map(|m| m.version);
+        if better && previous != Some(version) {
+            self.store
+                .models()
+                .activate(env_id, version)
+                .await
+                .map_err(retryable)?;
+            self.announce(env_id).await;
+            tracing::info!(
+                job_id = ctx.job().id,
+                version,
+                ?previous,
+                "promoted a retrained model"
+            );
+        }
+        Ok(json!({
+            "model_version": version,
+            "promoted": better,
+            "previous_active": previous,
+            "metrics": evaluation["metrics"],
+            "active_metrics": evaluation["active"],
+        }))
+    }
+
+    /// Tells the API replicas listening on PostgreSQL that the environment's model changed (the
+    /// others poll).
+    async fn announce(&self, env_id: i64) {
+        if self.store.backend() != squeezepose_store::Backend::Postgres {
+            return;
+        }
+        let Ok(Some(env)) = self.store.environments().get(env_id).await else {
+            return;
+        };
+        let r = sqlx::query("SELECT pg_notify($1, $2)")
+            .bind(MODELS_CHANNEL)
+            .bind(&env.name)
+            .execute(self.store.pool())
+            .await;
+        if let Err(e) = r {
+            tracing::warn!(error = %e, "could not announce the activation; replicas will poll");
+        }
+    }
+}
+
+fn test_images_count(summary: &Option<ErrorSummary>) -> usize {
+    summary.as_ref().map_or(0, |s| s.count)
+}
+
+/// Whether `a` beats `b`: lower median position error, ties broken by median rotation error.
+pub fn is_better(a: &ErrorSummary, b: &ErrorSummary) -> bool {
+    let (pa, pb) = (a.position_error_m.median, b.position_error_m.median);
+    if (pa - pb).abs() > 1e-9 {
+        pa < pb
+    } else {
+        a.rotation_error_deg.median < b.rotation_error_deg.median
+    }
+}
+
+/// Preprocesses fetched images in parallel (blocking).
+fn preprocess(images: &[Fetched], pre: &Preprocessor) -> Result<Vec<Sample>, JobError> {
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let chunk = images.len().div_ceil(threads).max(1);
+    let parts: Vec<Result<Vec<Sample>, JobError>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = images
+            .chunks(chunk)
+            .map(|part| {
+                scope.spawn(move || {
+                    part.iter()
+                        .map(|f| {
+                            let image = pre.run(&f.bytes).map_err(|e| {
+                                JobError::permanent(format!("image {:?}: {e}", f.name))
+                            })?;
+                            Ok(Sample {
+                                name: f.name.clone(),
+                                image,
+                                pose: f.pose,
+                                rendered: f.rendered,
+                            })
+                        })
+                        .collect()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(JobError::permanent("preprocessing panicked")))
+            })
+            .collect()
+    });
+    let mut out = Vec::with_capacity(images.len());
+    for p in parts {
+        out.extend(p?);
+    }
+    Ok(out)
+}
+
+/// Runs the model file on every test image (blocking) and compares with the stored poses.
+fn evaluate(onnx: &[u8], test: &[Fetched]) -> Result<EvalReport, JobError> {
+    let model = PoseModel::load(onnx, &EngineOptions::default()).map_err(JobError::permanent)?;
+    let results = test
+        .iter()
+        .map(|f| {
+            let p = model
+                .predict(&f.bytes)
+                .map_err(|e| JobError::permanent(format!("image {:?}: {e}", f.name)))?;
+            let estimate = squeezepose_train::eval::pose_from(
+                p.position.map(f64::from),
+                p.orientation.map(f64::from),
+            );
+            let e = PoseError::between(&estimate, &f.pose);
+            Ok(ImageResult {
+                name: f.name.clone(),
+                truth: f.pose,
+                estimate,
+                position_error_m: e.position_m,
+                rotation_error_deg: e.rotation_deg,
+            })
+        })
+        .collect::<Result<Vec<_>, JobError>>()?;
+    Ok(EvalReport::from_results(results))
+}
+
+/// Runs a trainer worker until `shutdown` is cancelled.
+pub async fn run(
+    store: Store,
+    blobs: BlobStore,
+    config: WorkerConfig,
+    shutdown: CancellationToken,
+) {
+    let state = Arc::new(TrainerWorker::new(store.clone(), blobs));
+    let handler = move |ctx: JobContext| {
+        let state = state.clone();
+        async move { state.handle(ctx).await }
+    };
+    let mut worker = Worker::new(store, config);
+    worker.run(&KINDS, &handler, shutdown).await;
+}
