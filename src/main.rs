@@ -40,6 +40,22 @@ enum Command {
     Train(Box<cli::train::TrainArgs>),
     /// Evaluate a model file on a posed test set (summary, JSON report, plots).
     Eval(cli::eval::EvalArgs),
+    /// Serve the HTTP and gRPC API with the render and trainer workers in one process.
+    Serve(Box<cli::serve::ServeArgs>),
+    /// Create, list and revoke API keys (in the database).
+    #[command(subcommand)]
+    Keys(cli::keys::KeysCommand),
+    /// Manage environments, their datasets and scenes on a running server.
+    #[command(subcommand)]
+    Env(cli::client::EnvCommand),
+    /// Start, follow and cancel jobs on a running server.
+    #[command(subcommand)]
+    Jobs(cli::client::JobsCommand),
+    /// List, activate and download model versions on a running server.
+    #[command(subcommand)]
+    Models(cli::client::ModelsCommand),
+    /// Localize images with a running server (one JSON answer per line).
+    Localize(cli::client::LocalizeArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -54,6 +70,12 @@ fn main() -> std::process::ExitCode {
         Command::Bench(cmd) => cli::bench::run(cmd),
         Command::Train(args) => cli::train::run(*args),
         Command::Eval(args) => cli::eval::run(args),
+        Command::Serve(args) => cli::serve::run(*args),
+        Command::Keys(cmd) => cli::keys::run(cmd),
+        Command::Env(cmd) => cli::client::run_env(cmd),
+        Command::Jobs(cmd) => cli::client::run_jobs(cmd),
+        Command::Models(cmd) => cli::client::run_models(cmd),
+        Command::Localize(args) => cli::client::run_localize(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
@@ -71,4 +93,13 @@ fn init_tracing(filter: &str) {
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .init();
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn every_subcommand_has_consistent_flags() {
+        use clap::CommandFactory;
+        super::Cli::command().debug_assert();
+    }
 }

@@ -2,10 +2,13 @@
 //! calls the library crates and prints.
 
 pub(crate) mod bench;
+pub(crate) mod client;
 pub(crate) mod dataset;
 pub(crate) mod demo;
 pub(crate) mod eval;
+pub(crate) mod keys;
 pub(crate) mod model;
 pub(crate) mod predict;
 pub(crate) mod render;
+pub(crate) mod serve;
 pub(crate) mod train;

@@ -1,0 +1,465 @@
+//! Acceptance test of the service (issue 8): `squeezepose serve` on port 0 over a temporary
+//! database and blob folder, driven as a client would: create an environment, import a training
+//! and a test dataset archive and a scene, run a retrain job through the workers to completion,
+//! activate the model, and localize over HTTP and gRPC (unary and stream) with the same answers
+//! as `squeezepose predict` on the downloaded model file. On SQLite always; on PostgreSQL when
+//! `SQUEEZEPOSE_TEST_POSTGRES` names a server (skipped loudly otherwise).
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use squeezepose_proto::v1::localizer_client::LocalizerClient;
+use squeezepose_proto::v1::{LocalizeRequest, localize_stream_response};
+
+const PG_ENV: &str = "SQUEEZEPOSE_TEST_POSTGRES";
+
+fn squeezepose(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_squeezepose"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = squeezepose(args);
+    assert!(
+        out.status.success(),
+        "squeezepose {args:?} failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+/// Every file under `dir` as a tar, paths relative to `dir`'s parent (so the archive has one
+/// top-level folder).
+fn tar_dir(dir: &Path) -> Vec<u8> {
+    let base = dir.parent().unwrap();
+    let mut files = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let path = e.unwrap().path();
+            if path.is_dir() {
+                stack.push(path);
+            } else {
+                let rel = path
+                    .strip_prefix(base)
+                    .unwrap()
+                    .to_str()
+                    .unwrap()
+                    .to_owned();
+                files.push((rel, std::fs::read(&path).unwrap()));
+            }
+        }
+    }
+    files.sort();
+    let refs: Vec<(&str, &[u8])> = files
+        .iter()
+        .map(|(n, b)| (n.as_str(), b.as_slice()))
+        .collect();
+    squeezepose_render_worker::archive::tar_of(&refs)
+}
+
+/// `squeezepose serve` in a child process; stopped with SIGTERM on drop.
+struct Server {
+    child: Child,
+    http: String,
+    grpc: String,
+    admin_key: String,
+}
+
+impl Server {
+    fn start(database_url: &str, storage: &str) -> Server {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_squeezepose"))
+            .args([
+                "serve",
+                "--listen",
+                "127.0.0.1:0",
+                "--grpc-listen",
+                "127.0.0.1:0",
+                "--database-url",
+                database_url,
+                "--storage",
+                storage,
+                "--model-poll-ms",
+                "200",
+                "--infer-workers",
+                "2",
+            ])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap();
+        let stdout = child.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        let (mut http, mut grpc, mut admin_key) = (None, None, None);
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while http.is_none() || grpc.is_none() || admin_key.is_none() {
+            let line = rx
+                .recv_timeout(deadline.saturating_duration_since(Instant::now()))
+                .expect("serve printed its addresses and admin key");
+            if let Some(v) = line.strip_prefix("http: ") {
+                http = Some(v.to_owned());
+            } else if let Some(v) = line.strip_prefix("grpc: ") {
+                grpc = Some(v.to_owned());
+            } else if let Some(v) = line.strip_prefix("admin key: ") {
+                admin_key = Some(v.to_owned());
+            }
+        }
+        Server {
+            child,
+            http: http.unwrap(),
+            grpc: grpc.unwrap(),
+            admin_key: admin_key.unwrap(),
+        }
+    }
+
+    /// SIGTERM, then waits for a clean exit.
+    fn stop(mut self) {
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                assert!(status.success(), "serve exited with {status}");
+                return;
+            }
+            assert!(Instant::now() < deadline, "serve did not stop on SIGTERM");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A fresh PostgreSQL database on the server `SQUEEZEPOSE_TEST_POSTGRES` names.
+fn postgres_database(server: &str, name: &str) -> String {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        use sqlx::Connection;
+        let mut admin = sqlx::postgres::PgConnection::connect(server)
+            .await
+            .unwrap_or_else(|e| panic!("{PG_ENV}={server} is set but unreachable: {e}"));
+        sqlx::query(&format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"))
+            .execute(&mut admin)
+            .await
+            .unwrap();
+        sqlx::query(&format!("CREATE DATABASE {name}"))
+            .execute(&mut admin)
+            .await
+            .unwrap();
+    });
+    let (base, _) = server.rsplit_once('/').unwrap();
+    format!("{base}/{name}")
+}
+
+#[test]
+fn serve_retrains_through_its_workers_and_localizes_like_predict_on_sqlite() {
+    let tmp = tempfile::tempdir().unwrap();
+    let db = format!("sqlite://{}/squeezepose.db", tmp.path().display());
+    acceptance(tmp.path(), &db);
+}
+
+#[test]
+fn serve_retrains_through_its_workers_and_localizes_like_predict_on_postgres() {
+    let Ok(server) = std::env::var(PG_ENV) else {
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
+            "*** SKIP serve_e2e postgres: {PG_ENV} is not set (e.g. postgres://postgres@127.0.0.1:5432/postgres) ***"
+        );
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let name = format!("sp_serve_e2e_{}", std::process::id());
+    let db = postgres_database(&server, &name);
+    acceptance(tmp.path(), &db);
+}
+
+fn acceptance(root: &Path, database_url: &str) {
+    // A small generated environment: a textured mesh, a training and a test flight rendered from it.
+    let scene = squeezepose_demo::scene::generate(&root.join("scene"), 3, 0.25).unwrap();
+    let camera = "40,40,24,18,48,36";
+    for (name, count, seed) in [("train", "24", "1"), ("test", "6", "2")] {
+        ok(&[
+            "render",
+            "--scene",
+            p(&scene.obj),
+            "--camera",
+            camera,
+            "--sampler",
+            "volume",
+            "--count",
+            count,
+            "--seed",
+            seed,
+            "--quiet",
+            "--out",
+            p(&root.join(name)),
+        ]);
+    }
+    // Distinct image names in the two flights (the renderer names views render_NNNNNN).
+    let test_dir = root.join("test");
+    let model_txt = std::fs::read_to_string(test_dir.join("images.txt")).unwrap();
+    std::fs::write(
+        test_dir.join("images.txt"),
+        model_txt.replace("render_", "test_"),
+    )
+    .unwrap();
+    for dir in [test_dir.clone(), test_dir.join("images")] {
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            continue;
+        };
+        for e in entries {
+            let path = e.unwrap().path();
+            let name = path.file_name().unwrap().to_str().unwrap().to_owned();
+            if name.starts_with("render_") {
+                std::fs::rename(&path, dir.join(name.replace("render_", "test_"))).unwrap();
+            }
+        }
+    }
+    let scene_zip = {
+        let dir = scene.obj.parent().unwrap();
+        let files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .map(|p| {
+                (
+                    p.file_name().unwrap().to_str().unwrap().to_owned(),
+                    std::fs::read(&p).unwrap(),
+                )
+            })
+            .collect();
+        let refs: Vec<(&str, &[u8])> = files
+            .iter()
+            .map(|(n, b)| (n.as_str(), b.as_slice()))
+            .collect();
+        squeezepose_render_worker::archive::zip_of(&refs)
+    };
+    let archives = root.join("archives");
+    std::fs::create_dir_all(&archives).unwrap();
+    for name in ["train", "test"] {
+        std::fs::write(
+            archives.join(format!("{name}.tar")),
+            tar_dir(&root.join(name)),
+        )
+        .unwrap();
+    }
+    std::fs::write(archives.join("scene.zip"), &scene_zip).unwrap();
+
+    let storage = format!("file://{}/blobs", root.display());
+    let server = Server::start(database_url, &storage);
+    let admin = server.admin_key.clone();
+    let client_args = |args: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+        v.extend([
+            "--server".into(),
+            server.http.clone(),
+            "--key".into(),
+            admin.clone(),
+        ]);
+        v
+    };
+    let run = |args: &[&str]| -> serde_json::Value {
+        let args = client_args(args);
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        serde_json::from_str(&ok(&refs)).unwrap()
+    };
+
+    // The client subcommands: environment, datasets, scene.
+    let env = run(&["env", "create", "atrium", "--description", "e2e"]);
+    assert_eq!(env["name"], "atrium");
+    let train = run(&[
+        "env",
+        "import",
+        "atrium",
+        p(&archives.join("train.tar")),
+        "--format",
+        "colmap",
+        "--split",
+        "train",
+    ]);
+    assert_eq!(train["imported"], 24, "{train}");
+    let test = run(&[
+        "env",
+        "import",
+        "atrium",
+        p(&archives.join("test.tar")),
+        "--split",
+        "test",
+    ]);
+    assert_eq!(test["imported"], 6, "{test}");
+    let scene_answer = run(&["env", "scene", "atrium", p(&archives.join("scene.zip"))]);
+    assert!(
+        scene_answer["triangles"].as_i64().unwrap() > 0,
+        "{scene_answer}"
+    );
+
+    // A retrain through the workers: render → train → evaluate → promote.
+    let params = r#"{"render": {"count": 8, "max_width": 48}, "train": {"mode": "head", "epochs": 3, "input": "48x36", "batch_size": 8, "patience": 0}}"#;
+    let started = Instant::now();
+    let job = run(&[
+        "jobs", "start", "atrium", "retrain", "--params", params, "--wait",
+    ]);
+    eprintln!("retrain took {:.1} s", started.elapsed().as_secs_f64());
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["result"]["promoted"], true, "{job}");
+    let version = job["result"]["model_version"].as_i64().unwrap();
+    assert_eq!(version, 1);
+    let rendered = run(&["env", "images", "atrium", "--source", "rendered"]);
+    assert_eq!(rendered.as_array().unwrap().len(), 8);
+    let jobs = run(&["jobs", "list", "--env", "atrium", "--status", "succeeded"]);
+    assert_eq!(jobs.as_array().unwrap().len(), 4, "{jobs}");
+    let model = run(&["models", "get", "atrium", "1"]);
+    assert_eq!(model["status"], "active", "{model}");
+    assert_eq!(model["metrics"]["count"], 6, "{model}");
+    // Activate it (again: it was promoted) as an operator would after a roll-back.
+    let activated = run(&["models", "activate", "atrium", "1"]);
+    assert_eq!(activated["status"], "active");
+
+    // The same answers as `squeezepose predict` on the downloaded file.
+    let onnx = root.join("model.onnx");
+    let args = client_args(&["models", "download", "atrium", "1", "--out", p(&onnx)]);
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    ok(&refs);
+    let test_images: Vec<PathBuf> = {
+        let dir = if root.join("test").join("images").is_dir() {
+            root.join("test").join("images")
+        } else {
+            root.join("test")
+        };
+        let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| {
+                p.file_name()
+                    .unwrap()
+                    .to_str()
+                    .unwrap()
+                    .starts_with("test_")
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(test_images.len(), 6, "{test_images:?}");
+    let mut predict_args = vec!["predict".to_owned(), "--model".into(), p(&onnx).into()];
+    predict_args.extend(test_images.iter().map(|i| p(i).to_owned()));
+    let refs: Vec<&str> = predict_args.iter().map(String::as_str).collect();
+    let predicted: Vec<serde_json::Value> = ok(&refs)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(predicted.len(), test_images.len());
+
+    // A reader key of this environment, made with `keys create`.
+    let out = ok(&[
+        "keys",
+        "create",
+        "--role",
+        "reader",
+        "--environment",
+        "atrium",
+        "--database-url",
+        database_url,
+    ]);
+    let reader = out.lines().last().unwrap().trim().to_owned();
+    assert!(reader.starts_with("sp_"), "{out}");
+
+    let close = |a: &serde_json::Value, b: &serde_json::Value, what: &str| {
+        for (part, fields) in [
+            ("position", &["x", "y", "z"][..]),
+            ("orientation", &["w", "x", "y", "z"]),
+        ] {
+            for f in fields {
+                let (x, y) = (a[part][f].as_f64().unwrap(), b[part][f].as_f64().unwrap());
+                assert!((x - y).abs() < 1e-4, "{what} {part}.{f}: {x} vs {y}");
+            }
+        }
+    };
+    // HTTP, through the `localize` client subcommand.
+    let mut localize_args = vec![
+        "localize".to_owned(),
+        "atrium".into(),
+        "--server".into(),
+        server.http.clone(),
+        "--key".into(),
+        reader.clone(),
+    ];
+    localize_args.extend(test_images.iter().map(|i| p(i).to_owned()));
+    let refs: Vec<&str> = localize_args.iter().map(String::as_str).collect();
+    let http: Vec<serde_json::Value> = ok(&refs)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    for (h, want) in http.iter().zip(&predicted) {
+        assert_eq!(h["model_version"], 1, "{h}");
+        close(&h["pose"], want, "http");
+    }
+
+    // gRPC, unary and stream.
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let mut client = LocalizerClient::connect(server.grpc.clone()).await.unwrap();
+        let request = |i: usize| {
+            let mut r = tonic::Request::new(LocalizeRequest {
+                environment: "atrium".into(),
+                image: std::fs::read(&test_images[i]).unwrap(),
+                content_type: "image/jpeg".into(),
+                frame_id: i as u64,
+            });
+            r.metadata_mut()
+                .insert("authorization", format!("Bearer {reader}").parse().unwrap());
+            r
+        };
+        let as_json = |pose: &squeezepose_proto::v1::Pose| {
+            let (t, q) = (pose.position.unwrap(), pose.orientation.unwrap());
+            serde_json::json!({"position": {"x": t.x, "y": t.y, "z": t.z}, "orientation": {"w": q.w, "x": q.x, "y": q.y, "z": q.z}})
+        };
+        for (i, want) in predicted.iter().enumerate() {
+            let answer = client.localize(request(i)).await.unwrap().into_inner();
+            close(&as_json(answer.pose.as_ref().unwrap()), want, "grpc unary");
+        }
+        let frames: Vec<LocalizeRequest> =
+            (0..test_images.len()).map(|i| request(i).into_inner()).collect();
+        let mut outbound = tonic::Request::new(tokio_stream::iter(frames));
+        outbound
+            .metadata_mut()
+            .insert("authorization", format!("Bearer {reader}").parse().unwrap());
+        let mut inbound = client.localize_stream(outbound).await.unwrap().into_inner();
+        let mut n = 0;
+        while let Some(msg) = inbound.message().await.unwrap() {
+            let i = msg.frame_id as usize;
+            match msg.result.unwrap() {
+                localize_stream_response::Result::Pose(r) => {
+                    close(&as_json(r.pose.as_ref().unwrap()), &predicted[i], "grpc stream")
+                }
+                other => panic!("frame {i}: {other:?}"),
+            }
+            n += 1;
+        }
+        assert_eq!(n, test_images.len());
+    });
+    server.stop();
+}
