@@ -127,10 +127,11 @@ pub fn measure_engine(
     for s in data.train.iter().take(b) {
         buf.extend_from_slice(&s.image);
     }
+    let ws = std::cell::RefCell::new(native::Workspace::new());
     let run = |buf: &[f32]| -> Result<(), TrainError> {
         match engine {
             Engine::Native => {
-                native::forward(&net, buf, b, BnMode::Inference)?;
+                native::forward_with(&mut ws.borrow_mut(), &net, buf, b, BnMode::Inference)?;
             }
             Engine::Candle => {
                 let x = Tensor::from_slice(buf, (b, 3, height, width), &Device::Cpu)?;

@@ -1,6 +1,6 @@
-//! A native CPU forward and backward pass of the [`ModelSpec`] network, for full-mode training
-//! (the default [`crate::train::Engine::Native`]) and for inference-mode feature caching and
-//! validation.
+//! A native CPU forward and backward pass of the [`ModelSpec`](squeezepose_model::ModelSpec)
+//! network, for full-mode training (the default [`crate::train::Engine::Native`]) and for
+//! inference-mode feature caching and validation.
 //!
 //! The candle [`Net`] composes every layer from generic tensor ops and lets candle's autograd
 //! differentiate them: dozens of allocating, single-purpose passes over large activations per
@@ -9,26 +9,30 @@
 //! returning gradients by parameter name, so [`crate::optim::Adam`], checkpoints, precise BN and the
 //! ONNX export are shared by both engines.
 //!
-//! Layout: an activation is a matrix `[C, N·H·W]` (the batch folded into the columns, column
-//! `n·H·W + y·W + x`), so a 1×1 convolution is one product `W[O, C] · X[C, N·H·W]`, a k×k
+//! Layout: an activation is a row-major matrix `[C, N·H·W]` (the batch folded into the columns,
+//! column `n·H·W + y·W + x`), so a 1×1 convolution is one product `W[O, C] · X[C, N·H·W]`, a k×k
 //! convolution is im2col `[C·k·k, N·OH·OW]` and one product, a fire module writes its two expand
 //! branches into the two row ranges of one buffer, and BatchNorm statistics are per-row reductions.
-//! Convolution + BatchNorm + LeakyReLU is one pass per row that keeps what the backward pass needs
-//! (the normalized `x̂` and `1/σ`); max pooling keeps its argmax.
+//! BatchNorm + LeakyReLU is one pass per row after a one-pass mean/variance; the backward pass keeps
+//! the convolution's output `y`, the batch mean and `1/σ` (x̂ is recomputed), and max pooling keeps
+//! its argmax.
 //!
-//! Backward: `dW = dY · colsᵀ`, `dcols = Wᵀ · dY` then col2im, BatchNorm's standard backward,
-//! the LeakyReLU mask, max pooling scattered to the argmax, global pooling broadcast, the FC
-//! products and the PoseNet loss's gradient.
+//! Backward: `dW = dY · colsᵀ`, `dcols = Wᵀ · dY` then col2im, BatchNorm's standard backward in
+//! two passes per row, the LeakyReLU mask, max pooling scattered to the argmax, global pooling
+//! broadcast, the FC products and the PoseNet loss's gradient.
 //!
-//! Matrix products go through candle's CPU `matmul` (the `gemm` crate, threaded with rayon) on
-//! contiguous tensors that own or borrow these buffers without copies; the other kernels are
-//! parallel over rows with rayon. Every reduction runs sequentially inside one row (in f64), so the
-//! results do not depend on scheduling: the same inputs give bit-identical outputs for a fixed
-//! thread count.
+//! Matrix products: `ndarray`'s `general_mat_mul` (matrixmultiply, with its AVX-512/FMA kernels)
+//! into buffers of a reusable [`Workspace`] (no page faults for fresh multi-megabyte allocations
+//! every step), parallel over column blocks, row blocks or a fixed four-way split of long inner
+//! dimensions summed in a fixed order. The other kernels are parallel over rows with rayon and every
+//! reduction runs sequentially inside one row (in f64): results do not depend on scheduling, and
+//! the same inputs give bit-identical outputs.
 
 use std::collections::BTreeMap;
 
 use candle_core::{Device, Storage, Tensor, WithDType};
+use ndarray::linalg::general_mat_mul;
+use ndarray::{ArrayView2, ArrayViewMut2, Axis};
 use rayon::prelude::*;
 use squeezepose_model::{ConvLayer, FcLayer, Layer, MaxPoolLayer};
 
@@ -37,7 +41,7 @@ use crate::loss::NORM_EPSILON;
 use crate::net::{BatchStat, BnMode, Net};
 
 /// The element types the engine computes in: f32 (training) and f64 (gradient checks).
-pub trait Real: WithDType + std::ops::Neg<Output = Self> {}
+pub trait Real: WithDType + ndarray::LinalgScalar + std::ops::Neg<Output = Self> {}
 impl Real for f32 {}
 impl Real for f64 {}
 
@@ -70,8 +74,43 @@ fn tensor<T: Real>(v: Vec<T>, shape: &[usize]) -> Result<Tensor, TrainError> {
     Ok(Tensor::from_vec(v, shape, &Device::Cpu)?)
 }
 
-fn to_vec<T: Real>(t: &Tensor) -> Result<Vec<T>, TrainError> {
-    with_slice(t, |s: &[T]| s.to_vec())
+/// Reusable buffers, matched by length: a training step asks for the same sizes every time, so
+/// after the first step no large buffer is freshly allocated (and page-faulted) again.
+#[derive(Debug, Default)]
+pub struct Workspace<T> {
+    free: BTreeMap<usize, Vec<Vec<T>>>,
+}
+
+impl<T: Real> Workspace<T> {
+    /// An empty workspace.
+    pub fn new() -> Self {
+        Self {
+            free: BTreeMap::new(),
+        }
+    }
+
+    /// A buffer of `len` elements with unspecified (stale but initialized) contents: the caller
+    /// overwrites all of it.
+    fn take(&mut self, len: usize) -> Vec<T> {
+        match self.free.get_mut(&len).and_then(Vec::pop) {
+            Some(v) => v,
+            None => vec![c::<T>(0.0); len],
+        }
+    }
+
+    /// A buffer of `len` zeros.
+    fn zeroed(&mut self, len: usize) -> Vec<T> {
+        let mut v = self.take(len);
+        v.fill(c(0.0));
+        v
+    }
+
+    /// Returns a buffer for reuse.
+    fn give(&mut self, v: Vec<T>) {
+        if !v.is_empty() {
+            self.free.entry(v.len()).or_default().push(v);
+        }
+    }
 }
 
 /// Sum of `f(x)` over a slice in f64 with eight interleaved accumulators (a fixed order, so it is
@@ -93,40 +132,166 @@ fn sum_f64<T: Real>(x: &[T], f: impl Fn(T) -> f64) -> f64 {
     s
 }
 
-/// Like [`sum_f64`] over two slices of the same length.
+/// `(Σ f(x).0, Σ f(x).1)` over two slices of the same length, in f64 as [`sum_f64`].
 #[inline]
-fn sum2_f64<T: Real>(x: &[T], y: &[T], f: impl Fn(T, T) -> f64) -> f64 {
-    let mut acc = [0f64; 8];
+fn sum2_f64<T: Real>(x: &[T], y: &[T], f: impl Fn(T, T) -> (f64, f64)) -> (f64, f64) {
+    let mut a = [0f64; 8];
+    let mut b = [0f64; 8];
     let n8 = x.len() / 8 * 8;
-    for (a, b) in x[..n8].chunks_exact(8).zip(y[..n8].chunks_exact(8)) {
+    for (p, q) in x[..n8].chunks_exact(8).zip(y[..n8].chunks_exact(8)) {
         for i in 0..8 {
-            acc[i] += f(a[i], b[i]);
+            let (u, v) = f(p[i], q[i]);
+            a[i] += u;
+            b[i] += v;
         }
     }
-    let mut s = ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]));
-    for (&a, &b) in x[n8..].iter().zip(&y[n8..]) {
-        s += f(a, b);
+    let fold = |a: [f64; 8]| ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]));
+    let (mut s, mut t) = (fold(a), fold(b));
+    for (&p, &q) in x[n8..].iter().zip(&y[n8..]) {
+        let (u, v) = f(p, q);
+        s += u;
+        t += v;
     }
-    s
+    (s, t)
 }
 
-/// LeakyReLU as candle's `maximum(z, slope·z)`.
-#[inline(always)]
-fn leaky<T: Real>(z: T, slope: T) -> T {
-    let a = z * slope;
-    if z >= a { z } else { a }
+/// LeakyReLU as candle's `maximum(z, slope·z)`: `z · pos` for z > 0, `z · neg` below.
+#[derive(Clone, Copy)]
+struct Leaky<T> {
+    pos: T,
+    neg: T,
+    /// The derivative at 0, where candle's `maximum` splits the gradient evenly.
+    tie: T,
 }
 
-/// The derivative of [`leaky`]; at a tie (z = 0) candle's `maximum` splits the gradient evenly.
-#[inline(always)]
-fn leaky_grad<T: Real>(z: T, slope: T, tie: T) -> T {
-    let a = z * slope;
-    if z > a {
-        c(1.0)
-    } else if z < a {
-        slope
+impl<T: Real> Leaky<T> {
+    fn new(slope: f64) -> Self {
+        Self {
+            pos: c(slope.max(1.0)),
+            neg: c(slope.min(1.0)),
+            tie: c((1.0 + slope) / 2.0),
+        }
+    }
+
+    #[inline(always)]
+    fn apply(&self, z: T) -> T {
+        z * if z > c(0.0) { self.pos } else { self.neg }
+    }
+
+    #[inline(always)]
+    fn grad(&self, z: T) -> T {
+        let zero = c(0.0);
+        if z > zero {
+            self.pos
+        } else if z < zero {
+            self.neg
+        } else {
+            self.tie
+        }
+    }
+}
+
+/// A row-major `[rows, cols]` matrix, used transposed when `t`.
+#[derive(Clone, Copy)]
+struct Mat<'a, T> {
+    data: &'a [T],
+    rows: usize,
+    cols: usize,
+    t: bool,
+}
+
+impl<'a, T: Real> Mat<'a, T> {
+    fn new(data: &'a [T], rows: usize, cols: usize) -> Self {
+        debug_assert_eq!(data.len(), rows * cols);
+        Self {
+            data,
+            rows,
+            cols,
+            t: false,
+        }
+    }
+
+    fn t(self) -> Self {
+        Self { t: !self.t, ..self }
+    }
+
+    fn view(self) -> ArrayView2<'a, T> {
+        let v = ArrayView2::from_shape((self.rows, self.cols), self.data).expect("matrix shape");
+        if self.t { v.reversed_axes() } else { v }
+    }
+}
+
+/// Splits `v` along `axis` into pieces of `w` (the last one shorter).
+fn pieces<V>(mut v: V, len: usize, w: usize, split: impl Fn(V, usize) -> (V, V)) -> Vec<V> {
+    let mut out = Vec::new();
+    let mut left = len;
+    while left > w {
+        let (a, b) = split(v, w);
+        out.push(a);
+        v = b;
+        left -= w;
+    }
+    out.push(v);
+    out
+}
+
+/// `C = A · B + beta · C` with `C` row-major `[m, n]` in `out`, threaded with rayon: over column
+/// blocks of C for wide products, over a fixed four-way split of the inner dimension (partial
+/// products summed in a fixed order) for long thin ones, over row blocks otherwise. Every split is
+/// fixed or aligned so that each element's arithmetic is the same whatever the thread count.
+fn gemm<T: Real>(a: Mat<'_, T>, b: Mat<'_, T>, beta: T, out: &mut [T]) {
+    let (av, bv) = (a.view(), b.view());
+    let ((m, k), (k2, n)) = (av.dim(), bv.dim());
+    assert_eq!(k, k2, "inner dimensions");
+    let one: T = c(1.0);
+    let mut cv = ArrayViewMut2::from_shape((m, n), out).expect("output shape");
+    let threads = rayon::current_num_threads();
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        cv.map_inplace(|v| *v = *v * beta);
+        return;
+    }
+    if n >= 1024 && threads > 1 {
+        let w = n.div_ceil(4 * threads).max(256).div_ceil(64) * 64;
+        let bs = pieces(bv, n, w, |v, i| v.split_at(Axis(1), i));
+        let cs = pieces(cv, n, w, |v, i| v.split_at(Axis(1), i));
+        cs.into_par_iter()
+            .zip(bs)
+            .for_each(|(mut cc, bb)| general_mat_mul(one, &av, &bb, beta, &mut cc));
+    } else if k >= 4096 {
+        const PARTS: usize = 4;
+        let w = k.div_ceil(PARTS);
+        let as_ = pieces(av, k, w, |v, i| v.split_at(Axis(1), i));
+        let bs = pieces(bv, k, w, |v, i| v.split_at(Axis(0), i));
+        let partial: Vec<Vec<T>> = as_
+            .into_par_iter()
+            .zip(bs)
+            .map(|(aa, bb)| {
+                let mut p = vec![c::<T>(0.0); m * n];
+                let mut pv = ArrayViewMut2::from_shape((m, n), p.as_mut_slice()).expect("shape");
+                general_mat_mul(one, &aa, &bb, c(0.0), &mut pv);
+                p
+            })
+            .collect();
+        let zero = beta == c(0.0);
+        for (i, v) in cv.iter_mut().enumerate() {
+            let mut s = if zero { c(0.0) } else { *v * beta };
+            for p in &partial {
+                s += p[i];
+            }
+            *v = s;
+        }
+    } else if m >= 128 && threads > 1 {
+        let h = m.div_ceil(2 * threads).div_ceil(16) * 16;
+        let as_ = pieces(av, m, h, |v, i| v.split_at(Axis(0), i));
+        let cs = pieces(cv, m, h, |v, i| v.split_at(Axis(0), i));
+        cs.into_par_iter()
+            .zip(as_)
+            .for_each(|(mut cc, aa)| general_mat_mul(one, &aa, &bv, beta, &mut cc));
     } else {
-        tie
+        general_mat_mul(one, &av, &bv, beta, &mut cv);
     }
 }
 
@@ -160,12 +325,21 @@ struct ConvTape<T> {
     layer: ConvLayer,
     in_hw: (usize, usize),
     out_hw: (usize, usize),
-    /// `[C·k·k, N·OH·OW]`; the input itself for a 1×1 stride-1 convolution.
-    cols: Tensor,
-    /// Normalized pre-activation `[O, N·OH·OW]`.
-    xhat: Vec<T>,
+    /// im2col `[C·k·k, N·OH·OW]`; empty for a 1×1 stride-1 convolution (its input is the columns).
+    cols: Vec<T>,
+    /// The convolution's output without bias `[O, N·OH·OW]`.
+    y: Vec<T>,
+    /// Batch mean of `y` per output channel.
+    mean: Vec<f64>,
     /// `1 / sqrt(var + eps)` per output channel.
     inv_std: Vec<f64>,
+}
+
+impl<T> ConvTape<T> {
+    fn pointwise(&self) -> bool {
+        let l = &self.layer;
+        l.kernel == 1 && l.stride == 1 && l.pad == 0
+    }
 }
 
 enum Tape<T> {
@@ -177,7 +351,10 @@ enum Tape<T> {
     },
     Fire {
         expand: usize,
+        /// Squeeze, expand 1×1, expand 3×3.
         convs: Box<[ConvTape<T>; 3]>,
+        /// The squeeze output `[S, N·H·W]` (the expands' input).
+        squeezed: Vec<T>,
     },
     Gap {
         channels: usize,
@@ -188,23 +365,39 @@ enum Tape<T> {
 struct FcTape<T> {
     layer: FcLayer,
     /// Input `[in, N]`.
-    input: Tensor,
+    input: Vec<T>,
     /// Pre-activation `[out, N]` when LeakyReLU follows.
     z: Option<Vec<T>>,
 }
 
-/// The engine bound to a network and a batch size.
-struct Engine<'a> {
+/// The parameters of one convolution + BatchNorm, in f64.
+struct ConvParams {
+    gamma: Vec<f64>,
+    beta: Vec<f64>,
+    bias: Vec<f64>,
+}
+
+/// The engine bound to a network, a batch size and a workspace.
+struct Engine<'a, T> {
     net: &'a Net,
     n: usize,
     mode: BnMode,
     /// Keep what the backward pass needs.
     keep: bool,
+    ws: &'a mut Workspace<T>,
+    leaky: Leaky<T>,
 }
 
-impl Engine<'_> {
-    fn param(&self, name: &str) -> Result<Tensor, TrainError> {
-        Ok(self.net.var(name)?.as_tensor().detach())
+impl<'a, T: Real> Engine<'a, T> {
+    fn new(net: &'a Net, n: usize, mode: BnMode, keep: bool, ws: &'a mut Workspace<T>) -> Self {
+        Self {
+            net,
+            n,
+            mode,
+            keep,
+            ws,
+            leaky: Leaky::new(net.spec().leaky_slope as f64),
+        }
     }
 
     fn param_f64(&self, name: &str) -> Result<Vec<f64>, TrainError> {
@@ -220,15 +413,37 @@ impl Engine<'_> {
             .to_vec1::<f64>()?)
     }
 
-    fn slope(&self) -> f64 {
-        self.net.spec().leaky_slope as f64
+    fn conv_params(&self, name: &str) -> Result<ConvParams, TrainError> {
+        Ok(ConvParams {
+            gamma: self.param_f64(&format!("{name}.bn.gamma"))?,
+            beta: self.param_f64(&format!("{name}.bn.beta"))?,
+            bias: self.param_f64(&format!("{name}.bias"))?,
+        })
+    }
+
+    /// `out = W · cols + beta · out` for the weight `{name}.weight` seen as `[O, C·k·k]`
+    /// (transposed when `t`).
+    fn weight_gemm(
+        &self,
+        name: &str,
+        (o, ck): (usize, usize),
+        t: bool,
+        b: Mat<'_, T>,
+        beta: T,
+        out: &mut [T],
+    ) -> Result<(), TrainError> {
+        let w = self.net.var(&format!("{name}.weight"))?.as_tensor();
+        with_slice(w, |ws: &[T]| {
+            let a = Mat::new(ws, o, ck);
+            gemm(if t { a.t() } else { a }, b, beta, out)
+        })
     }
 
     /// Convolution + BatchNorm + LeakyReLU of `x` `[C, N·H·W]`, written into `out` `[O, N·OH·OW]`.
-    fn conv<T: Real>(
-        &self,
+    fn conv(
+        &mut self,
         layer: &ConvLayer,
-        x: &Tensor,
+        x: &[T],
         in_hw: (usize, usize),
         out: &mut [T],
         stats: &mut Vec<BatchStat>,
@@ -240,169 +455,204 @@ impl Engine<'_> {
         let ck = layer.fan_in();
         let pointwise = layer.kernel == 1 && layer.stride == 1 && layer.pad == 0;
         let cols = if pointwise {
-            x.clone()
+            Vec::new()
         } else {
-            let cols = with_slice(x, |xs: &[T]| im2col(xs, layer, self.n, in_hw))?;
-            tensor(cols, &[ck, m])?
+            let mut cols = self.ws.take(ck * m);
+            im2col(x, layer, self.n, in_hw, &mut cols);
+            cols
         };
-        let w2 = self
-            .param(&format!("{}.weight", layer.name))?
-            .reshape((o, ck))?;
-        let y = w2.matmul(&cols)?;
+        let b = Mat::new(if pointwise { x } else { &cols }, ck, m);
         let name = &layer.name;
-        let gamma = self.param_f64(&format!("{name}.bn.gamma"))?;
-        let beta = self.param_f64(&format!("{name}.bn.beta"))?;
-        let bias = self.param_f64(&format!("{name}.bias"))?;
+        let p = self.conv_params(name)?;
         let eps = self.net.spec().bn_epsilon as f64;
-        let slope: T = c(self.slope());
+        let leaky = self.leaky;
         debug_assert_eq!(out.len(), o * m);
-        let (xhat, inv_std) = match self.mode {
+        match self.mode {
             BnMode::Inference => {
+                // The product goes straight into `out`, then BatchNorm + LeakyReLU in place.
+                self.weight_gemm(name, (o, ck), false, b, c(0.0), out)?;
                 let mean = self.stat_f64(&format!("{name}.bn.mean"))?;
                 let var = self.stat_f64(&format!("{name}.bn.var"))?;
-                with_slice(&y, |ys: &[T]| {
-                    out.par_chunks_mut(m)
-                        .zip(ys.par_chunks(m))
-                        .enumerate()
-                        .for_each(|(r, (dst, src))| {
-                            let scale = gamma[r] / (var[r] + eps).sqrt();
-                            let shift = beta[r] + (bias[r] - mean[r]) * scale;
-                            let (a, b): (T, T) = (c(scale), c(shift));
-                            for (d, &v) in dst.iter_mut().zip(src) {
-                                *d = leaky(v * a + b, slope);
-                            }
-                        })
-                })?;
-                (Vec::new(), Vec::new())
+                out.par_chunks_mut(m).enumerate().for_each(|(r, row)| {
+                    let scale = p.gamma[r] / (var[r] + eps).sqrt();
+                    let shift = p.beta[r] + (p.bias[r] - mean[r]) * scale;
+                    let (a, s): (T, T) = (c(scale), c(shift));
+                    for v in row {
+                        *v = leaky.apply(*v * a + s);
+                    }
+                });
+                self.ws.give(cols);
+                Ok(ConvTape {
+                    layer: layer.clone(),
+                    in_hw,
+                    out_hw: (oh, ow),
+                    cols: Vec::new(),
+                    y: Vec::new(),
+                    mean: Vec::new(),
+                    inv_std: Vec::new(),
+                })
             }
             BnMode::Train => {
-                let mut xhat = vec![c::<T>(0.0); o * m];
-                let moments: Vec<(f64, f64)> = with_slice(&y, |ys: &[T]| {
-                    out.par_chunks_mut(m)
-                        .zip(xhat.par_chunks_mut(m))
-                        .zip(ys.par_chunks(m))
-                        .enumerate()
-                        .map(|(r, ((dst, xh), src))| {
-                            let mean = sum_f64(src, |v| v.to_f64()) / m as f64;
-                            let var = sum_f64(src, |v| (v.to_f64() - mean).powi(2)) / m as f64;
-                            let inv = 1.0 / (var + eps).sqrt();
-                            let (mean_t, inv_t): (T, T) = (c(mean), c(inv));
-                            let (g, b): (T, T) = (c(gamma[r]), c(beta[r]));
-                            for ((d, x), &v) in dst.iter_mut().zip(xh.iter_mut()).zip(src) {
-                                let xn = (v - mean_t) * inv_t;
-                                *x = xn;
-                                *d = leaky(g * xn + b, slope);
-                            }
-                            (mean, var)
-                        })
-                        .collect()
-                })?;
+                let mut y = self.ws.take(o * m);
+                self.weight_gemm(name, (o, ck), false, b, c(0.0), &mut y)?;
+                let moments: Vec<(f64, f64)> = out
+                    .par_chunks_mut(m)
+                    .zip(y.par_chunks(m))
+                    .enumerate()
+                    .map(|(r, (dst, src))| {
+                        let (s, q) = sum2_f64(src, src, |v, _| {
+                            let v = v.to_f64();
+                            (v, v * v)
+                        });
+                        let mean = s / m as f64;
+                        let var = (q / m as f64 - mean * mean).max(0.0);
+                        let inv = 1.0 / (var + eps).sqrt();
+                        // leaky(γ (y − μ)/σ + β) = leaky(a y + b).
+                        let (a, s): (T, T) =
+                            (c(p.gamma[r] * inv), c(p.beta[r] - p.gamma[r] * inv * mean));
+                        for (d, &v) in dst.iter_mut().zip(src) {
+                            *d = leaky.apply(v * a + s);
+                        }
+                        (mean, var)
+                    })
+                    .collect();
                 let unbiased = if m > 1 {
                     m as f64 / (m - 1) as f64
                 } else {
                     1.0
                 };
                 let dtype = self.net.dtype();
-                let mean: Vec<f64> = moments
+                let batch_mean: Vec<f64> = moments
                     .iter()
-                    .zip(&bias)
+                    .zip(&p.bias)
                     .map(|((mu, _), b)| mu + b)
                     .collect();
-                let var: Vec<f64> = moments.iter().map(|(_, v)| v * unbiased).collect();
+                let batch_var: Vec<f64> = moments.iter().map(|(_, v)| v * unbiased).collect();
                 stats.push(BatchStat {
                     layer: name.clone(),
-                    mean: Tensor::from_vec(mean, o, &Device::Cpu)?.to_dtype(dtype)?,
-                    var: Tensor::from_vec(var, o, &Device::Cpu)?.to_dtype(dtype)?,
+                    mean: Tensor::from_vec(batch_mean, o, &Device::Cpu)?.to_dtype(dtype)?,
+                    var: Tensor::from_vec(batch_var, o, &Device::Cpu)?.to_dtype(dtype)?,
                 });
-                let inv = moments
+                let mean = moments.iter().map(|(mu, _)| *mu).collect();
+                let inv_std = moments
                     .iter()
                     .map(|(_, v)| 1.0 / (v + eps).sqrt())
                     .collect();
-                (xhat, inv)
+                let (cols, y) = if self.keep {
+                    (cols, y)
+                } else {
+                    self.ws.give(cols);
+                    self.ws.give(y);
+                    (Vec::new(), Vec::new())
+                };
+                Ok(ConvTape {
+                    layer: layer.clone(),
+                    in_hw,
+                    out_hw: (oh, ow),
+                    cols,
+                    y,
+                    mean,
+                    inv_std,
+                })
             }
-        };
-        Ok(ConvTape {
-            layer: layer.clone(),
-            in_hw,
-            out_hw: (oh, ow),
-            cols: if self.keep {
-                cols
-            } else {
-                Tensor::zeros(0, self.net.dtype(), &Device::Cpu)?
-            },
-            xhat: if self.keep { xhat } else { Vec::new() },
-            inv_std,
-        })
+        }
     }
 
-    /// The trunk on `x` `[3, N·H·W]`: the global-average-pooled features `[C, N]` and the tape.
-    fn trunk<T: Real>(
-        &self,
-        x: Tensor,
+    /// The trunk on `x` `[3, N·H·W]`: the global-average-pooled features `[C, N]`, the tape and
+    /// the input of every layer (for the backward pass of 1×1 convolutions).
+    #[allow(clippy::type_complexity)]
+    fn trunk(
+        &mut self,
+        x: Vec<T>,
         stats: &mut Vec<BatchStat>,
-    ) -> Result<(Tensor, Vec<Tape<T>>), TrainError> {
+    ) -> Result<(Vec<T>, Vec<Tape<T>>, Vec<Vec<T>>), TrainError> {
         let spec = self.net.spec();
+        let n = self.n;
         let mut x = x;
         let mut hw = (spec.input_height, spec.input_width);
         let mut tapes = Vec::new();
+        let mut inputs = Vec::new();
         for layer in &spec.layers {
-            match layer {
+            let (next, tape) = match layer {
                 Layer::Conv(l) => {
                     let (oh, ow) = (l.output_size(hw.0), l.output_size(hw.1));
-                    let mut out = vec![c::<T>(0.0); l.out_channels * self.n * oh * ow];
+                    let mut out = self.ws.take(l.out_channels * n * oh * ow);
                     let t = self.conv(l, &x, hw, &mut out, stats)?;
-                    x = tensor(out, &[l.out_channels, self.n * oh * ow])?;
                     hw = (oh, ow);
-                    tapes.push(Tape::Conv(t));
+                    (out, Tape::Conv(t))
                 }
                 Layer::MaxPool(p) => {
-                    let channels = x.dim(0)?;
+                    let channels = x.len() / (n * hw.0 * hw.1);
                     let (oh, ow) = (p.output_size(hw.0), p.output_size(hw.1));
-                    let (y, argmax) =
-                        with_slice(&x, |xs: &[T]| max_pool(xs, channels, self.n, hw, p))?;
-                    tapes.push(Tape::Pool {
+                    let mut y = self.ws.take(channels * n * oh * ow);
+                    let mut argmax = vec![0u32; if self.keep { y.len() } else { 0 }];
+                    max_pool(&x, channels, n, hw, p, &mut y, &mut argmax);
+                    let t = Tape::Pool {
                         channels,
-                        in_len: self.n * hw.0 * hw.1,
-                        argmax: if self.keep { argmax } else { Vec::new() },
-                    });
-                    x = tensor(y, &[channels, self.n * oh * ow])?;
+                        in_len: n * hw.0 * hw.1,
+                        argmax,
+                    };
                     hw = (oh, ow);
+                    (y, t)
                 }
                 Layer::Fire(f) => {
-                    let m = self.n * hw.0 * hw.1;
+                    let m = n * hw.0 * hw.1;
                     let [sq, e1, e3] = f.convs();
-                    let mut s = vec![c::<T>(0.0); f.squeeze * m];
+                    let mut s = self.ws.take(f.squeeze * m);
                     let ts = self.conv(&sq, &x, hw, &mut s, stats)?;
-                    let s = tensor(s, &[f.squeeze, m])?;
-                    let mut out = vec![c::<T>(0.0); 2 * f.expand * m];
+                    let mut out = self.ws.take(2 * f.expand * m);
                     let (lo, hi) = out.split_at_mut(f.expand * m);
                     let t1 = self.conv(&e1, &s, hw, lo, stats)?;
                     let t3 = self.conv(&e3, &s, hw, hi, stats)?;
-                    x = tensor(out, &[2 * f.expand, m])?;
-                    tapes.push(Tape::Fire {
-                        expand: f.expand,
-                        convs: Box::new([ts, t1, t3]),
-                    });
+                    let squeezed = if self.keep {
+                        s
+                    } else {
+                        self.ws.give(s);
+                        Vec::new()
+                    };
+                    (
+                        out,
+                        Tape::Fire {
+                            expand: f.expand,
+                            convs: Box::new([ts, t1, t3]),
+                            squeezed,
+                        },
+                    )
                 }
                 Layer::GlobalAvgPool => {
-                    let channels = x.dim(0)?;
                     let plane = hw.0 * hw.1;
-                    let n = self.n;
-                    let f = with_slice(&x, |xs: &[T]| {
-                        xs.par_chunks(n * plane)
-                            .flat_map_iter(|row| {
-                                row.chunks(plane)
-                                    .map(|p| c::<T>(sum_f64(p, |v| v.to_f64()) / plane as f64))
-                            })
-                            .collect::<Vec<T>>()
-                    })?;
+                    let channels = x.len() / (n * plane);
+                    let f: Vec<T> = x
+                        .par_chunks(n * plane)
+                        .flat_map_iter(|row| {
+                            row.chunks(plane)
+                                .map(|p| c::<T>(sum_f64(p, |v| v.to_f64()) / plane as f64))
+                        })
+                        .collect();
                     tapes.push(Tape::Gap {
                         channels,
                         hw: plane,
                     });
-                    return Ok((tensor(f, &[channels, n])?, tapes));
+                    self.ws.give(x);
+                    inputs.push(Vec::new());
+                    return Ok((f, tapes, inputs));
                 }
                 Layer::Fc(_) => unreachable!("validated specs pool before any FC layer"),
+            };
+            // Backward passes read the input of 1×1 convolutions (their columns): of fire
+            // modules and pointwise conv layers.
+            let needed = match &tape {
+                Tape::Conv(t) => t.pointwise(),
+                Tape::Fire { .. } => true,
+                Tape::Pool { .. } | Tape::Gap { .. } => false,
+            };
+            tapes.push(tape);
+            let prev = std::mem::replace(&mut x, next);
+            if self.keep && needed {
+                inputs.push(prev);
+            } else {
+                self.ws.give(prev);
+                inputs.push(Vec::new());
             }
         }
         Err(TrainError::Config(
@@ -410,12 +660,18 @@ impl Engine<'_> {
         ))
     }
 
-    fn fc<T: Real>(&self, f: &FcLayer, x: &Tensor) -> Result<(Tensor, FcTape<T>), TrainError> {
-        let w = self.param(&format!("{}.weight", f.name))?;
-        let b = self.param_f64(&format!("{}.bias", f.name))?;
-        let y = w.matmul(x)?;
+    fn fc(&self, f: &FcLayer, x: Vec<T>) -> Result<(Vec<T>, FcTape<T>), TrainError> {
         let n = self.n;
-        let mut z = to_vec::<T>(&y)?;
+        let b = self.param_f64(&format!("{}.bias", f.name))?;
+        let mut z = vec![c::<T>(0.0); f.out_features * n];
+        self.weight_gemm(
+            &f.name,
+            (f.out_features, f.in_features),
+            false,
+            Mat::new(&x, f.in_features, n),
+            c(0.0),
+            &mut z,
+        )?;
         for (row, &bv) in z.chunks_mut(n).zip(&b) {
             let bv: T = c(bv);
             for v in row {
@@ -423,17 +679,16 @@ impl Engine<'_> {
             }
         }
         let (out, z) = if f.leaky_relu {
-            let slope: T = c(self.slope());
-            let a: Vec<T> = z.iter().map(|&v| leaky(v, slope)).collect();
+            let a: Vec<T> = z.iter().map(|&v| self.leaky.apply(v)).collect();
             (a, Some(z))
         } else {
             (z, None)
         };
         Ok((
-            tensor(out, &[f.out_features, n])?,
+            out,
             FcTape {
                 layer: f.clone(),
-                input: x.clone(),
+                input: x,
                 z,
             },
         ))
@@ -441,35 +696,33 @@ impl Engine<'_> {
 
     /// The layers after global pooling and the two heads, on features `[C, N]`: positions `[3, N]`,
     /// quaternions `[4, N]` and the tapes (descriptor FCs, then position, then rotation).
-    fn head<T: Real>(
-        &self,
-        features: &Tensor,
-    ) -> Result<(Vec<T>, Vec<T>, Vec<FcTape<T>>), TrainError> {
+    #[allow(clippy::type_complexity)]
+    fn head(&self, features: Vec<T>) -> Result<(Vec<T>, Vec<T>, Vec<FcTape<T>>), TrainError> {
         let spec = self.net.spec();
-        let mut x = features.clone();
+        let mut x = features;
         let mut tapes = Vec::new();
         let mut after_pool = false;
         for layer in &spec.layers {
             match layer {
                 Layer::GlobalAvgPool => after_pool = true,
                 Layer::Fc(f) if after_pool => {
-                    let (y, t) = self.fc(f, &x)?;
+                    let (y, t) = self.fc(f, x)?;
                     tapes.push(t);
                     x = y;
                 }
                 _ => {}
             }
         }
-        let (p, tp) = self.fc(&spec.position_head, &x)?;
-        let (r, tr) = self.fc(&spec.rotation_head, &x)?;
+        let (p, tp) = self.fc(&spec.position_head, x.clone())?;
+        let (r, tr) = self.fc(&spec.rotation_head, x)?;
         tapes.push(tp);
         tapes.push(tr);
-        Ok((to_vec(&p)?, to_vec(&r)?, tapes))
+        Ok((p, r, tapes))
     }
 
     /// FC backward: `dy` `[out, N]` → input gradient `[in, N]`; weight and bias gradients into
     /// `grads`.
-    fn fc_backward<T: Real>(
+    fn fc_backward(
         &self,
         t: &FcTape<T>,
         mut dy: Vec<T>,
@@ -478,28 +731,32 @@ impl Engine<'_> {
         let f = &t.layer;
         let n = self.n;
         if let Some(z) = &t.z {
-            let slope: T = c(self.slope());
-            let tie: T = c((1.0 + self.slope()) / 2.0);
             for (d, &zv) in dy.iter_mut().zip(z) {
-                *d *= leaky_grad(zv, slope, tie);
+                *d *= self.leaky.grad(zv);
             }
         }
         let db: Vec<T> = dy
             .chunks(n)
             .map(|row| c(sum_f64(row, |v| v.to_f64())))
             .collect();
-        let dz = tensor(dy, &[f.out_features, n])?;
-        let dw = dz.matmul(&t.input.t()?)?;
-        let w = self.param(&format!("{}.weight", f.name))?;
-        let dx = w.t()?.matmul(&dz)?;
-        grads.insert(format!("{}.weight", f.name), dw);
-        grads.insert(format!("{}.bias", f.name), tensor(db, &[f.out_features])?);
-        to_vec(&dx)
+        let (o, i) = (f.out_features, f.in_features);
+        let mut dw = vec![c::<T>(0.0); o * i];
+        gemm(
+            Mat::new(&dy, o, n),
+            Mat::new(&t.input, i, n).t(),
+            c(0.0),
+            &mut dw,
+        );
+        let mut dx = vec![c::<T>(0.0); i * n];
+        self.weight_gemm(&f.name, (o, i), true, Mat::new(&dy, o, n), c(0.0), &mut dx)?;
+        grads.insert(format!("{}.weight", f.name), tensor(dw, &[o, i])?);
+        grads.insert(format!("{}.bias", f.name), tensor(db, &[o])?);
+        Ok(dx)
     }
 
     /// Backward of the head tapes from the loss gradients `[3, N]`, `[4, N]`: the gradient of the
     /// features `[C, N]`.
-    fn head_backward<T: Real>(
+    fn head_backward(
         &self,
         tapes: &[FcTape<T>],
         dpos: Vec<T>,
@@ -516,97 +773,120 @@ impl Engine<'_> {
         Ok(d)
     }
 
-    /// Convolution + BatchNorm + LeakyReLU backward from `da` `[O, M]`: parameter gradients into
-    /// `grads`, and the input gradient `[C, N·H·W]` when `need_dx`.
-    fn conv_backward<T: Real>(
-        &self,
+    /// Convolution + BatchNorm + LeakyReLU backward from `da` `[O, M]` for the convolution whose
+    /// input was `x`: parameter gradients into `grads`, and the input gradient `[C, N·H·W]` added
+    /// into `dx` when given (which holds zeros or another branch's contribution).
+    fn conv_backward(
+        &mut self,
         t: &ConvTape<T>,
+        x: &[T],
         da: &[T],
-        need_dx: bool,
+        dx: Option<&mut [T]>,
         grads: &mut Grads,
-    ) -> Result<Option<Tensor>, TrainError> {
+    ) -> Result<(), TrainError> {
         let l = &t.layer;
         let name = &l.name;
         let (o, ck) = (l.out_channels, l.fan_in());
         let m = self.n * t.out_hw.0 * t.out_hw.1;
-        let gamma = self.param_f64(&format!("{name}.bn.gamma"))?;
-        let beta = self.param_f64(&format!("{name}.bn.beta"))?;
-        let slope: T = c(self.slope());
-        let tie: T = c((1.0 + self.slope()) / 2.0);
-        let mut dy = vec![c::<T>(0.0); o * m];
+        let p = self.conv_params(name)?;
+        let leaky = self.leaky;
+        let mut dy = self.ws.take(o * m);
         let sums: Vec<(f64, f64, f64)> = dy
             .par_chunks_mut(m)
-            .zip(t.xhat.par_chunks(m))
+            .zip(t.y.par_chunks(m))
             .zip(da.par_chunks(m))
             .enumerate()
-            .map(|(r, ((dyr, xh), dar))| {
-                let (g, b): (T, T) = (c(gamma[r]), c(beta[r]));
-                // dz = da · leaky'(γ x̂ + β); Σ dz and Σ dz · x̂.
-                let dz = |a: T, x: T| a * leaky_grad(g * x + b, slope, tie);
-                let s1 = sum2_f64(dar, xh, |a, x| dz(a, x).to_f64());
-                let s2 = sum2_f64(dar, xh, |a, x| (dz(a, x) * x).to_f64());
-                let k: T = c(gamma[r] * t.inv_std[r]);
-                let (mean_dz, mean_dzx): (T, T) = (c(s1 / m as f64), c(s2 / m as f64));
-                for ((d, &a), &x) in dyr.iter_mut().zip(dar).zip(xh) {
-                    *d = k * (dz(a, x) - mean_dz - x * mean_dzx);
+            .map(|(r, ((dyr, yr), dar))| {
+                let inv = t.inv_std[r];
+                // x̂ = (y − μ)/σ; z = γ x̂ + β = a y + b; dz = da · leaky'(z).
+                let (xa, xb): (T, T) = (c(inv), c(-t.mean[r] * inv));
+                let (za, zb): (T, T) = (
+                    c(p.gamma[r] * inv),
+                    c(p.beta[r] - p.gamma[r] * inv * t.mean[r]),
+                );
+                let (s1, s2) = sum2_f64(dar, yr, |a, y| {
+                    let dz = a * leaky.grad(y * za + zb);
+                    (dz.to_f64(), (dz * (y * xa + xb)).to_f64())
+                });
+                // dy = γ/σ · (dz − mean(dz) − x̂ · mean(dz · x̂)).
+                let k: T = c(p.gamma[r] * inv);
+                let (m1, m2): (T, T) = (c(s1 / m as f64), c(s2 / m as f64));
+                for ((d, &a), &y) in dyr.iter_mut().zip(dar).zip(yr) {
+                    let dz = a * leaky.grad(y * za + zb);
+                    *d = k * (dz - m1 - (y * xa + xb) * m2);
                 }
                 let s3 = sum_f64(dyr, |v| v.to_f64());
                 (s1, s2, s3)
             })
             .collect();
-        let dtype_vec = |v: Vec<f64>| -> Result<Tensor, TrainError> {
-            Ok(Tensor::from_vec(v, o, &Device::Cpu)?.to_dtype(self.net.dtype())?)
+        let dtype = self.net.dtype();
+        let channel = |v: Vec<f64>| -> Result<Tensor, TrainError> {
+            Ok(Tensor::from_vec(v, o, &Device::Cpu)?.to_dtype(dtype)?)
         };
         grads.insert(
             format!("{name}.bn.beta"),
-            dtype_vec(sums.iter().map(|s| s.0).collect())?,
+            channel(sums.iter().map(|s| s.0).collect())?,
         );
         grads.insert(
             format!("{name}.bn.gamma"),
-            dtype_vec(sums.iter().map(|s| s.1).collect())?,
+            channel(sums.iter().map(|s| s.1).collect())?,
         );
         grads.insert(
             format!("{name}.bias"),
-            dtype_vec(sums.iter().map(|s| s.2).collect())?,
+            channel(sums.iter().map(|s| s.2).collect())?,
         );
-        let dy = tensor(dy, &[o, m])?;
-        let dw = dy.matmul(&t.cols.t()?)?;
+        // dW = dY · colsᵀ, with both operands stored k-major ([M, O] and [M, C·k·k]): the layout
+        // matrixmultiply packs with vector copies (row-major [O, M] operands make it gather
+        // element by element, several times slower for these long, thin products).
+        let mut dyt = self.ws.take(o * m);
+        transpose_into(&dy, o, m, &mut dyt);
+        let mut colst = self.ws.take(ck * m);
+        transpose_into(if t.pointwise() { x } else { &t.cols }, ck, m, &mut colst);
+        let mut dw = vec![c::<T>(0.0); o * ck];
+        gemm(
+            Mat::new(&dyt, m, o).t(),
+            Mat::new(&colst, m, ck),
+            c(0.0),
+            &mut dw,
+        );
+        self.ws.give(dyt);
+        self.ws.give(colst);
         grads.insert(
             format!("{name}.weight"),
-            dw.reshape((o, l.in_channels, l.kernel, l.kernel))?,
+            tensor(dw, &[o, l.in_channels, l.kernel, l.kernel])?,
         );
-        if !need_dx {
-            return Ok(None);
+        if let Some(dx) = dx {
+            let dyv = Mat::new(&dy, o, m);
+            if t.pointwise() {
+                self.weight_gemm(name, (o, ck), true, dyv, c(1.0), dx)?;
+            } else {
+                let mut dcols = self.ws.take(ck * m);
+                self.weight_gemm(name, (o, ck), true, dyv, c(0.0), &mut dcols)?;
+                col2im(&dcols, l, self.n, t.in_hw, t.out_hw, dx);
+                self.ws.give(dcols);
+            }
         }
-        let w2 = self.param(&format!("{name}.weight"))?.reshape((o, ck))?;
-        let dcols = w2.t()?.matmul(&dy)?;
-        if l.kernel == 1 && l.stride == 1 && l.pad == 0 {
-            return Ok(Some(dcols));
-        }
-        let (h, w) = t.in_hw;
-        let len = l.in_channels * self.n * h * w;
-        let mut dx = vec![c::<T>(0.0); len];
-        with_slice(&dcols, |dc: &[T]| {
-            col2im(dc, l, self.n, t.in_hw, t.out_hw, &mut dx)
-        })?;
-        Ok(Some(tensor(dx, &[l.in_channels, self.n * h * w])?))
+        self.ws.give(dy);
+        Ok(())
     }
 
-    /// Trunk backward from the feature gradient `[C, N]`.
-    fn trunk_backward<T: Real>(
-        &self,
+    /// Trunk backward from the feature gradient `[C, N]`; `inputs[i]` is layer `i`'s input.
+    fn trunk_backward(
+        &mut self,
         tapes: &[Tape<T>],
+        inputs: &[Vec<T>],
         dfeatures: Vec<T>,
         grads: &mut Grads,
     ) -> Result<(), TrainError> {
         let n = self.n;
-        let mut d: Option<Tensor> = None;
+        let mut d: Vec<T> = Vec::new();
         for (i, tape) in tapes.iter().enumerate().rev() {
             let need_dx = i > 0;
-            d = match tape {
+            let x = &inputs[i];
+            let next = match tape {
                 Tape::Gap { channels, hw } => {
                     let inv: T = c(1.0 / *hw as f64);
-                    let mut dx = vec![c::<T>(0.0); channels * n * hw];
+                    let mut dx = self.ws.take(channels * n * hw);
                     dx.par_chunks_mut(n * hw)
                         .zip(dfeatures.par_chunks(n))
                         .for_each(|(row, df)| {
@@ -614,77 +894,129 @@ impl Engine<'_> {
                                 plane.fill(g * inv);
                             }
                         });
-                    Some(tensor(dx, &[*channels, n * hw])?)
+                    dx
                 }
                 Tape::Pool {
                     channels,
                     in_len,
                     argmax,
                 } => {
-                    let dy = d.take().expect("a gradient flows into every pool");
-                    let mut dx = vec![c::<T>(0.0); channels * in_len];
+                    let mut dx = self.ws.zeroed(channels * in_len);
                     let out_len = argmax.len() / channels;
-                    with_slice(&dy, |dys: &[T]| {
-                        dx.par_chunks_mut(*in_len)
-                            .zip(dys.par_chunks(out_len))
-                            .zip(argmax.par_chunks(out_len))
-                            .for_each(|((dxr, dyr), ar)| {
-                                for (&g, &a) in dyr.iter().zip(ar) {
-                                    dxr[a as usize] += g;
-                                }
-                            })
-                    })?;
-                    Some(tensor(dx, &[*channels, *in_len])?)
+                    dx.par_chunks_mut(*in_len)
+                        .zip(d.par_chunks(out_len))
+                        .zip(argmax.par_chunks(out_len))
+                        .for_each(|((dxr, dyr), ar)| {
+                            for (&g, &a) in dyr.iter().zip(ar) {
+                                dxr[a as usize] += g;
+                            }
+                        });
+                    dx
                 }
                 Tape::Conv(t) => {
-                    let dy = d.take().expect("a gradient flows into every conv");
-                    with_slice(&dy, |s: &[T]| self.conv_backward(t, s, need_dx, grads))??
+                    let mut dx = if need_dx {
+                        self.ws.zeroed(x.len())
+                    } else {
+                        Vec::new()
+                    };
+                    self.conv_backward(t, x, &d, need_dx.then_some(dx.as_mut_slice()), grads)?;
+                    dx
                 }
-                Tape::Fire { expand, convs } => {
-                    let dy = d.take().expect("a gradient flows into every fire");
+                Tape::Fire {
+                    expand,
+                    convs,
+                    squeezed,
+                } => {
                     let m = n * convs[1].out_hw.0 * convs[1].out_hw.1;
-                    let (ds1, ds3) = with_slice(&dy, |s: &[T]| {
-                        let (lo, hi) = s.split_at(expand * m);
-                        let a = self.conv_backward(&convs[1], lo, true, grads)?;
-                        let b = self.conv_backward(&convs[2], hi, true, grads)?;
-                        Ok::<_, TrainError>((a.expect("need_dx"), b.expect("need_dx")))
-                    })??;
-                    let ds = (ds1 + ds3)?;
-                    with_slice(&ds, |s: &[T]| {
-                        self.conv_backward(&convs[0], s, need_dx, grads)
-                    })??
+                    let (lo, hi) = d.split_at(expand * m);
+                    let mut ds = self.ws.zeroed(squeezed.len());
+                    self.conv_backward(&convs[1], squeezed, lo, Some(&mut ds), grads)?;
+                    self.conv_backward(&convs[2], squeezed, hi, Some(&mut ds), grads)?;
+                    let mut dx = if need_dx {
+                        self.ws.zeroed(x.len())
+                    } else {
+                        Vec::new()
+                    };
+                    self.conv_backward(
+                        &convs[0],
+                        x,
+                        &ds,
+                        need_dx.then_some(dx.as_mut_slice()),
+                        grads,
+                    )?;
+                    self.ws.give(ds);
+                    dx
                 }
             };
+            let done = std::mem::replace(&mut d, next);
+            self.ws.give(done);
         }
+        self.ws.give(d);
         Ok(())
+    }
+
+    /// Returns the tape's buffers to the workspace.
+    fn recycle(&mut self, tapes: Vec<Tape<T>>, inputs: Vec<Vec<T>>) {
+        for v in inputs {
+            self.ws.give(v);
+        }
+        for t in tapes {
+            match t {
+                Tape::Conv(ct) => self.recycle_conv(ct),
+                Tape::Fire {
+                    convs, squeezed, ..
+                } => {
+                    self.ws.give(squeezed);
+                    let [a, b, c] = *convs;
+                    for ct in [a, b, c] {
+                        self.recycle_conv(ct);
+                    }
+                }
+                Tape::Pool { .. } | Tape::Gap { .. } => {}
+            }
+        }
+    }
+
+    fn recycle_conv(&mut self, t: ConvTape<T>) {
+        self.ws.give(t.cols);
+        self.ws.give(t.y);
     }
 }
 
-/// im2col of `x` `[C, N·H·W]` for convolution `l`: `[C·k·k, N·OH·OW]`, rows in the weight's
-/// `(c, ky, kx)` order, zero outside the input.
-fn im2col<T: Real>(x: &[T], l: &ConvLayer, n: usize, (h, w): (usize, usize)) -> Vec<T> {
+/// The output columns `[lo, hi)` of a row whose input column `ox·s + kx − p` lies in `[0, w)`.
+fn valid_columns(w: usize, ow: usize, kx: usize, s: usize, p: usize) -> (usize, usize) {
+    let lo = p.saturating_sub(kx).div_ceil(s).min(ow);
+    let hi = if w + p > kx {
+        ((w + p - kx - 1) / s + 1).min(ow)
+    } else {
+        0
+    };
+    (lo, hi.max(lo))
+}
+
+/// im2col of `x` `[C, N·H·W]` for convolution `l` into `cols` `[C·k·k, N·OH·OW]` (every element
+/// written), rows in the weight's `(c, ky, kx)` order, zero outside the input.
+fn im2col<T: Real>(x: &[T], l: &ConvLayer, n: usize, (h, w): (usize, usize), cols: &mut [T]) {
     let (k, s, p) = (l.kernel, l.stride, l.pad);
     let (oh, ow) = (l.output_size(h), l.output_size(w));
     let m = n * oh * ow;
-    let mut cols = vec![c::<T>(0.0); l.in_channels * k * k * m];
+    debug_assert_eq!(cols.len(), l.in_channels * k * k * m);
+    let zero: T = c(0.0);
     cols.par_chunks_mut(m).enumerate().for_each(|(r, row)| {
         let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
         let plane = &x[ci * n * h * w..(ci + 1) * n * h * w];
-        // Output columns whose input column ox·s + kx − p lies inside [0, w).
-        let lo = p.saturating_sub(kx).div_ceil(s);
-        let hi = if w + p > kx {
-            ((w + p - kx - 1) / s + 1).min(ow)
-        } else {
-            0
-        };
+        let (lo, hi) = valid_columns(w, ow, kx, s, p);
         for b in 0..n {
             for oy in 0..oh {
                 let iy = oy * s + ky;
-                if iy < p || iy - p >= h || lo >= hi {
+                let dst = &mut row[(b * oh + oy) * ow..][..ow];
+                if iy < p || iy - p >= h {
+                    dst.fill(zero);
                     continue;
                 }
                 let src = &plane[(b * h + iy - p) * w..][..w];
-                let dst = &mut row[(b * oh + oy) * ow..][..ow];
+                dst[..lo].fill(zero);
+                dst[hi..].fill(zero);
                 if s == 1 {
                     let off = lo + kx - p;
                     dst[lo..hi].copy_from_slice(&src[off..off + hi - lo]);
@@ -696,7 +1028,6 @@ fn im2col<T: Real>(x: &[T], l: &ConvLayer, n: usize, (h, w): (usize, usize)) -> 
             }
         }
     });
-    cols
 }
 
 /// The adjoint of [`im2col`]: adds `dcols` `[C·k·k, N·OH·OW]` into `dx` `[C, N·H·W]`.
@@ -716,12 +1047,7 @@ fn col2im<T: Real>(
             for ky in 0..k {
                 for kx in 0..k {
                     let row = &dcols[((ci * k + ky) * k + kx) * m..][..m];
-                    let lo = p.saturating_sub(kx).div_ceil(s);
-                    let hi = if w + p > kx {
-                        ((w + p - kx - 1) / s + 1).min(ow)
-                    } else {
-                        0
-                    };
+                    let (lo, hi) = valid_columns(w, ow, kx, s, p);
                     if lo >= hi {
                         continue;
                     }
@@ -751,53 +1077,87 @@ fn col2im<T: Real>(
         });
 }
 
-/// Ceil-mode max pooling of `x` `[C, N·H·W]`: the output `[C, N·OH·OW]` and, per output, the index
-/// of its maximum within the input row (the first one on ties).
+/// Ceil-mode max pooling of `x` `[C, N·H·W]` into `y` `[C, N·OH·OW]` and, when `arg` is not
+/// empty, the index of each maximum within its input row (the first one in row-major window order
+/// on ties). Windows are visited element by element across a whole output row at a time, with
+/// selects rather than branches.
 fn max_pool<T: Real>(
     x: &[T],
     channels: usize,
     n: usize,
     (h, w): (usize, usize),
     p: &MaxPoolLayer,
-) -> (Vec<T>, Vec<u32>) {
+    y: &mut [T],
+    arg: &mut [u32],
+) {
     let (oh, ow) = (p.output_size(h), p.output_size(w));
     let (k, s) = (p.kernel, p.stride);
     let out_len = n * oh * ow;
-    let mut y = vec![c::<T>(0.0); channels * out_len];
-    let mut arg = vec![0u32; channels * out_len];
-    y.par_chunks_mut(out_len)
-        .zip(arg.par_chunks_mut(out_len))
-        .zip(x.par_chunks(n * h * w))
-        .for_each(|((yr, ar), xr)| {
-            for b in 0..n {
-                for oy in 0..oh {
-                    let (y0, y1) = (oy * s, (oy * s + k).min(h));
-                    for ox in 0..ow {
-                        let (x0, x1) = (ox * s, (ox * s + k).min(w));
-                        let mut best = b * h * w + y0 * w + x0;
-                        let mut bv = xr[best];
-                        for iy in y0..y1 {
-                            for ix in x0..x1 {
-                                let i = b * h * w + iy * w + ix;
-                                if xr[i] > bv {
-                                    bv = xr[i];
-                                    best = i;
+    debug_assert_eq!(y.len(), channels * out_len);
+    let keep = !arg.is_empty();
+    // Output columns whose window column `ox·s + dx` is inside the row.
+    let valid: Vec<usize> = (0..k)
+        .map(|dx| {
+            if w > dx {
+                (w - dx).div_ceil(s).min(ow)
+            } else {
+                0
+            }
+        })
+        .collect();
+    let pool_row = |yr: &mut [T], ar: &mut [u32], xr: &[T]| {
+        for b in 0..n {
+            for oy in 0..oh {
+                let o = (b * oh + oy) * ow;
+                let (bv, ba) = (
+                    &mut yr[o..o + ow],
+                    &mut ar[if keep { o..o + ow } else { 0..0 }],
+                );
+                let (y0, y1) = (oy * s, (oy * s + k).min(h));
+                for iy in y0..y1 {
+                    let base = (b * h + iy) * w;
+                    let src = &xr[base..base + w];
+                    for (dx, &count) in valid.iter().enumerate() {
+                        let col = src[dx..].iter().step_by(s).take(count);
+                        if iy == y0 && dx == 0 {
+                            for (ox, (d, &v)) in bv.iter_mut().zip(col).enumerate() {
+                                *d = v;
+                                if keep {
+                                    ba[ox] = (base + ox * s) as u32;
                                 }
                             }
+                        } else if keep {
+                            for (ox, ((d, a), &v)) in
+                                bv.iter_mut().zip(ba.iter_mut()).zip(col).enumerate()
+                            {
+                                let gt = v > *d;
+                                *d = if gt { v } else { *d };
+                                *a = if gt { (base + ox * s + dx) as u32 } else { *a };
+                            }
+                        } else {
+                            for (d, &v) in bv.iter_mut().zip(col) {
+                                *d = if v > *d { v } else { *d };
+                            }
                         }
-                        let o = (b * oh + oy) * ow + ox;
-                        yr[o] = bv;
-                        ar[o] = best as u32;
                     }
                 }
             }
-        });
-    (y, arg)
+        }
+    };
+    if keep {
+        y.par_chunks_mut(out_len)
+            .zip(arg.par_chunks_mut(out_len))
+            .zip(x.par_chunks(n * h * w))
+            .for_each(|((yr, ar), xr)| pool_row(yr, ar, xr));
+    } else {
+        y.par_chunks_mut(out_len)
+            .zip(x.par_chunks(n * h * w))
+            .for_each(|(yr, xr)| pool_row(yr, &mut [], xr));
+    }
 }
 
-/// `[N, C, H·W]` (batch first, as images are stored) → `[C, N·H·W]`.
-fn channel_major<T: Real>(x: &[T], n: usize, channels: usize, plane: usize) -> Vec<T> {
-    let mut out = vec![c::<T>(0.0); x.len()];
+/// `[N, C, H·W]` (batch first, as images are stored) → `[C, N·H·W]` into `out`.
+fn channel_major<T: Real>(x: &[T], n: usize, channels: usize, plane: usize, out: &mut [T]) {
     out.par_chunks_mut(n * plane)
         .enumerate()
         .for_each(|(ci, row)| {
@@ -806,7 +1166,25 @@ fn channel_major<T: Real>(x: &[T], n: usize, channels: usize, plane: usize) -> V
                     .copy_from_slice(&x[(b * channels + ci) * plane..][..plane]);
             }
         });
-    out
+}
+
+/// `src` `[r, cols]` → `dst` `[cols, r]`, in blocks of 64 destination rows (parallel).
+fn transpose_into<T: Real>(src: &[T], r: usize, cols: usize, dst: &mut [T]) {
+    const B: usize = 64;
+    debug_assert_eq!(src.len(), r * cols);
+    debug_assert_eq!(dst.len(), r * cols);
+    dst.par_chunks_mut(B * r.max(1))
+        .enumerate()
+        .for_each(|(blk, out)| {
+            let j0 = blk * B;
+            let width = out.len() / r.max(1);
+            for i in 0..r {
+                let row = &src[i * cols + j0..i * cols + j0 + width];
+                for (jj, &v) in row.iter().enumerate() {
+                    out[jj * r + i] = v;
+                }
+            }
+        });
 }
 
 /// `[R, N]` → `[N, R]`.
@@ -880,10 +1258,24 @@ fn check<T: Real>(net: &Net, images: usize, n: usize) -> Result<(), TrainError> 
     Ok(())
 }
 
-fn input_tensor<T: Real>(net: &Net, images: &[T], n: usize) -> Result<Tensor, TrainError> {
+fn check_features<T: Real>(net: &Net, features: usize, n: usize) -> Result<(), TrainError> {
+    if net.dtype() != T::DTYPE || n == 0 || features != n * net.spec().trunk_channels() {
+        return Err(TrainError::Config(format!(
+            "{features} {:?} values are not {n} feature vectors of {} for a {:?} network",
+            T::DTYPE,
+            net.spec().trunk_channels(),
+            net.dtype()
+        )));
+    }
+    Ok(())
+}
+
+fn input<T: Real>(net: &Net, images: &[T], n: usize, ws: &mut Workspace<T>) -> Vec<T> {
     let s = net.spec();
     let plane = s.input_width * s.input_height;
-    tensor(channel_major(images, n, 3, plane), &[3, n * plane])
+    let mut x = ws.take(images.len());
+    channel_major(images, n, 3, plane, &mut x);
+    x
 }
 
 /// The forward pass on `n` images `[N, 3, H, W]` (row-major) with BatchNorm in `mode`.
@@ -893,16 +1285,24 @@ pub fn forward<T: Real>(
     n: usize,
     mode: BnMode,
 ) -> Result<NativeForward<T>, TrainError> {
+    forward_with(&mut Workspace::new(), net, images, n, mode)
+}
+
+/// [`forward`] with buffers from `ws`.
+pub fn forward_with<T: Real>(
+    ws: &mut Workspace<T>,
+    net: &Net,
+    images: &[T],
+    n: usize,
+    mode: BnMode,
+) -> Result<NativeForward<T>, TrainError> {
     check::<T>(net, images.len(), n)?;
-    let e = Engine {
-        net,
-        n,
-        mode,
-        keep: false,
-    };
+    let x = input(net, images, n, ws);
+    let mut e = Engine::new(net, n, mode, false, ws);
     let mut batch_stats = Vec::new();
-    let (features, _) = e.trunk::<T>(input_tensor(net, images, n)?, &mut batch_stats)?;
-    let (p, r, _) = e.head::<T>(&features)?;
+    let (features, tapes, inputs) = e.trunk(x, &mut batch_stats)?;
+    e.recycle(tapes, inputs);
+    let (p, r, _) = e.head(features)?;
     Ok(NativeForward {
         position: transpose(&p, 3, n),
         rotation: transpose(&r, 4, n),
@@ -912,15 +1312,23 @@ pub fn forward<T: Real>(
 
 /// The trunk in inference mode on `n` images: the features `[N, C]` head-only training caches.
 pub fn trunk_features<T: Real>(net: &Net, images: &[T], n: usize) -> Result<Tensor, TrainError> {
+    trunk_features_with(&mut Workspace::new(), net, images, n)
+}
+
+/// [`trunk_features`] with buffers from `ws`.
+pub fn trunk_features_with<T: Real>(
+    ws: &mut Workspace<T>,
+    net: &Net,
+    images: &[T],
+    n: usize,
+) -> Result<Tensor, TrainError> {
     check::<T>(net, images.len(), n)?;
-    let e = Engine {
-        net,
-        n,
-        mode: BnMode::Inference,
-        keep: false,
-    };
-    let (f, _) = e.trunk::<T>(input_tensor(net, images, n)?, &mut Vec::new())?;
-    Ok(f.t()?.contiguous()?)
+    let x = input(net, images, n, ws);
+    let mut e = Engine::new(net, n, BnMode::Inference, false, ws);
+    let (f, tapes, inputs) = e.trunk(x, &mut Vec::new())?;
+    e.recycle(tapes, inputs);
+    let channels = f.len() / n;
+    tensor(transpose(&f, channels, n), &[n, channels])
 }
 
 /// The head layers on cached features `[N, C]` (row-major): positions `[N, 3]`, quaternions
@@ -930,15 +1338,11 @@ pub fn head_forward<T: Real>(
     features: &[T],
     n: usize,
 ) -> Result<(Vec<T>, Vec<T>), TrainError> {
-    let e = Engine {
-        net,
-        n,
-        mode: BnMode::Inference,
-        keep: false,
-    };
-    let channels = features.len() / n.max(1);
-    let f = tensor(transpose(features, n, channels), &[channels, n])?;
-    let (p, r, _) = e.head::<T>(&f)?;
+    check_features::<T>(net, features.len(), n)?;
+    let mut ws = Workspace::new();
+    let e = Engine::new(net, n, BnMode::Inference, false, &mut ws);
+    let channels = features.len() / n;
+    let (p, r, _) = e.head(transpose(features, n, channels))?;
     Ok((transpose(&p, 3, n), transpose(&r, 4, n)))
 }
 
@@ -953,21 +1357,43 @@ pub fn train_step<T: Real>(
     rotation_gt: &[T],
     beta: f64,
 ) -> Result<NativeStep, TrainError> {
-    check::<T>(net, images.len(), n)?;
-    let e = Engine {
+    train_step_with(
+        &mut Workspace::new(),
         net,
+        images,
         n,
-        mode: BnMode::Train,
-        keep: true,
-    };
+        position_gt,
+        rotation_gt,
+        beta,
+    )
+}
+
+/// [`train_step`] with buffers from `ws` (keep one workspace for a whole run).
+pub fn train_step_with<T: Real>(
+    ws: &mut Workspace<T>,
+    net: &Net,
+    images: &[T],
+    n: usize,
+    position_gt: &[T],
+    rotation_gt: &[T],
+    beta: f64,
+) -> Result<NativeStep, TrainError> {
+    check::<T>(net, images.len(), n)?;
+    if position_gt.len() != 3 * n || rotation_gt.len() != 4 * n {
+        return Err(TrainError::Config(format!(
+            "labels for {n} images must be [{n}, 3] and [{n}, 4]"
+        )));
+    }
+    let x = input(net, images, n, ws);
+    let mut e = Engine::new(net, n, BnMode::Train, true, ws);
     let mut batch_stats = Vec::new();
-    let (features, trunk) = e.trunk::<T>(input_tensor(net, images, n)?, &mut batch_stats)?;
-    let (p, r, heads) = e.head::<T>(&features)?;
+    let (features, tapes, inputs) = e.trunk(x, &mut batch_stats)?;
+    let (p, r, heads) = e.head(features)?;
     let (loss, dp, dr) = posenet_loss_grad(&p, &r, position_gt, rotation_gt, n, beta);
     let mut grads = Grads::new();
     let df = e.head_backward(&heads, dp, dr, &mut grads)?;
-    drop(heads);
-    e.trunk_backward(&trunk, df, &mut grads)?;
+    e.trunk_backward(&tapes, &inputs, df, &mut grads)?;
+    e.recycle(tapes, inputs);
     Ok(NativeStep {
         loss,
         grads,
@@ -985,15 +1411,11 @@ pub fn head_step<T: Real>(
     rotation_gt: &[T],
     beta: f64,
 ) -> Result<NativeStep, TrainError> {
-    let e = Engine {
-        net,
-        n,
-        mode: BnMode::Inference,
-        keep: true,
-    };
-    let channels = features.len() / n.max(1);
-    let f = tensor(transpose(features, n, channels), &[channels, n])?;
-    let (p, r, heads) = e.head::<T>(&f)?;
+    check_features::<T>(net, features.len(), n)?;
+    let mut ws = Workspace::new();
+    let e = Engine::new(net, n, BnMode::Inference, true, &mut ws);
+    let channels = features.len() / n;
+    let (p, r, heads) = e.head(transpose(features, n, channels))?;
     let (loss, dp, dr) = posenet_loss_grad(&p, &r, position_gt, rotation_gt, n, beta);
     let mut grads = Grads::new();
     e.head_backward(&heads, dp, dr, &mut grads)?;
@@ -1056,14 +1478,18 @@ mod tests {
             (2, 3, 2, 1, 6, 7),
             (1, 1, 1, 0, 3, 4),
             (2, 3, 1, 0, 4, 4),
+            (1, 3, 1, 2, 2, 3),
         ] {
             let l = layer(ch, k, s, p);
             let n = 2;
             let x: Vec<f64> = (0..ch * n * h * w)
                 .map(|i| ((i * 37) % 19) as f64 - 9.0)
                 .collect();
-            let cols = im2col(&x, &l, n, (h, w));
-            assert_eq!(cols, reference_im2col(&x, &l, n, h, w), "{ch} {k} {s} {p}");
+            let reference = reference_im2col(&x, &l, n, h, w);
+            // A stale buffer: every element must be written.
+            let mut cols = vec![f64::NAN; reference.len()];
+            im2col(&x, &l, n, (h, w), &mut cols);
+            assert_eq!(cols, reference, "{ch} {k} {s} {p}");
             // <im2col(x), g> = <x, col2im(g)> for a random g.
             let g: Vec<f64> = (0..cols.len())
                 .map(|i| ((i * 11) % 13) as f64 - 6.0)
@@ -1088,9 +1514,14 @@ mod tests {
         let x: Vec<f32> = (0..2 * n * h * w)
             .map(|i| ((i * 7919) % 101) as f32)
             .collect();
-        let (y, arg) = max_pool(&x, 2, n, (h, w), &p);
         let (oh, ow) = (p.output_size(h), p.output_size(w));
         assert_eq!((oh, ow), (3, 4));
+        let mut y = vec![f32::NAN; 2 * n * oh * ow];
+        let mut arg = vec![u32::MAX; y.len()];
+        max_pool(&x, 2, n, (h, w), &p, &mut y, &mut arg);
+        let mut y2 = vec![f32::NAN; y.len()];
+        max_pool(&x, 2, n, (h, w), &p, &mut y2, &mut []);
+        assert_eq!(y, y2);
         for ci in 0..2 {
             for b in 0..n {
                 for oy in 0..oh {
@@ -1104,6 +1535,63 @@ mod tests {
                         let o = ci * n * oh * ow + (b * oh + oy) * ow + ox;
                         assert_eq!(y[o], m);
                         assert_eq!(x[ci * n * h * w + arg[o] as usize], m);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn transpose_into_transposes() {
+        for (r, cols) in [(3, 200), (64, 65), (1, 7), (130, 3)] {
+            let src: Vec<f32> = (0..r * cols).map(|i| i as f32).collect();
+            let mut dst = vec![f32::NAN; r * cols];
+            transpose_into(&src, r, cols, &mut dst);
+            for i in 0..r {
+                for j in 0..cols {
+                    assert_eq!(dst[j * r + i], src[i * cols + j]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_threaded_products_match_a_direct_product() {
+        // Shapes that take each path of `gemm`: column blocks, the split inner dimension, row
+        // blocks and a single call; with transposed operands and beta = 0 and 1.
+        for (m, k, n, ta, tb) in [
+            (5, 7, 3000, false, false),
+            (6, 9000, 5, false, true),
+            (300, 20, 40, true, false),
+            (4, 5, 6, true, true),
+        ] {
+            let a: Vec<f64> = (0..m * k).map(|i| ((i * 13) % 17) as f64 - 8.0).collect();
+            let b: Vec<f64> = (0..k * n).map(|i| ((i * 7) % 11) as f64 - 5.0).collect();
+            let am = if ta {
+                Mat::new(&a, k, m).t()
+            } else {
+                Mat::new(&a, m, k)
+            };
+            let bm = if tb {
+                Mat::new(&b, n, k).t()
+            } else {
+                Mat::new(&b, k, n)
+            };
+            let at = |i: usize, j: usize| if ta { a[j * m + i] } else { a[i * k + j] };
+            let bt = |i: usize, j: usize| if tb { b[j * k + i] } else { b[i * n + j] };
+            for beta in [0.0, 1.0] {
+                let init: Vec<f64> = (0..m * n).map(|i| (i % 5) as f64).collect();
+                let mut out = if beta == 0.0 {
+                    vec![f64::NAN; m * n]
+                } else {
+                    init.clone()
+                };
+                gemm(am, bm, beta, &mut out);
+                for i in 0..m {
+                    for j in 0..n {
+                        let direct: f64 = (0..k).map(|l| at(i, l) * bt(l, j)).sum::<f64>()
+                            + beta * init[i * n + j];
+                        assert_eq!(out[i * n + j], direct, "{m}x{k}x{n} ({i}, {j})");
                     }
                 }
             }

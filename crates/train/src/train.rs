@@ -475,6 +475,8 @@ pub fn train_observed(
     );
     let mut stop = StopReason::Completed;
     let mut lr = config.lr;
+    // The native engine's buffers, reused by every step.
+    let mut workspace = native::Workspace::<f32>::new();
     for epoch in start_epoch..=config.epochs {
         if let Some((best_epoch, _, _)) = &best {
             if config.patience.is_some_and(|p| epoch - 1 - best_epoch >= p) {
@@ -511,7 +513,15 @@ pub fn train_observed(
                     }
                     None => {
                         let x = batch_buffer(data, idx, epoch, b + 1, config.seed);
-                        native::train_step(&net, &x, idx.len(), &pg, &rg, loss_beta)?
+                        native::train_step_with(
+                            &mut workspace,
+                            &net,
+                            &x,
+                            idx.len(),
+                            &pg,
+                            &rg,
+                            loss_beta,
+                        )?
                     }
                 };
                 (
@@ -759,9 +769,11 @@ fn features(
 ) -> Result<Tensor, TrainError> {
     let (w, h) = (net.spec().input_width, net.spec().input_height);
     let mut parts = Vec::new();
+    let mut ws = native::Workspace::new();
     for c in samples.chunks(chunk.max(1)) {
         parts.push(if native {
-            native::trunk_features(net, &images_buffer(c), c.len())?.to_device(net.device())?
+            native::trunk_features_with(&mut ws, net, &images_buffer(c), c.len())?
+                .to_device(net.device())?
         } else {
             net.trunk_features(&images_tensor(c, net.device(), w, h)?)?
         });
@@ -781,6 +793,7 @@ pub(crate) fn predict_world(
 ) -> Result<Vec<([f64; 3], [f64; 4])>, TrainError> {
     let (w, h) = (net.spec().input_width, net.spec().input_height);
     let mut out = Vec::with_capacity(samples.len());
+    let mut ws = native::Workspace::new();
     for (k, c) in samples.chunks(chunk.max(1)).enumerate() {
         let (p, r) = match cached {
             Some(f) if native => {
@@ -796,7 +809,13 @@ pub(crate) fn predict_world(
             }
             Some(f) => net.head(&f.narrow(0, k * chunk, c.len())?)?,
             None if native => {
-                let fw = native::forward(net, &images_buffer(c), c.len(), BnMode::Inference)?;
+                let fw = native::forward_with(
+                    &mut ws,
+                    net,
+                    &images_buffer(c),
+                    c.len(),
+                    BnMode::Inference,
+                )?;
                 (
                     Tensor::from_vec(fw.position, (c.len(), 3), &Device::Cpu)?,
                     Tensor::from_vec(fw.rotation, (c.len(), 4), &Device::Cpu)?,
@@ -865,13 +884,21 @@ fn precise_bn(
     native: bool,
 ) -> Result<(), TrainError> {
     let mut sums: Vec<BatchStat> = Vec::new();
+    let mut ws = native::Workspace::new();
     let mut count = 0usize;
     for chunk in data.train.chunks(batch_size.max(2)) {
         if chunk.len() < 2 {
             continue;
         }
         let batch_stats = if native {
-            native::forward(net, &images_buffer(chunk), chunk.len(), BnMode::Train)?.batch_stats
+            native::forward_with(
+                &mut ws,
+                net,
+                &images_buffer(chunk),
+                chunk.len(),
+                BnMode::Train,
+            )?
+            .batch_stats
         } else {
             let x = images_tensor(chunk, dev, data.width, data.height)?;
             net.forward(&x, BnMode::Train)?.batch_stats
