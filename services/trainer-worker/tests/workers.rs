@@ -1,0 +1,285 @@
+//! The render and trainer workers stepped with `run_once` over a real SQLite store and blob
+//! folder: effects keyed by the job id (a re-run publishes nothing twice), permanent failures for
+//! jobs that can never succeed, and promotion only of a better model.
+
+use bytes::Bytes;
+use serde_json::json;
+use squeezepose_model::{ModelMeta, ModelSpec, Weights, write_onnx};
+use squeezepose_render_worker::RenderWorker;
+use squeezepose_store::Store;
+use squeezepose_store::blobs::BlobStore;
+use squeezepose_store::environments::{Environment, EnvironmentFields};
+use squeezepose_store::images::{NewImage, Source, Split};
+use squeezepose_store::jobs::{JobKind, JobStatus, NewJob};
+use squeezepose_store::scenes::SceneFormat;
+use squeezepose_store::worker::{Outcome, Worker, WorkerConfig};
+use squeezepose_trainer_worker::{RetrainParams, TrainerWorker, retrain_chain};
+
+struct Fixture {
+    store: Store,
+    blobs: BlobStore,
+    env: Environment,
+    _dir: tempfile::TempDir,
+}
+
+fn jpeg(width: u16, height: u16, seed: u32) -> Vec<u8> {
+    let mut rgb = Vec::new();
+    for y in 0..u32::from(height) {
+        for x in 0..u32::from(width) {
+            rgb.extend_from_slice(&[(x * 4 + seed) as u8, (y * 5) as u8, ((x + y) * seed) as u8]);
+        }
+    }
+    let mut out = Vec::new();
+    jpeg_encoder::Encoder::new(&mut out, 90)
+        .encode(&rgb, width, height, jpeg_encoder::ColorType::Rgb)
+        .unwrap();
+    out
+}
+
+/// An environment with a camera, 12 training and 4 test images (patterns along a line) and a
+/// plane scene.
+async fn fixture() -> Fixture {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::connect(&format!("sqlite://{}/db.sqlite", dir.path().display()))
+        .await
+        .unwrap();
+    let blobs = BlobStore::open(&format!("file://{}/blobs", dir.path().display())).unwrap();
+    let camera = json!({"width": 48, "height": 36, "model": "PINHOLE", "fx": 40.0, "fy": 40.0, "cx": 24.0, "cy": 18.0});
+    let env = store
+        .environments()
+        .create(
+            "site",
+            EnvironmentFields {
+                camera: Some(camera),
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap();
+    for i in 0..16u32 {
+        let split = if i < 12 { Split::Train } else { Split::Test };
+        let blob = blobs.put_bytes(Bytes::from(jpeg(48, 36, i))).await.unwrap();
+        store
+            .images()
+            .create(&NewImage {
+                environment_id: env.id,
+                name: format!("img{i}.jpg"),
+                split,
+                source: Source::Real,
+                pose: json!({"position": {"x": f64::from(i) * 0.2, "y": -3.0, "z": 1.0}, "orientation": {"w": 0.7071067811865476, "x": -0.7071067811865476, "y": 0.0, "z": 0.0}}),
+                camera: None,
+                blob_key: blob.key,
+                produced_by_job: None,
+            })
+            .await
+            .unwrap();
+    }
+    let obj = b"v -5 0 -5\nv 5 0 -5\nv 5 0 5\nv -5 0 5\nf 1 2 3\nf 1 3 4\n";
+    let zip = squeezepose_render_worker::archive::zip_of(&[("plane.obj", obj)]);
+    let blob = blobs.put_bytes(Bytes::from(zip)).await.unwrap();
+    store
+        .scenes()
+        .create(env.id, &blob.key, SceneFormat::Zip)
+        .await
+        .unwrap();
+    Fixture {
+        store,
+        blobs,
+        env,
+        _dir: dir,
+    }
+}
+
+/// Runs both workers until the queue has nothing runnable for them.
+async fn drain(f: &Fixture) -> Vec<(i64, JobStatus)> {
+    let render = RenderWorker::new(f.store.clone(), f.blobs.clone());
+    let trainer = TrainerWorker::new(f.store.clone(), f.blobs.clone());
+    let mut rw = Worker::new(f.store.clone(), WorkerConfig::new("render-test"));
+    let mut tw = Worker::new(f.store.clone(), WorkerConfig::new("trainer-test"));
+    let mut done = Vec::new();
+    loop {
+        let a = render.run_once(&mut rw).await.unwrap();
+        let b = trainer.run_once(&mut tw).await.unwrap();
+        for o in [a, b] {
+            if let Outcome::Completed { job_id, status } = o {
+                done.push((job_id, status));
+            }
+        }
+        if a == Outcome::Empty && b == Outcome::Empty {
+            return done;
+        }
+    }
+}
+
+/// Puts a finished job back in the queue, as if its worker had died after its effects and
+/// before recording the result.
+async fn requeue(store: &Store, id: i64) {
+    sqlx::query(
+        "UPDATE jobs SET status = 'queued', result = NULL, finished_at = NULL, lease_owner = NULL, \
+         lease_expires_at = NULL WHERE id = $1",
+    )
+    .bind(id)
+    .execute(store.pool())
+    .await
+    .unwrap();
+}
+
+fn small_retrain() -> RetrainParams {
+    serde_json::from_value(json!({
+        "render": {"count": 4, "max_width": 48},
+        "train": {"mode": "head", "epochs": 2, "input": "48x36", "batch_size": 8, "patience": 0},
+    }))
+    .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_retrain_renders_trains_evaluates_and_promotes_and_a_rerun_publishes_nothing_twice() {
+    let f = fixture().await;
+    let chain = retrain_chain(f.env.id, &small_retrain(), 0, None);
+    let jobs = f.store.jobs().enqueue_chain(chain).await.unwrap();
+    let ids: Vec<i64> = jobs.iter().map(|e| e.job.id).collect();
+    let done = drain(&f).await;
+    assert_eq!(
+        done,
+        ids.iter()
+            .map(|&i| (i, JobStatus::Succeeded))
+            .collect::<Vec<_>>()
+    );
+    let retrain = f.store.jobs().require(ids[3]).await.unwrap();
+    let result = retrain.result.unwrap();
+    assert_eq!(result["promoted"], true, "{result}");
+    let active = f.store.models().active(f.env.id).await.unwrap().unwrap();
+    assert_eq!(active.version, 1);
+    assert_eq!(active.trained_by_job, Some(ids[1]));
+    assert_eq!(active.metrics["count"], 4, "{}", active.metrics);
+    assert_eq!(active.metrics["training"]["rendered_images"], 4);
+    let rendered = |store: Store| async move {
+        store
+            .images()
+            .list(
+                f.env.id,
+                &squeezepose_store::images::ImageFilter {
+                    source: Some(Source::Rendered),
+                    ..Default::default()
+                },
+            )
+            .await
+            .unwrap()
+    };
+    let views = rendered(f.store.clone()).await;
+    assert_eq!(views.len(), 4);
+    assert!(views.iter().all(|v| v.produced_by_job == Some(ids[0])));
+
+    // The render and train steps run again (a crash before their result was recorded): the same
+    // views and the same model version, nothing new.
+    requeue(&f.store, ids[0]).await;
+    requeue(&f.store, ids[1]).await;
+    let again = drain(&f).await;
+    assert_eq!(
+        again,
+        vec![
+            (ids[0], JobStatus::Succeeded),
+            (ids[1], JobStatus::Succeeded)
+        ]
+    );
+    assert_eq!(rendered(f.store.clone()).await, views);
+    assert_eq!(f.store.models().list(f.env.id).await.unwrap().len(), 1);
+    let train = f.store.jobs().require(ids[1]).await.unwrap();
+    assert_eq!(train.result.unwrap()["model_version"], 1);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_candidate_worse_than_the_active_model_is_not_promoted() {
+    let f = fixture().await;
+    // Train a model (version 1), promote it.
+    let chain = retrain_chain(f.env.id, &small_retrain(), 0, None);
+    f.store.jobs().enqueue_chain(chain).await.unwrap();
+    drain(&f).await;
+    assert_eq!(
+        f.store
+            .models()
+            .active(f.env.id)
+            .await
+            .unwrap()
+            .unwrap()
+            .version,
+        1
+    );
+    // An untrained model that answers the same pose everywhere, far away: version 2.
+    let spec = ModelSpec::squeezenet11(48, 36);
+    let meta = ModelMeta {
+        position_centre: [1000.0, 1000.0, 1000.0],
+        ..ModelMeta::default()
+    };
+    let onnx = write_onnx(&spec, &Weights::kaiming(&spec, 9), &meta).unwrap();
+    let blob = f.blobs.put_bytes(Bytes::from(onnx)).await.unwrap();
+    let bad = f
+        .store
+        .models()
+        .create_for_job(f.env.id, &blob.key, &json!({}), None)
+        .await
+        .unwrap();
+    assert_eq!(bad.version, 2);
+    let chain = vec![
+        NewJob::new(
+            JobKind::Evaluate,
+            json!({"version": 2, "compare_with_active": true}),
+        )
+        .environment(f.env.id),
+        NewJob::new(JobKind::Retrain, json!({})).environment(f.env.id),
+    ];
+    let jobs = f.store.jobs().enqueue_chain(chain).await.unwrap();
+    drain(&f).await;
+    let evaluation = f.store.jobs().require(jobs[0].job.id).await.unwrap();
+    let e = evaluation.result.unwrap();
+    assert_eq!(e["better"], false, "{e}");
+    assert_eq!(e["active"]["model_version"], 1, "{e}");
+    let retrain = f.store.jobs().require(jobs[1].job.id).await.unwrap();
+    assert_eq!(retrain.status, JobStatus::Succeeded);
+    assert_eq!(retrain.result.unwrap()["promoted"], false);
+    assert_eq!(
+        f.store
+            .models()
+            .active(f.env.id)
+            .await
+            .unwrap()
+            .unwrap()
+            .version,
+        1
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn jobs_that_can_never_succeed_fail_at_once_without_retries() {
+    let f = fixture().await;
+    let bare = f
+        .store
+        .environments()
+        .create("bare", EnvironmentFields::default())
+        .await
+        .unwrap();
+    let jobs = [
+        // No scene, no camera, no images.
+        NewJob::new(JobKind::Render, json!({})).environment(bare.id),
+        // No training images.
+        NewJob::new(JobKind::Train, json!({"epochs": 1})).environment(bare.id),
+        // Malformed parameters.
+        NewJob::new(JobKind::Train, json!({"epochs": "many"})).environment(f.env.id),
+        // A version that does not exist.
+        NewJob::new(JobKind::Evaluate, json!({"version": 42})).environment(f.env.id),
+        // No environment at all.
+        NewJob::new(JobKind::Render, json!({})),
+    ];
+    let mut ids = Vec::new();
+    for j in jobs {
+        ids.push(f.store.jobs().enqueue(j).await.unwrap().job.id);
+    }
+    let done = drain(&f).await;
+    assert_eq!(done.len(), ids.len(), "{done:?}");
+    for id in ids {
+        let job = f.store.jobs().require(id).await.unwrap();
+        assert_eq!(job.status, JobStatus::Failed, "{job:?}");
+        assert_eq!(job.attempts, 1);
+        assert!(job.error.unwrap()["message"].is_string());
+    }
+}
