@@ -66,7 +66,7 @@ async fn fixture() -> Fixture {
                 name: format!("img{i}.jpg"),
                 split,
                 source: Source::Real,
-                pose: json!({"position": {"x": f64::from(i) * 0.2, "y": -3.0, "z": 1.0}, "orientation": {"w": 0.7071067811865476, "x": -0.7071067811865476, "y": 0.0, "z": 0.0}}),
+                pose: json!({"position": {"x": f64::from(i) * 0.2, "y": -3.0, "z": 1.0}, "orientation": {"w": std::f64::consts::FRAC_1_SQRT_2, "x": -std::f64::consts::FRAC_1_SQRT_2, "y": 0.0, "z": 0.0}}),
                 camera: None,
                 blob_key: blob.key,
                 produced_by_job: None,
