@@ -38,6 +38,16 @@ impl WorkerSet {
     };
 }
 
+fn parse_publish(s: &str) -> Result<(String, PathBuf), String> {
+    let (name, file) = s
+        .split_once('=')
+        .ok_or_else(|| format!("{s:?} is not NAME=FILE.onnx"))?;
+    if name.is_empty() || file.is_empty() {
+        return Err(format!("{s:?} is not NAME=FILE.onnx"));
+    }
+    Ok((name.to_owned(), PathBuf::from(file)))
+}
+
 fn parse_workers(s: &str) -> Result<WorkerSet, String> {
     match s.trim() {
         "all" => return Ok(WorkerSet::ALL),
@@ -83,6 +93,10 @@ pub(crate) struct ServeArgs {
     /// Workers to run in this process: all, none, or a comma-separated list of render, train.
     #[arg(long = "workers", env = "SQUEEZEPOSE_WORKERS", default_value = "all", value_parser = parse_workers)]
     pub(crate) run_workers: WorkerSet,
+    /// Serve a model file as the active model of an environment, `NAME=FILE.onnx` (the environment
+    /// is created when missing; a file already active there is not published again). Repeatable.
+    #[arg(long, env = "SQUEEZEPOSE_PUBLISH", value_delimiter = ',', value_parser = parse_publish)]
+    pub(crate) publish: Vec<(String, PathBuf)>,
     /// Do not create and print an admin key when the store has no key yet.
     #[arg(long, env = "SQUEEZEPOSE_NO_ADMIN_KEY")]
     pub(crate) no_admin_key: bool,
@@ -99,6 +113,7 @@ impl ServeArgs {
             listen: "127.0.0.1:8080".parse().expect("a valid address"),
             grpc_listen: "127.0.0.1:50051".parse().expect("a valid address"),
             run_workers: WorkerSet::ALL,
+            publish: Vec::new(),
             no_admin_key: false,
             config: Config::new(database_url, storage),
         }
@@ -149,6 +164,10 @@ pub(crate) async fn serve(
         .with_context(|| format!("connecting to {}", args.config.database_url))?;
     let blobs = BlobStore::open(&args.config.storage)
         .with_context(|| format!("opening the blob store {}", args.config.storage))?;
+    for (name, file) in &args.publish {
+        let version = publish_model(&store, &blobs, name, file, None).await?;
+        eprintln!("serving {} as version {version} of {name}", file.display());
+    }
     let admin_key = if args.no_admin_key {
         None
     } else {
@@ -241,8 +260,8 @@ pub(crate) fn serve_until_ctrl_c(
 }
 
 /// Stores `model` (an ONNX file) as a new version of environment `name` (created when missing)
-/// and activates it; answers the version. For `demo`, which serves the model it trained.
-#[allow(dead_code)]
+/// and activates it; answers the version (the active one, unchanged, when it holds the same
+/// file). For `serve --publish` and `demo`, which serves the model it trained.
 pub(crate) async fn publish_model(
     store: &Store,
     blobs: &BlobStore,
@@ -272,6 +291,11 @@ pub(crate) async fn publish_model(
     squeezepose_model::PoseModel::load(&bytes, &Default::default())
         .with_context(|| format!("{} is not a squeezepose model", model.display()))?;
     let blob = blobs.put_bytes(bytes.into()).await?;
+    if let Some(active) = store.models().active(env.id).await?
+        && active.blob_key == blob.key
+    {
+        return Ok(active.version);
+    }
     let row = store
         .models()
         .create_for_job(env.id, &blob.key, &serde_json::json!({}), None)
@@ -324,6 +348,17 @@ mod tests {
         assert!(t.serve.run_workers.render && !t.serve.run_workers.train);
         assert_eq!(t.serve.listen.to_string(), "127.0.0.1:8080");
         assert_eq!(t.serve.grpc_listen.to_string(), "127.0.0.1:50051");
+    }
+
+    #[test]
+    fn publish_takes_name_equals_file() {
+        assert_eq!(
+            parse_publish("atrium=out/m.onnx").unwrap(),
+            ("atrium".to_owned(), PathBuf::from("out/m.onnx"))
+        );
+        for bad in ["atrium", "=m.onnx", "atrium="] {
+            assert!(parse_publish(bad).is_err(), "{bad}");
+        }
     }
 
     #[test]
