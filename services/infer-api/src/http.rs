@@ -207,8 +207,17 @@ pub(crate) async fn docs() -> Html<&'static str> {
     Html(include_str!("docs.html"))
 }
 
-/// The media types `localize` accepts, by their essence (parameters ignored).
-fn image_media_type(headers: &HeaderMap) -> Result<(), ApiError> {
+/// What a `localize` body holds, from its media type (parameters ignored but a multipart
+/// boundary).
+enum Upload {
+    /// One JPEG or PNG file.
+    Image,
+    /// `multipart/form-data` with one `image` part per image, and its boundary.
+    Multipart(String),
+}
+
+/// The media types `localize` accepts.
+fn image_media_type(headers: &HeaderMap) -> Result<Upload, ApiError> {
     let value = headers
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
@@ -220,14 +229,17 @@ fn image_media_type(headers: &HeaderMap) -> Result<(), ApiError> {
         .trim()
         .to_ascii_lowercase();
     match essence.as_str() {
-        "image/jpeg" | "image/jpg" | "image/png" => Ok(()),
+        "image/jpeg" | "image/jpg" | "image/png" => Ok(Upload::Image),
+        "multipart/form-data" => Ok(Upload::Multipart(crate::multipart::boundary(value)?)),
         "" => Err(ApiError::new(
             ErrorCode::UnsupportedMediaType,
-            "missing Content-Type: send image/jpeg or image/png",
+            "missing Content-Type: send image/jpeg, image/png or multipart/form-data",
         )),
         other => Err(ApiError::new(
             ErrorCode::UnsupportedMediaType,
-            format!("unsupported Content-Type {other:?}: send image/jpeg or image/png"),
+            format!(
+                "unsupported Content-Type {other:?}: send image/jpeg, image/png or multipart/form-data"
+            ),
         )),
     }
 }
@@ -311,18 +323,19 @@ pub(crate) async fn read_body(
     Ok(buf.freeze())
 }
 
-/// Localizes one image: the body is the JPEG or PNG file itself.
+/// Localizes one image (the body is the JPEG or PNG file itself), or several: a
+/// `multipart/form-data` body with one `image` part per image answers an array in part order.
 #[utoipa::path(
     post,
     path = "/v1/environments/{env}/localize",
     tag = "localize",
     params(("env" = String, Path, description = "Environment name")),
     request_body(
-        description = "One encoded image",
-        content((Vec<u8> = "image/jpeg"), (Vec<u8> = "image/png")),
+        description = "One encoded image, or a multipart form of `image` parts",
+        content((Vec<u8> = "image/jpeg"), (Vec<u8> = "image/png"), (Vec<u8> = "multipart/form-data")),
     ),
     responses(
-        (status = 200, description = "The camera pose", body = Localization),
+        (status = 200, description = "The camera pose (an array of them, in part order, for a multipart form)", body = Localization),
         (status = 400, description = "Empty body or undecodable image", body = ErrorBody),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
         (status = 403, description = "Key lacks the role or the environment scope", body = ErrorBody),
@@ -341,8 +354,8 @@ pub(crate) async fn localize(
     Path(env): Path<String>,
     headers: HeaderMap,
     body: Body,
-) -> Result<Json<Localization>, ApiError> {
-    image_media_type(&headers)?;
+) -> Result<Response, ApiError> {
+    let upload = image_media_type(&headers)?;
     // One deadline for the upload and the localization.
     let deadline = Instant::now() + state.request_timeout;
     // Shed before buffering the upload: an overloaded server discards the body as it arrives.
@@ -353,19 +366,60 @@ pub(crate) async fn localize(
             return Err(shed);
         }
     };
-    let image = read_body(&headers, body, state.max_body_bytes, deadline).await?;
-    let answer = tokio::time::timeout_at(
-        deadline,
-        state.service.localize(admission, &caller, &env, image),
-    )
-    .await
-    .map_err(|_| {
+    let body = read_body(&headers, body, state.max_body_bytes, deadline).await?;
+    let timed_out = || {
         ApiError::new(
             ErrorCode::Timeout,
             format!("the request took longer than {:?}", state.request_timeout),
         )
-    })??;
-    Ok(Json(answer))
+    };
+    let boundary = match upload {
+        Upload::Image => {
+            let answer = tokio::time::timeout_at(
+                deadline,
+                state.service.localize(admission, &caller, &env, body),
+            )
+            .await
+            .map_err(|_| timed_out())??;
+            return Ok(Json(answer).into_response());
+        }
+        Upload::Multipart(boundary) => boundary,
+    };
+    let parts = crate::multipart::parse(&body, &boundary)?;
+    if let Some(other) = parts.iter().find(|p| p.name != "image") {
+        return Err(ApiError::new(
+            ErrorCode::InvalidArgument,
+            format!("unknown form field {:?}: send image parts", other.name),
+        ));
+    }
+    if parts.is_empty() {
+        return Err(ApiError::new(
+            ErrorCode::EmptyBody,
+            "the form has no image part",
+        ));
+    }
+    // One slot per image: the first is the request's own, the others are admitted (or shed)
+    // as the request goes.
+    let mut admission = Some(admission);
+    let mut answers = Vec::with_capacity(parts.len());
+    for (i, part) in parts.into_iter().enumerate() {
+        let slot = match admission.take() {
+            Some(a) => a,
+            None => state.service.admit()?,
+        };
+        let answer = tokio::time::timeout_at(
+            deadline,
+            state.service.localize(slot, &caller, &env, part.data),
+        )
+        .await
+        .map_err(|_| timed_out())?
+        .map_err(|mut e| {
+            e.message = format!("image part {}: {}", i + 1, e.message);
+            e
+        })?;
+        answers.push(answer);
+    }
+    Ok(Json(answers).into_response())
 }
 
 /// The model versions of an environment, newest first.

@@ -5,8 +5,8 @@
 use squeezepose_store::keys::Role;
 
 use crate::helpers::{
-    Db, TestApp, both_backends, colmap_archive, colmap_files, error_code, image_form, jpeg,
-    plane_scene_zip, spawn_app,
+    Db, TestApp, both_backends, colmap_archive, colmap_files, engine_prediction, error_code,
+    image_form, jpeg, model_file, plane_scene_zip, png, spawn_app,
 };
 
 both_backends!(
@@ -15,6 +15,7 @@ both_backends!(
     single_images_are_posted_as_forms_and_listed_with_filters,
     a_scene_is_stored_only_when_its_mesh_loads,
     jobs_are_started_followed_listed_and_cancelled,
+    a_multipart_localize_answers_one_pose_per_image_part_in_order,
 );
 
 async fn post_dataset(app: &TestApp, key: &str, query: &str, body: Vec<u8>) -> reqwest::Response {
@@ -454,5 +455,73 @@ async fn jobs_are_started_followed_listed_and_cancelled(db: Db) {
         .await
         .unwrap();
     assert_eq!(listed.len(), 4, "{listed:?}");
+    app.stop().await;
+}
+
+async fn a_multipart_localize_answers_one_pose_per_image_part_in_order(db: Db) {
+    let app = spawn_app(db).await;
+    let env = app.create_environment("site", None).await;
+    let onnx = model_file(3);
+    app.register_model(&env, &onnx, true).await;
+    let key = app.key(Role::Reader, None).await;
+    let images = [jpeg(96, 64, 1), png(80, 80, 2), jpeg(120, 90, 3)];
+    let form = squeezepose_infer_api::multipart::build(
+        "b0undary",
+        &[
+            ("image", Some("a.jpg"), &images[0]),
+            ("image", Some("b.png"), &images[1]),
+            ("image", Some("c.jpg"), &images[2]),
+        ],
+    );
+    let ct = "multipart/form-data; boundary=b0undary";
+    let r = app.localize("site", Some(&key), Some(ct), form).await;
+    assert_eq!(r.status(), 200);
+    let answers: Vec<serde_json::Value> = r.json().await.unwrap();
+    assert_eq!(answers.len(), 3);
+    for (a, image) in answers.iter().zip(&images) {
+        let (p, q) = engine_prediction(&onnx, image);
+        assert!(
+            (a["pose"]["position"]["x"].as_f64().unwrap() - p[0]).abs() < 1e-6,
+            "{a}"
+        );
+        assert!(
+            (a["pose"]["orientation"]["w"].as_f64().unwrap() - q[0]).abs() < 1e-6,
+            "{a}"
+        );
+        assert_eq!(a["model_version"], 1);
+    }
+    // A bad part fails the request with its number; other fields and empty forms are refused.
+    let bad = squeezepose_infer_api::multipart::build(
+        "b0undary",
+        &[("image", None, &images[0]), ("image", None, b"garbage")],
+    );
+    let r = app.localize("site", Some(&key), Some(ct), bad).await;
+    let status = r.status().as_u16();
+    let body: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(status, 400, "{body}");
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("image part 2"),
+        "{body}"
+    );
+    for form in [
+        squeezepose_infer_api::multipart::build("b0undary", &[("photo", None, &images[0])]),
+        squeezepose_infer_api::multipart::build("b0undary", &[]),
+        b"not a form".to_vec(),
+    ] {
+        let r = app.localize("site", Some(&key), Some(ct), form).await;
+        assert_eq!(error_code(r).await.0, 400);
+    }
+    let r = app
+        .localize(
+            "site",
+            Some(&key),
+            Some("multipart/form-data"),
+            images[0].clone(),
+        )
+        .await;
+    assert_eq!(error_code(r).await.0, 400);
     app.stop().await;
 }
