@@ -5,7 +5,8 @@
 //!   images, plus its rendered views unless `rendered: false`; its validation split when it has
 //!   one, else a held-out share), evaluates the exported file on the test split, and stores a new
 //!   candidate model version with the metrics (the DESIGN §9 `eval --json` summary plus a training
-//!   summary). The version is keyed by the job id, so a re-run after a crash finds it instead of
+//!   summary; the per-image report and the plots are stored as blobs named in
+//!   `metrics.report_files`). The version is keyed by the job id, so a re-run after a crash finds it instead of
 //!   publishing a second one.
 //! - **evaluate** ([`EvaluateParams`]): evaluates a version (given, else the one its parent train
 //!   job stored, else the active one) on the current test split and, with `compare_with_active`,
@@ -358,7 +359,7 @@ impl TrainerWorker {
         let ctx2 = ctx.clone();
         let params2 = params.clone();
         let job_id = job.id;
-        let (onnx, summary, training) = tokio::task::spawn_blocking(move || {
+        let (onnx, summary, training, report_files) = tokio::task::spawn_blocking(move || {
             let spec = ModelSpec::squeezenet11(w, h);
             let pre = Preprocessor::new(w as u32, h as u32, ResizePolicy::CoverCenterCrop);
             let samples = preprocess(&train_images, &pre)?;
@@ -413,10 +414,16 @@ impl TrainerWorker {
                     .map_err(JobError::permanent)?;
             let onnx = outcome.to_onnx().map_err(JobError::permanent)?;
             ctx2.set_progress(0.9, "evaluating on the test split");
-            let summary = if test_images.is_empty() {
-                None
+            let (summary, report_files) = if test_images.is_empty() {
+                (None, Vec::new())
             } else {
-                Some(evaluate(&onnx, &test_images)?.summary)
+                let report = evaluate(&onnx, &test_images)?;
+                let positions: Vec<_> = train_images
+                    .iter()
+                    .filter(|f| !f.rendered)
+                    .map(|f| f.pose.position)
+                    .collect();
+                (Some(report.summary), report_files(&report, &positions))
             };
             let training = json!({
                 "epochs": outcome.history.last().map_or(0, |r| r.epoch),
@@ -429,7 +436,7 @@ impl TrainerWorker {
                 "input": params2.input,
                 "best_val": outcome.best_val(),
             });
-            Ok::<_, JobError>((onnx, summary, training))
+            Ok::<_, JobError>((onnx, summary, training, report_files))
         })
         .await
         .map_err(|e| JobError::permanent(format!("training failed: {e}")))??;
@@ -442,6 +449,19 @@ impl TrainerWorker {
         };
         metrics["test_images"] = json!(test_images_count(&summary));
         metrics["training"] = training;
+        // The per-image report and the plots, as blobs named in the metrics.
+        let mut files = serde_json::Map::new();
+        for (name, bytes) in report_files {
+            let blob = self
+                .blobs
+                .put_bytes(bytes.into())
+                .await
+                .map_err(retryable)?;
+            files.insert(name, json!(blob.key));
+        }
+        if !files.is_empty() {
+            metrics["report_files"] = Value::Object(files);
+        }
         let blob = self.blobs.put_bytes(onnx.into()).await.map_err(retryable)?;
         let model = self
             .store
@@ -635,6 +655,37 @@ fn preprocess(images: &[Fetched], pre: &Preprocessor) -> Result<Vec<Sample>, Job
         out.extend(p?);
     }
     Ok(out)
+}
+
+/// The evaluation's per-image JSON report and its plots (PNG and SVG) as `(file name, bytes)`;
+/// a plot that cannot be drawn is logged and left out (blocking).
+fn report_files(
+    report: &EvalReport,
+    train_positions: &[squeezepose_geom::Vector3<f64>],
+) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    if let Ok(json) = serde_json::to_vec_pretty(report) {
+        out.push(("report.json".to_owned(), json));
+    }
+    let dir = match tempfile::tempdir() {
+        Ok(d) => d,
+        Err(e) => {
+            tracing::warn!(error = %e, "no folder for the plots");
+            return out;
+        }
+    };
+    match squeezepose_train::plots::write_plots(report, train_positions, dir.path(), None) {
+        Ok(files) => {
+            for f in files {
+                let name = f.file_name().map(|n| n.to_string_lossy().into_owned());
+                if let (Some(name), Ok(bytes)) = (name, std::fs::read(&f)) {
+                    out.push((name, bytes));
+                }
+            }
+        }
+        Err(e) => tracing::warn!(error = %e, "plots not drawn"),
+    }
+    out
 }
 
 /// Runs the model file on every test image (blocking) and compares with the stored poses.

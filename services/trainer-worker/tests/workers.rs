@@ -153,6 +153,17 @@ async fn a_retrain_renders_trains_evaluates_and_promotes_and_a_rerun_publishes_n
     assert_eq!(active.trained_by_job, Some(ids[1]));
     assert_eq!(active.metrics["count"], 4, "{}", active.metrics);
     assert_eq!(active.metrics["training"]["rendered_images"], 4);
+    // The per-image report and the plots are blobs named in the metrics.
+    let files = active.metrics["report_files"].as_object().unwrap();
+    assert!(files.contains_key("report.json"), "{files:?}");
+    assert!(files.keys().any(|k| k.ends_with(".png")), "{files:?}");
+    let report = f
+        .blobs
+        .get(files["report.json"].as_str().unwrap())
+        .await
+        .unwrap();
+    let report: serde_json::Value = serde_json::from_slice(&report).unwrap();
+    assert_eq!(report["per_image"].as_array().unwrap().len(), 4);
     let rendered = |store: Store| async move {
         store
             .images()
