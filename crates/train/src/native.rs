@@ -250,7 +250,7 @@ fn gemm<T: Real>(a: Mat<'_, T>, b: Mat<'_, T>, beta: T, out: &mut [T]) {
         return;
     }
     if k == 0 {
-        cv.map_inplace(|v| *v = *v * beta);
+        cv.map_inplace(|v| *v *= beta);
         return;
     }
     if n >= 1024 && threads > 1 {
