@@ -1,9 +1,16 @@
 //! `squeezepose demo`: the paper's experiment end to end on a generated environment.
 
-use std::path::PathBuf;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
 
 use clap::Args;
 use squeezepose_demo::experiment::{DemoConfig, format_report, run as run_demo};
+use squeezepose_store::keys::Role;
+
+use crate::cli::serve::{Ready, ServeArgs, WorkerSet, print_ready, serve_until_ctrl_c};
+
+/// The environment the demo serves its model as.
+const ENVIRONMENT: &str = "demo-atrium";
 
 /// Flags of `squeezepose demo`.
 #[derive(Debug, Args)]
@@ -11,10 +18,20 @@ pub(crate) struct DemoArgs {
     /// A smaller run (under 3 minutes on 2 cores).
     #[arg(long, env = "SQUEEZEPOSE_DEMO_QUICK")]
     quick: bool,
-    /// Stop after the report instead of serving the trained model (serving is not built yet, so the
-    /// demo always stops after the report for now).
+    /// Stop after the report instead of serving the trained model (with rendered views) as
+    /// environment `demo-atrium` of `squeezepose serve`'s default store (./squeezepose-data).
     #[arg(long, env = "SQUEEZEPOSE_DEMO_NO_SERVE")]
     no_serve: bool,
+    /// HTTP address the demo serves its model on.
+    #[arg(long, env = "SQUEEZEPOSE_LISTEN", default_value = "127.0.0.1:8080")]
+    listen: SocketAddr,
+    /// gRPC address the demo serves its model on.
+    #[arg(
+        long,
+        env = "SQUEEZEPOSE_GRPC_LISTEN",
+        default_value = "127.0.0.1:50051"
+    )]
+    grpc_listen: SocketAddr,
     /// Regenerate everything instead of reusing what exists under the data folder.
     #[arg(long, env = "SQUEEZEPOSE_DEMO_FRESH")]
     fresh: bool,
@@ -45,15 +62,67 @@ pub(crate) fn run(args: DemoArgs) -> anyhow::Result<()> {
         "eval JSON and plots: {}",
         config.dir.join("reports").display()
     );
-    if !args.no_serve {
-        println!(
-            "(serving the trained model comes with the service issue; the model is at {})",
-            report
-                .models
-                .last()
-                .map(|p| p.display().to_string())
-                .unwrap_or_default()
-        );
+    if args.no_serve {
+        return Ok(());
     }
-    Ok(())
+    let Some(model) = report.models.last().cloned() else {
+        anyhow::bail!("the demo trained no model to serve");
+    };
+    let image = first_image(&config.dir.join("flights").join("test_low").join("images"));
+    let mut serve = ServeArgs::new(
+        squeezepose_store::DEFAULT_DATABASE_URL,
+        squeezepose_store::DEFAULT_STORAGE_URL,
+    );
+    serve.listen = args.listen;
+    serve.grpc_listen = args.grpc_listen;
+    serve.publish = vec![(ENVIRONMENT.to_owned(), model)];
+    // Only localization: the demo's model is already trained.
+    serve.run_workers = WorkerSet {
+        render: false,
+        train: false,
+    };
+    std::fs::create_dir_all("squeezepose-data")?;
+    serve_until_ctrl_c(serve, async |ready: Ready| {
+        print_ready(&ready);
+        let env = ready
+            .store
+            .environments()
+            .get_by_name(ENVIRONMENT)
+            .await?
+            .ok_or_else(|| anyhow::anyhow!("environment {ENVIRONMENT} was not published"))?;
+        let (key, _) = ready
+            .store
+            .api_keys()
+            .create(Role::Reader, Some(env.id), "squeezepose demo")
+            .await?;
+        println!(
+            "serving the augmented model as environment {ENVIRONMENT}; localize a test image with:"
+        );
+        println!(
+            "curl -s -X POST -H 'Authorization: Bearer {key}' -H 'Content-Type: image/jpeg' \\\n     --data-binary @{} http://{}/v1/environments/{ENVIRONMENT}/localize",
+            image
+                .as_deref()
+                .map(|p| p.display().to_string())
+                .unwrap_or_else(|| "IMAGE.jpg".into()),
+            ready.http
+        );
+        println!(
+            "(ctrl-c stops serving; `squeezepose serve` serves it again from ./squeezepose-data)"
+        );
+        Ok(())
+    })
+}
+
+/// The first image (by name) of a folder, made absolute for the printed command.
+fn first_image(dir: &Path) -> Option<PathBuf> {
+    let mut names: Vec<PathBuf> = std::fs::read_dir(dir)
+        .ok()?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file())
+        .collect();
+    names.sort();
+    names
+        .into_iter()
+        .next()
+        .and_then(|p| std::path::absolute(p).ok())
 }
