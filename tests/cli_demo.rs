@@ -45,9 +45,9 @@ fn quick_demo_runs_end_to_end_and_augmentation_helps() {
         );
     }
     // The paper's point: rendered views lower the low-coverage flight's mean position and rotation
-    // errors and the medium flight's rotation error (the run is seeded and deterministic on CPU). The
-    // medium flight's position gain is small (17 % in the session's run) and is reported, not
-    // asserted.
+    // errors and the medium flight's rotation error (the run is seeded and deterministic on CPU). On
+    // the quick run the medium flight's position barely moves (−5 % in the session's run; +22 % on
+    // the default run), so it is reported, not asserted.
     for key in [
         "improvement_medium_rotation_pct",
         "improvement_low_position_pct",

@@ -276,7 +276,9 @@ pub fn run(config: &DemoConfig) -> anyhow::Result<DemoReport> {
             scene::SIZE[2],
             scene_dir.display()
         );
+        let pb = capture::bar(1, "generating the atrium");
         scene::generate(&scene_dir, config.seed, 1.0)?;
+        pb.finish();
     }
     let mesh = load_scene(&obj, &MeshOptions::default())?;
     step("scene", t);
@@ -409,6 +411,7 @@ pub fn run(config: &DemoConfig) -> anyhow::Result<DemoReport> {
     std::fs::create_dir_all(&reports_dir)?;
     let train_positions: Vec<_> = train_ds.images.iter().map(|i| i.pose.position).collect();
     let mut cells = Vec::new();
+    let pb = capture::bar(2 * models.len() as u64, "evaluating");
     for model in &models {
         let label = model
             .file_stem()
@@ -426,8 +429,10 @@ pub fn run(config: &DemoConfig) -> anyhow::Result<DemoReport> {
                 eprintln!("warning: plots for {label} on {flight}: {e}");
             }
             cells.push(cell(&report, json));
+            pb.inc(1);
         }
     }
+    pb.finish();
     step("evaluate", t);
     let [
         baseline_medium,
