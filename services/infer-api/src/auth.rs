@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 
 use sha2::{Digest, Sha256};
 use squeezepose_store::Store;
+use squeezepose_store::environments::Environment;
 use squeezepose_store::keys::Role;
 
 use crate::error::{ApiError, ErrorCode};
@@ -50,6 +51,29 @@ impl Principal {
             )),
             _ => Ok(()),
         }
+    }
+
+    /// The environment `name` when this key may touch it with `role`: 403 for a missing role or a
+    /// key of another environment, 404 when there is no such environment.
+    pub(crate) async fn environment(
+        &self,
+        store: &Store,
+        name: &str,
+        role: Role,
+    ) -> Result<Environment, ApiError> {
+        self.require_role(role)?;
+        let env = store
+            .environments()
+            .get_by_name(name)
+            .await?
+            .ok_or_else(|| {
+                ApiError::new(
+                    ErrorCode::NotFound,
+                    format!("environment {name:?} not found"),
+                )
+            })?;
+        self.require_environment(env.id)?;
+        Ok(env)
     }
 }
 

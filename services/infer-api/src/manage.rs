@@ -188,20 +188,7 @@ impl Manager {
         name: &str,
         role: Role,
     ) -> Result<Environment, ApiError> {
-        caller.require_role(role)?;
-        let env = self
-            .store
-            .environments()
-            .get_by_name(name)
-            .await?
-            .ok_or_else(|| {
-                ApiError::new(
-                    ErrorCode::NotFound,
-                    format!("environment {name:?} not found"),
-                )
-            })?;
-        caller.require_environment(env.id)?;
-        Ok(env)
+        caller.environment(&self.store, name, role).await
     }
 
     pub(crate) async fn audit(

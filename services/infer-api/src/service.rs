@@ -10,7 +10,6 @@ use futures::future::BoxFuture;
 use serde::{Deserialize, Serialize};
 use squeezepose_geom::Vector3;
 use squeezepose_store::Store;
-use squeezepose_store::environments::Environment;
 use squeezepose_store::keys::Role;
 use squeezepose_store::models::{Model, ModelStatus};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
@@ -244,29 +243,6 @@ impl InferService {
         self.initial_load_done.store(true, Ordering::Release);
     }
 
-    /// The environment `name` when `caller` may touch it with `role`.
-    async fn environment_for(
-        &self,
-        caller: &Principal,
-        name: &str,
-        role: Role,
-    ) -> Result<Environment, ApiError> {
-        caller.require_role(role)?;
-        let env = self
-            .store
-            .environments()
-            .get_by_name(name)
-            .await?
-            .ok_or_else(|| {
-                ApiError::new(
-                    ErrorCode::NotFound,
-                    format!("environment {name:?} not found"),
-                )
-            })?;
-        caller.require_environment(env.id)?;
-        Ok(env)
-    }
-
     async fn localize_inner(
         &self,
         caller: &Principal,
@@ -418,8 +394,8 @@ impl PoseService for InferService {
         environment: &'a str,
     ) -> BoxFuture<'a, Result<Vec<ModelSummary>, ApiError>> {
         Box::pin(async move {
-            let env = self
-                .environment_for(caller, environment, Role::Reader)
+            let env = caller
+                .environment(&self.store, environment, Role::Reader)
                 .await?;
             let models = self.store.models().list(env.id).await?;
             Ok(models.into_iter().map(ModelSummary::from).collect())
@@ -433,8 +409,8 @@ impl PoseService for InferService {
         version: i64,
     ) -> BoxFuture<'a, Result<ModelSummary, ApiError>> {
         Box::pin(async move {
-            let env = self
-                .environment_for(caller, environment, Role::Operator)
+            let env = caller
+                .environment(&self.store, environment, Role::Operator)
                 .await?;
             let model = self.store.models().activate(env.id, version).await?;
             self.store
