@@ -2,29 +2,10 @@
 //! generated environment, as a user scripts it.
 
 use std::path::Path;
-use std::process::{Command, Output};
 
-fn squeezepose(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_squeezepose"))
-        .args(args)
-        .output()
-        .unwrap()
-}
+mod common;
 
-fn ok(args: &[&str]) -> String {
-    let out = squeezepose(args);
-    assert!(
-        out.status.success(),
-        "squeezepose {args:?} failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().unwrap()
-}
+use common::{ok, p, squeezepose};
 
 /// Image names listed in a COLMAP `images.txt` (every other non-comment line).
 fn colmap_names(dir: &Path) -> Vec<String> {

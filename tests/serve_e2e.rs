@@ -7,7 +7,7 @@
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use squeezepose_proto::v1::localizer_client::LocalizerClient;
@@ -15,27 +15,9 @@ use squeezepose_proto::v1::{LocalizeRequest, localize_stream_response};
 
 const PG_ENV: &str = "SQUEEZEPOSE_TEST_POSTGRES";
 
-fn squeezepose(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_squeezepose"))
-        .args(args)
-        .output()
-        .unwrap()
-}
+mod common;
 
-fn ok(args: &[&str]) -> String {
-    let out = squeezepose(args);
-    assert!(
-        out.status.success(),
-        "squeezepose {args:?} failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().unwrap()
-}
+use common::{ok, p};
 
 /// Every file under `dir` as a tar, paths relative to `dir`'s parent (so the archive has one
 /// top-level folder).
