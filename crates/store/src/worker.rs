@@ -26,7 +26,8 @@ use futures::FutureExt;
 use serde_json::Value;
 use tokio_util::sync::CancellationToken;
 
-use crate::db::{Store, jitter};
+use crate::blobs::BlobStore;
+use crate::db::{Store, jitter, redact_url};
 use crate::error::{Error, Result};
 use crate::jobs::{Claimed, Failure, Heartbeat, Job, JobKind, JobStatus, Lease};
 
@@ -500,6 +501,102 @@ impl Worker {
     }
 }
 
+/// Why [`connect`] failed: which of the two URLs, and the store's error underneath.
+#[derive(Debug, thiserror::Error)]
+pub enum ConnectError {
+    /// The database could not be opened or migrated.
+    #[error("connecting to the database {url}")]
+    Database {
+        /// The database URL, its password redacted.
+        url: String,
+        /// What went wrong.
+        #[source]
+        source: Error,
+    },
+    /// The blob store URL was rejected.
+    #[error("opening the blob store {url}")]
+    Blobs {
+        /// The storage URL, its password redacted.
+        url: String,
+        /// What went wrong.
+        #[source]
+        source: Error,
+    },
+}
+
+/// What a worker binary starts from: the store on `database_url` (connected and migrated) and
+/// the blob store on `storage_url`; errors name the URL (passwords redacted).
+pub async fn connect(
+    database_url: &str,
+    storage_url: &str,
+) -> Result<(Store, BlobStore), ConnectError> {
+    let store = Store::connect(database_url)
+        .await
+        .map_err(|source| ConnectError::Database {
+            url: redact_url(database_url),
+            source,
+        })?;
+    let blobs = BlobStore::open(storage_url).map_err(|source| ConnectError::Blobs {
+        url: redact_url(storage_url),
+        source,
+    })?;
+    Ok((store, blobs))
+}
+
+/// Resolves on ctrl-c or (unix) SIGTERM and logs "shutting down": what binaries wait on.
+pub async fn shutdown_signal() {
+    signals().await;
+}
+
+/// A token that is cancelled on ctrl-c or SIGTERM ([`shutdown_signal`]), for [`Worker::run`]
+/// and the services. The handlers are installed before this returns, so a signal that comes
+/// after it is never missed. Must be called within a Tokio runtime.
+pub fn shutdown_token() -> CancellationToken {
+    let token = CancellationToken::new();
+    let trigger = token.clone();
+    let signal = signals();
+    tokio::spawn(async move {
+        signal.await;
+        trigger.cancel();
+    });
+    token
+}
+
+/// Installs the signal handlers now (on unix; where one cannot be installed, that signal is
+/// just never seen) and returns a future that resolves on the first signal.
+fn signals() -> impl Future<Output = ()> + Send + 'static {
+    #[cfg(unix)]
+    let (interrupt, terminate) = {
+        use tokio::signal::unix::{SignalKind, signal};
+        (
+            signal(SignalKind::interrupt()).ok(),
+            signal(SignalKind::terminate()).ok(),
+        )
+    };
+    async move {
+        #[cfg(unix)]
+        {
+            async fn recv(s: Option<tokio::signal::unix::Signal>) {
+                match s {
+                    Some(mut s) => {
+                        s.recv().await;
+                    }
+                    None => std::future::pending::<()>().await,
+                }
+            }
+            tokio::select! {
+                () = recv(interrupt) => {}
+                () = recv(terminate) => {}
+            }
+        }
+        #[cfg(not(unix))]
+        {
+            let _ = tokio::signal::ctrl_c().await;
+        }
+        tracing::info!("shutting down");
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -511,6 +608,24 @@ mod tests {
         assert_ne!(a, b);
         assert!(a.starts_with("render:"));
         assert!(a.contains(&format!(":{}:", std::process::id())));
+    }
+
+    #[tokio::test]
+    async fn connect_errors_name_the_url_without_its_password() {
+        let e = connect("mysql://u:secret@h/db", "file:///tmp")
+            .await
+            .unwrap_err();
+        assert!(matches!(e, ConnectError::Database { .. }), "{e:?}");
+        assert_eq!(
+            e.to_string(),
+            "connecting to the database mysql://u:***@h/db"
+        );
+        assert!(std::error::Error::source(&e).is_some());
+        let dir = tempfile::tempdir().unwrap();
+        let db = format!("sqlite://{}/db.sqlite", dir.path().display());
+        let e = connect(&db, "ftp://u:secret@h/blobs").await.unwrap_err();
+        assert!(matches!(e, ConnectError::Blobs { .. }), "{e:?}");
+        assert!(!e.to_string().contains("secret"), "{e}");
     }
 
     #[test]

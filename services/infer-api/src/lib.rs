@@ -242,25 +242,7 @@ pub async fn run(
     App::build(config).await?.serve(listeners, shutdown).await
 }
 
-/// Resolves on ctrl-c or SIGTERM (for binaries).
+/// Resolves on ctrl-c or SIGTERM (for binaries): [`squeezepose_store::worker::shutdown_signal`].
 pub async fn shutdown_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
-    #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
-        }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        () = ctrl_c => {}
-        () = term => {}
-    }
-    tracing::info!("shutting down");
+    squeezepose_store::worker::shutdown_signal().await;
 }

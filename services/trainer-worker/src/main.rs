@@ -2,10 +2,8 @@
 //! (scale-out next to the API and the render workers). `--help` lists every flag and its
 //! `SQUEEZEPOSE_*` environment twin.
 
-use anyhow::Context;
 use clap::Parser;
-use squeezepose_store::blobs::BlobStore;
-use squeezepose_store::worker::WorkerConfig;
+use squeezepose_store::worker::{self, WorkerConfig};
 
 /// The squeezepose trainer worker.
 #[derive(Debug, Parser)]
@@ -27,22 +25,8 @@ async fn main() -> anyhow::Result<()> {
         )
         .init();
     let cli = Cli::parse();
-    let store = squeezepose_store::Store::connect(&cli.database_url)
-        .await
-        .with_context(|| {
-            format!(
-                "connecting to {}",
-                squeezepose_store::redact_url(&cli.database_url)
-            )
-        })?;
-    let blobs =
-        BlobStore::open(&cli.storage).with_context(|| format!("opening {}", cli.storage))?;
-    let shutdown = tokio_util::sync::CancellationToken::new();
-    let trigger = shutdown.clone();
-    tokio::spawn(async move {
-        let _ = tokio::signal::ctrl_c().await;
-        trigger.cancel();
-    });
+    let (store, blobs) = worker::connect(&cli.database_url, &cli.storage).await?;
+    let shutdown = worker::shutdown_token();
     squeezepose_trainer_worker::run(
         store,
         blobs,

@@ -1,6 +1,12 @@
-//! The render and trainer workers stepped with `run_once` over a real SQLite store and blob
-//! folder: effects keyed by the job id (a re-run publishes nothing twice), permanent failures for
-//! jobs that can never succeed, and promotion only of a better model.
+//! The render and trainer workers stepped with `run_once` over a real store and blob folder, each
+//! test on SQLite and on PostgreSQL (`SQUEEZEPOSE_TEST_POSTGRES`; skipped loudly when unset), on a
+//! fresh database: effects keyed by the job id (a re-run publishes nothing twice), permanent
+//! failures for jobs that can never succeed, and promotion only of a better model.
+
+// The store's own test harness: a fresh database per test on either backend (`TestDb`) and
+// `both_backends!`.
+#[path = "../../../crates/store/tests/common/mod.rs"]
+mod common;
 
 use bytes::Bytes;
 use serde_json::json;
@@ -14,6 +20,17 @@ use squeezepose_store::jobs::{JobKind, JobStatus, NewJob};
 use squeezepose_store::scenes::SceneFormat;
 use squeezepose_store::worker::{Outcome, Worker, WorkerConfig};
 use squeezepose_trainer_worker::{RetrainParams, TrainerWorker, retrain_chain};
+
+use common::TestDb;
+
+both_backends! {
+    a_retrain_renders_trains_evaluates_and_promotes_and_a_rerun_publishes_nothing_twice
+        => a_retrain_publishes_once_on_sqlite, a_retrain_publishes_once_on_postgres;
+    a_candidate_worse_than_the_active_model_is_not_promoted
+        => a_worse_candidate_is_not_promoted_on_sqlite, a_worse_candidate_is_not_promoted_on_postgres;
+    jobs_that_can_never_succeed_fail_at_once_without_retries
+        => hopeless_jobs_fail_at_once_on_sqlite, hopeless_jobs_fail_at_once_on_postgres;
+}
 
 struct Fixture {
     store: Store,
@@ -37,12 +54,10 @@ fn jpeg(width: u16, height: u16, seed: u32) -> Vec<u8> {
 }
 
 /// An environment with a camera, 12 training and 4 test images (patterns along a line) and a
-/// plane scene.
-async fn fixture() -> Fixture {
+/// plane scene, in the store on `db` (which outlives the fixture) and a fresh blob folder.
+async fn fixture(db: &TestDb) -> Fixture {
     let dir = tempfile::tempdir().unwrap();
-    let store = Store::connect(&format!("sqlite://{}/db.sqlite", dir.path().display()))
-        .await
-        .unwrap();
+    let store = db.store().await;
     let blobs = BlobStore::open(&format!("file://{}/blobs", dir.path().display())).unwrap();
     let camera = json!({"width": 48, "height": 36, "model": "PINHOLE", "fx": 40.0, "fy": 40.0, "cx": 24.0, "cy": 18.0});
     let env = store
@@ -132,9 +147,10 @@ fn small_retrain() -> RetrainParams {
     .unwrap()
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_retrain_renders_trains_evaluates_and_promotes_and_a_rerun_publishes_nothing_twice() {
-    let f = fixture().await;
+async fn a_retrain_renders_trains_evaluates_and_promotes_and_a_rerun_publishes_nothing_twice(
+    db: &TestDb,
+) {
+    let f = fixture(db).await;
     let chain = retrain_chain(f.env.id, &small_retrain(), 0, None);
     let jobs = f.store.jobs().enqueue_chain(chain).await.unwrap();
     let ids: Vec<i64> = jobs.iter().map(|e| e.job.id).collect();
@@ -199,9 +215,8 @@ async fn a_retrain_renders_trains_evaluates_and_promotes_and_a_rerun_publishes_n
     assert_eq!(train.result.unwrap()["model_version"], 1);
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_candidate_worse_than_the_active_model_is_not_promoted() {
-    let f = fixture().await;
+async fn a_candidate_worse_than_the_active_model_is_not_promoted(db: &TestDb) {
+    let f = fixture(db).await;
     // Train a model (version 1), promote it.
     let chain = retrain_chain(f.env.id, &small_retrain(), 0, None);
     f.store.jobs().enqueue_chain(chain).await.unwrap();
@@ -260,9 +275,8 @@ async fn a_candidate_worse_than_the_active_model_is_not_promoted() {
     );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn jobs_that_can_never_succeed_fail_at_once_without_retries() {
-    let f = fixture().await;
+async fn jobs_that_can_never_succeed_fail_at_once_without_retries(db: &TestDb) {
+    let f = fixture(db).await;
     let bare = f
         .store
         .environments()
