@@ -381,6 +381,30 @@ impl JobCounts {
     }
 }
 
+/// One job that reached a terminal status, as the job-duration metric reads it
+/// ([`Jobs::finished_after`]).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FinishedJob {
+    /// Its id.
+    pub id: i64,
+    /// What it did.
+    pub kind: JobKind,
+    /// How it ended (`succeeded`, `failed`, `cancelled` or `dead`).
+    pub status: JobStatus,
+    /// When it was first claimed (epoch ms); `None` when it was cancelled before it ever ran.
+    pub started_at: Option<i64>,
+    /// When it ended (epoch ms).
+    pub finished_at: i64,
+}
+
+impl FinishedJob {
+    /// From its first claim to its end, seconds; `None` when it never ran.
+    pub fn run_seconds(&self) -> Option<f64> {
+        self.started_at
+            .map(|s| (self.finished_at - s).max(0) as f64 / 1000.0)
+    }
+}
+
 const COLUMNS: &str = "id, kind, environment_id, status, priority, payload, attempts, max_attempts, \
     run_after, lease_owner, lease_expires_at, heartbeat_at, progress, progress_message, result, error, \
     idempotency_key, parent_id, cancel_requested, created_at, updated_at, started_at, finished_at";
@@ -1049,6 +1073,43 @@ impl Jobs<'_> {
         }
         let rows = q.fetch_all(self.pool()).await?;
         rows.iter().map(job_from_row).collect()
+    }
+
+    /// Jobs that ended after the watermark `(finished_at, id)` (exclusive), in the order they
+    /// ended, at most `limit` (1–1000). Pass the last row's `(finished_at, id)` to read on; a job
+    /// retried after a failure counts again when it ends again.
+    pub async fn finished_after(
+        &self,
+        finished_at: i64,
+        id: i64,
+        limit: u32,
+    ) -> Result<Vec<FinishedJob>> {
+        let limit = i64::from(limit.clamp(1, 1000));
+        let rows = sqlx::query(&format!(
+            "SELECT id, kind, status, started_at, finished_at FROM jobs \
+             WHERE finished_at IS NOT NULL AND status IN ('succeeded', 'failed', 'cancelled', 'dead') \
+             AND (finished_at > $1 OR (finished_at = $1 AND id > $2)) \
+             ORDER BY finished_at, id LIMIT {limit}"
+        ))
+        .bind(finished_at)
+        .bind(id)
+        .fetch_all(self.pool())
+        .await?;
+        rows.iter()
+            .map(|row| {
+                let kind: String = row.try_get("kind")?;
+                Ok(FinishedJob {
+                    id: row.try_get("id")?,
+                    kind: kind.parse().map_err(|_| Error::UnknownValue {
+                        what: "job kind",
+                        value: kind,
+                    })?,
+                    status: row.try_get::<String, _>("status")?.parse()?,
+                    started_at: row.try_get("started_at")?,
+                    finished_at: row.try_get("finished_at")?,
+                })
+            })
+            .collect()
     }
 
     /// Counts by kind and status, over all jobs or one environment's.

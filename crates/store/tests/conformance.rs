@@ -36,6 +36,7 @@ both_backends! {
     expired_leases_are_reclaimed_and_the_late_worker_is_refused => expired_leases_are_reclaimed_and_the_late_worker_is_refused_sqlite, expired_leases_are_reclaimed_and_the_late_worker_is_refused_postgres;
     a_child_runs_after_its_parent_succeeds_and_fails_with_it => a_child_runs_after_its_parent_succeeds_and_fails_with_it_sqlite, a_child_runs_after_its_parent_succeeds_and_fails_with_it_postgres;
     jobs_are_listed_filtered_and_counted => jobs_are_listed_filtered_and_counted_sqlite, jobs_are_listed_filtered_and_counted_postgres;
+    finished_jobs_are_read_in_the_order_they_ended => finished_jobs_are_read_in_the_order_they_ended_sqlite, finished_jobs_are_read_in_the_order_they_ended_postgres;
     unknown_kinds_and_malformed_payloads_are_rejected_without_stopping_workers => unknown_kinds_and_malformed_payloads_are_rejected_without_stopping_workers_sqlite, unknown_kinds_and_malformed_payloads_are_rejected_without_stopping_workers_postgres;
     run_once_handles_one_job_then_reports_empty => run_once_handles_one_job_then_reports_empty_sqlite, run_once_handles_one_job_then_reports_empty_postgres;
     the_worker_loop_heartbeats_while_a_long_handler_runs => the_worker_loop_heartbeats_while_a_long_handler_runs_sqlite, the_worker_loop_heartbeats_while_a_long_handler_runs_postgres;
@@ -972,6 +973,81 @@ async fn jobs_are_listed_filtered_and_counted(db: &TestDb) {
         rest.iter()
             .all(|j| j.id < queued_env[1].id && j.status == JobStatus::Queued)
     );
+}
+
+async fn finished_jobs_are_read_in_the_order_they_ended(db: &TestDb) {
+    let base = db.store().await;
+    let (store, clock) = clocked(&base);
+    let jobs = store.jobs();
+    let lease = Duration::from_secs(60);
+    let enqueue = |kind| jobs.enqueue(NewJob::new(kind, json!({})).max_attempts(1));
+    let a = enqueue(JobKind::Render).await.unwrap().job.id;
+    let b = enqueue(JobKind::Train).await.unwrap().job.id;
+    let c = enqueue(JobKind::Render).await.unwrap().job.id;
+    let d = enqueue(JobKind::Render).await.unwrap().job.id;
+    // a runs 5 s and succeeds; b runs 2 s and fails for good; c is cancelled before it runs;
+    // d is still running.
+    let ca = jobs
+        .claim("w", &[JobKind::Render], lease)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(ca.job.id, a);
+    clock.advance(5 * SEC);
+    jobs.complete(&ca.lease, &json!({})).await.unwrap();
+    let cb = jobs
+        .claim("w", &[JobKind::Train], lease)
+        .await
+        .unwrap()
+        .unwrap();
+    clock.advance(2 * SEC);
+    jobs.fail(&cb.lease, "bad payload", Failure::Permanent)
+        .await
+        .unwrap();
+    clock.advance(SEC);
+    jobs.cancel(c).await.unwrap();
+    let cd = jobs
+        .claim("w", &[JobKind::Render], lease)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(cd.job.id, d);
+
+    let all = jobs.finished_after(0, 0, 1000).await.unwrap();
+    let seen: Vec<_> = all
+        .iter()
+        .map(|f| (f.id, f.kind, f.status, f.run_seconds()))
+        .collect();
+    assert_eq!(
+        seen,
+        vec![
+            (a, JobKind::Render, JobStatus::Succeeded, Some(5.0)),
+            (b, JobKind::Train, JobStatus::Failed, Some(2.0)),
+            (c, JobKind::Render, JobStatus::Cancelled, None),
+        ]
+    );
+    // Reading on from a watermark, a page at a time.
+    let after_a = jobs
+        .finished_after(all[0].finished_at, all[0].id, 1)
+        .await
+        .unwrap();
+    assert_eq!(after_a.iter().map(|f| f.id).collect::<Vec<_>>(), vec![b]);
+    let last = &all[2];
+    assert!(
+        jobs.finished_after(last.finished_at, last.id, 1000)
+            .await
+            .unwrap()
+            .is_empty()
+    );
+    // d ends: it is the only one past the watermark.
+    clock.advance(3 * SEC);
+    jobs.complete(&cd.lease, &json!({})).await.unwrap();
+    let next = jobs
+        .finished_after(last.finished_at, last.id, 1000)
+        .await
+        .unwrap();
+    assert_eq!(next.len(), 1);
+    assert_eq!((next[0].id, next[0].run_seconds()), (d, Some(3.0)));
 }
 
 async fn unknown_kinds_and_malformed_payloads_are_rejected_without_stopping_workers(db: &TestDb) {

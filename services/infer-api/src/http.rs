@@ -184,6 +184,9 @@ pub(crate) async fn metrics_text(State(state): State<AppState>) -> Response {
         Ok(counts) => state.metrics.set_jobs(&counts),
         Err(e) => tracing::warn!(error = %e, "could not count jobs for /metrics"),
     }
+    if let Err(e) = state.manager.collect_finished_jobs(&state.metrics).await {
+        tracing::warn!(error = %e, "could not read finished jobs for /metrics");
+    }
     (
         [(header::CONTENT_TYPE, metrics::CONTENT_TYPE)],
         state.metrics.encode(),

@@ -301,6 +301,14 @@ impl Manager {
         Ok(self.store.jobs().counts(None).await?)
     }
 
+    /// Reads the jobs that ended since the last scrape into `metrics` (the job-duration metric).
+    pub async fn collect_finished_jobs(
+        &self,
+        metrics: &crate::metrics::Metrics,
+    ) -> Result<usize, ApiError> {
+        Ok(metrics.collect_finished_jobs(&self.store).await?)
+    }
+
     /// Refreshes `name` in this replica's registry and tells the others.
     async fn reload(&self, name: &str) {
         match self.registry.refresh(name).await {

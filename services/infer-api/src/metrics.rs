@@ -44,6 +44,11 @@ struct ReasonLabels {
     reason: String,
 }
 
+fn job_histogram() -> Histogram {
+    // 0.1 s … ~3.6 h.
+    Histogram::new(exponential_buckets(0.1, 2.0, 18))
+}
+
 fn latency_histogram() -> Histogram {
     // 0.5 ms … ~16 s.
     Histogram::new(exponential_buckets(0.0005, 2.0, 16))
@@ -62,6 +67,12 @@ pub struct Metrics {
     models_loaded: Gauge,
     shed: Family<ReasonLabels, Counter>,
     jobs: Family<JobLabels, Gauge>,
+    job_duration: Family<JobLabels, Histogram, fn() -> Histogram>,
+    /// The last job read into `job_duration`: `(finished_at, id)`. Starts at this instance's
+    /// creation, so each replica counts the jobs that ended while it ran (a restart resets the
+    /// histogram, as for every Prometheus counter). The async lock also keeps two concurrent
+    /// scrapes from counting a job twice.
+    job_watermark: tokio::sync::Mutex<(i64, i64)>,
 }
 
 impl Default for Metrics {
@@ -134,6 +145,17 @@ impl Metrics {
             "Jobs in the store's queue by kind and status (read when scraped)",
             jobs.clone(),
         );
+        let job_duration =
+            Family::<JobLabels, Histogram, fn() -> Histogram>::new_with_constructor(job_histogram);
+        registry.register(
+            "job_duration_seconds",
+            "Run time of the jobs that ended (first claim to end) by kind and final status, read from \
+             the store when scraped",
+            job_duration.clone(),
+        );
+        let now_ms = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis() as i64);
         Self {
             registry,
             http_requests,
@@ -145,6 +167,8 @@ impl Metrics {
             models_loaded,
             shed,
             jobs,
+            job_duration,
+            job_watermark: tokio::sync::Mutex::new((now_ms, 0)),
         }
     }
 
@@ -205,6 +229,39 @@ impl Metrics {
                         status: status.as_str().to_owned(),
                     })
                     .set(counts.get(kind, status));
+            }
+        }
+    }
+
+    /// Reads the jobs that ended since the last call from `store` into the job-duration histogram
+    /// (jobs cancelled before they ran have no run time and are skipped). On a store error the
+    /// watermark stays where the last good page left it.
+    pub async fn collect_finished_jobs(
+        &self,
+        store: &squeezepose_store::Store,
+    ) -> Result<usize, squeezepose_store::Error> {
+        const PAGE: u32 = 1000;
+        let mut watermark = self.job_watermark.lock().await;
+        let mut seen = 0;
+        loop {
+            let page = store
+                .jobs()
+                .finished_after(watermark.0, watermark.1, PAGE)
+                .await?;
+            for job in &page {
+                if let Some(seconds) = job.run_seconds() {
+                    self.job_duration
+                        .get_or_create(&JobLabels {
+                            kind: job.kind.as_str().to_owned(),
+                            status: job.status.as_str().to_owned(),
+                        })
+                        .observe(seconds);
+                }
+                *watermark = (job.finished_at, job.id);
+            }
+            seen += page.len();
+            if page.len() < PAGE as usize {
+                return Ok(seen);
             }
         }
     }

@@ -82,6 +82,61 @@ async fn health_and_readiness_answer_ok_and_metrics_are_prometheus_text(db: Db) 
     ] {
         assert!(text.contains(line), "{line} in {text}");
     }
+    // Job durations: a render job that ran ~200 ms, one cancelled before it ran (no run time).
+    let claimed = app
+        .store
+        .jobs()
+        .claim(
+            "test",
+            &[JobKind::Render],
+            std::time::Duration::from_secs(60),
+        )
+        .await
+        .unwrap()
+        .unwrap();
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    app.store
+        .jobs()
+        .complete(&claimed.lease, &serde_json::json!({}))
+        .await
+        .unwrap();
+    let queued = app
+        .store
+        .jobs()
+        .list(&Default::default())
+        .await
+        .unwrap()
+        .into_iter()
+        .find(|j| j.kind == JobKind::Retrain)
+        .unwrap();
+    app.store.jobs().cancel(queued.id).await.unwrap();
+    let scrape = || async {
+        app.client
+            .get(format!("{}/metrics", app.http))
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap()
+    };
+    let value = |text: &str, series: &str| -> Option<f64> {
+        text.lines()
+            .find_map(|l| l.strip_prefix(series)?.trim().parse().ok())
+    };
+    let count = r#"squeezepose_job_duration_seconds_count{kind="render",status="succeeded"}"#;
+    let sum = r#"squeezepose_job_duration_seconds_sum{kind="render",status="succeeded"}"#;
+    for _ in 0..2 {
+        // A second scrape counts nothing twice.
+        let text = scrape().await;
+        assert_eq!(value(&text, count), Some(1.0), "{text}");
+        let seconds = value(&text, sum).unwrap();
+        assert!((0.2..30.0).contains(&seconds), "{seconds} s in {text}");
+        assert!(
+            !text.contains(r#"squeezepose_job_duration_seconds_count{kind="retrain""#),
+            "a job cancelled before it ran has no run time: {text}"
+        );
+    }
     let r = app
         .client
         .get(format!("{}/docs", app.http))
