@@ -1,6 +1,6 @@
-//! 1/8-scale JPEG decoding in the DCT domain without a single full inverse DCT: what libjpeg's
-//! scaled decode (`scale_denom = 8`, OpenCV's `IMREAD_REDUCED_COLOR_8`) computes, from fewer
-//! coefficients.
+//! Reduced-scale JPEG decoding (1/8, 1/4, 1/2) in the DCT domain: what libjpeg's scaled decode
+//! (`scale_denom = 8`, OpenCV's `IMREAD_REDUCED_COLOR_8`) computes at 1/8 scale, from fewer
+//! coefficients, and an area downscale of the full decode at 1/4 and 1/2 scale.
 //!
 //! At 1/8 scale an 8×8 block of a full-resolution component becomes one pixel, and the 1×1 inverse
 //! DCT of a block is its DC term alone: `DC·Q₀/8 + 128` (libjpeg's `jpeg_idct_1x1`, rounded). The
@@ -8,11 +8,11 @@
 //! starts, but only their *lengths* matter, so this decoder skips them: one table lookup gives, for
 //! the next bits of the stream, how many bits the next AC symbols (Huffman code + magnitude bits)
 //! take and how many coefficient positions they cover, several symbols at a time when they are
-//! short. A subsampled component (the chroma of 4:2:0 or 4:2:2) covers 2 (or 4) output pixels per
-//! block on an axis; its pixels are the means of the block's 8×8 inverse DCT over the 4×4 (or 4×8,
-//! 2×4, …) cells, computed from the coefficients directly (a linear map of the odd-frequency
-//! coefficients; libjpeg's reduced `jpeg_idct_2x2` computes the same "averages of four outputs"),
-//! so chroma keeps its detail and needs no upsampling.
+//! short. A block that covers several output pixels — a subsampled component (the chroma of 4:2:0
+//! or 4:2:2) at 1/8 scale, every component at 1/4 and 1/2 scale — becomes the means of its 8×8
+//! inverse DCT over its 2×2, 4×4, … (up to 1×1: the full IDCT) cells, computed from the
+//! coefficients directly (a linear map; at 1/8 scale libjpeg's reduced `jpeg_idct_2x2` computes
+//! the same "averages of four outputs"), so chroma keeps its detail and needs no upsampling.
 //!
 //! Against libjpeg-turbo (OpenCV 4.x) on the same files: bit-identical for 4:4:4 and grayscale,
 //! within 0.02 levels mean (float vs. fixed-point rounding) for 4:2:0. For 4:2:2 libjpeg takes
@@ -20,22 +20,22 @@
 //! the 2×1 cells here are closer to the full decode.
 //!
 //! Handled: baseline and extended sequential Huffman frames (SOF0, SOF1), 8-bit samples, 1 or 3
-//! components with sampling ratios of 1, 2 or 4, interleaved or not, restart intervals. Anything
-//! else (progressive, arithmetic coding, 12-bit, CMYK/YCCK, DNL, ratio 3, …) is
-//! [`DcError::Unsupported`], and data this decoder finds corrupt or truncated is
-//! [`DcError::Corrupt`]; the caller ([`crate::preprocess`]) then decodes with `jpeg-decoder` at 1/8
-//! scale, so such files behave exactly as before.
+//! components with sampling ratios of 1, 2 or 4 (at 1/2 scale: 1 or 2), interleaved or not,
+//! restart intervals. Anything else (progressive, arithmetic coding, 12-bit, CMYK/YCCK, DNL,
+//! ratio 3, …) is [`DcError::Unsupported`], and data this decoder finds corrupt or truncated is
+//! [`DcError::Corrupt`]; the caller ([`crate::preprocess`]) then decodes with `jpeg-decoder` at the
+//! same scale, so such files behave exactly as before.
 //!
-//! The output has `jpeg-decoder`'s 1/8-scale geometry (`⌈W/8⌉×⌈H/8⌉`) and colour transform choice
-//! (JFIF/Adobe/component ids), with JFIF YCbCr→RGB in 20-bit fixed point.
+//! The output has `jpeg-decoder`'s reduced-scale geometry (`⌈W/d⌉×⌈H/d⌉`) and colour transform
+//! choice (JFIF/Adobe/component ids), with JFIF YCbCr→RGB in 20-bit fixed point.
 
 use crate::preprocess::RgbImage;
 
-/// Why the fast 1/8-scale decoder did not produce an image.
+/// Why the fast reduced-scale decoder did not produce an image.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum DcError {
     /// A valid JPEG variant outside what this decoder handles (decode it another way).
-    #[error("not handled by the fast 1/8-scale decoder: {0}")]
+    #[error("not handled by the fast reduced-scale decoder: {0}")]
     Unsupported(&'static str),
     /// Corrupt or truncated data.
     #[error("corrupt JPEG: {0}")]
@@ -460,44 +460,58 @@ const ZIGZAG: [usize; 64] = [
     52, 45, 38, 31, 39, 46, 53, 60, 61, 54, 47, 55, 62, 63,
 ];
 
-/// The reduced inverse DCT of a subsampled component: its block becomes `rx × ry` pixels, each the
-/// mean of the 8×8 inverse DCT over its cell, as a linear map of the dequantized coefficients.
+/// Most pixels one block becomes (8×8: a full inverse DCT).
+const MAX_CELLS: usize = 64;
+
+/// The reduced inverse DCT of a block that becomes `rx × ry` pixels (2 ≤ `rx·ry` ≤ 64; `rx`, `ry`
+/// in 1, 2, 4, 8), each the mean of the 8×8 inverse DCT over its cell, as a linear map of the
+/// dequantized coefficients.
 struct BoxIdct {
     rx: u32,
     ry: u32,
     /// `weights[k][o]`: contribution of the quantized coefficient at zigzag position `k` to output
     /// `o` (row-major in the block's `rx × ry` cells), dequantization included; zero past 63 (where
     /// a corrupt run may point).
-    weights: Box<[[f32; 16]; 80]>,
+    weights: Box<[[f32; MAX_CELLS]; 80]>,
 }
 
-impl BoxIdct {
-    fn new(rx: u32, ry: u32, quant: &[u16; 64]) -> Self {
-        // mean over cell i (of `n` cells on the axis) of the 1-D basis function u:
-        // (1/g) Σ_{x in cell} c(u)/2 · cos((2x+1)uπ/16), c(0) = 1/√2.
-        let axis = |n: u32, i: u32, u: usize| -> f64 {
-            let g = 8 / n;
+/// `axis[i][u]`: the mean over cell `i` (of `n` cells on an axis) of the 1-D DCT basis function
+/// `u`, `(1/g) Σ_{x in cell} c(u)/2 · cos((2x+1)uπ/16)` with `g = 8/n`, `c(0) = 1/√2`.
+fn axis_means(n: u32) -> [[f64; 8]; 8] {
+    let g = 8 / n;
+    let mut axis = [[0f64; 8]; 8];
+    for (i, row) in axis.iter_mut().take(n as usize).enumerate() {
+        for (u, m) in row.iter_mut().enumerate() {
             let c = if u == 0 {
                 std::f64::consts::FRAC_1_SQRT_2
             } else {
                 1.0
             };
-            (i * g..(i + 1) * g)
+            let i = i as u32;
+            *m = (i * g..(i + 1) * g)
                 .map(|x| {
                     c / 2.0 * ((2 * x + 1) as f64 * u as f64 * std::f64::consts::PI / 16.0).cos()
                 })
                 .sum::<f64>()
-                / g as f64
-        };
-        let mut weights = Box::new([[0f32; 16]; 80]);
+                / g as f64;
+        }
+    }
+    axis
+}
+
+impl BoxIdct {
+    fn new(rx: u32, ry: u32, quant: &[u16; 64]) -> Self {
+        debug_assert!(rx * ry >= 2 && rx <= 8 && ry <= 8);
+        let (ax, ay) = (axis_means(rx), axis_means(ry));
+        let mut weights = Box::new([[0f32; MAX_CELLS]; 80]);
         for (k, w) in weights.iter_mut().take(64).enumerate() {
             let (v, u) = (ZIGZAG[k] / 8, ZIGZAG[k] % 8);
-            for i in 0..ry {
-                for j in 0..rx {
-                    let x = axis(ry, i, v) * axis(rx, j, u) * quant[k] as f64;
+            for i in 0..ry as usize {
+                for j in 0..rx as usize {
+                    let x = ay[i][v] * ax[j][u] * quant[k] as f64;
                     // The even basis functions average to zero over a half or quarter.
                     if x.abs() > 1e-9 {
-                        w[(i * rx + j) as usize] = x as f32;
+                        w[i * rx as usize + j] = x as f32;
                     }
                 }
             }
@@ -506,15 +520,15 @@ impl BoxIdct {
     }
 }
 
-/// Decodes the AC coefficients of one block of a subsampled component into the `N = rx·ry`
-/// pixel values (less 128) of its reduced IDCT, given its DC coefficient.
+/// Decodes the AC coefficients of one block into the `N = rx·ry` pixel values (less 128) of its
+/// reduced IDCT, given its DC coefficient.
 #[inline(always)]
 fn decode_box<const N: usize>(
     r: &mut BitReader<'_>,
     t: &AcTable,
     idct: &BoxIdct,
     dc: i16,
-    out: &mut [f32; 16],
+    out: &mut [f32; MAX_CELLS],
 ) -> Result<(), DcError> {
     let w0 = &idct.weights[0];
     for o in 0..N {
@@ -559,13 +573,21 @@ struct Frame {
     vmax: u32,
     mcux: u32,
     mcuy: u32,
-    /// Output pixels of each component, `mcux·hmax × mcuy·vmax` (the MCU grid at 1/8 scale).
+    /// Output pixels per block edge of a full-resolution component: 8 / the scale denominator
+    /// (1 at 1/8 scale, 2 at 1/4, 4 at 1/2).
+    per_block: u32,
+    /// Output pixels of each component, `mcux·hmax·per_block × mcuy·vmax·per_block` (the MCU grid
+    /// at the output scale).
     planes: Vec<Vec<u8>>,
 }
 
 impl Frame {
     fn stride(&self) -> u32 {
-        self.mcux * self.hmax
+        self.mcux * self.hmax * self.per_block
+    }
+
+    fn plane_rows(&self) -> u32 {
+        self.mcuy * self.vmax * self.per_block
     }
 }
 
@@ -590,6 +612,19 @@ enum Colour {
 
 /// Decodes a JPEG at 1/8 scale (`⌈W/8⌉×⌈H/8⌉` RGB) in the DCT domain.
 pub fn decode(bytes: &[u8]) -> Result<RgbImage, DcError> {
+    decode_scaled(bytes, 8)
+}
+
+/// Decodes a JPEG at 1/`denominator` scale (`⌈W/d⌉×⌈H/d⌉` RGB; `denominator` 2, 4 or 8) in the
+/// DCT domain: each output pixel is the mean of the full inverse DCT over its `d×d` cell (an area
+/// downscale of the full decode), computed from the coefficients; at 1/8 scale a full-resolution
+/// component needs only the DC terms. A component whose block would become more than 8 pixels on
+/// an axis (4:1:1 chroma at 1/2 scale) is [`DcError::Unsupported`].
+pub fn decode_scaled(bytes: &[u8], denominator: u32) -> Result<RgbImage, DcError> {
+    if !matches!(denominator, 2 | 4 | 8) {
+        return Err(DcError::Unsupported("scale other than 1/2, 1/4 or 1/8"));
+    }
+    let per_block = 8 / denominator;
     if !bytes.starts_with(&[0xFF, 0xD8]) {
         return corrupt("no SOI marker");
     }
@@ -636,7 +671,7 @@ pub fn decode(bytes: &[u8]) -> Result<RgbImage, DcError> {
                 if frame.is_some() {
                     return Err(DcError::Unsupported("several frames"));
                 }
-                frame = Some(parse_sof(seg)?);
+                frame = Some(parse_sof(seg, per_block)?);
             }
             0xC2 | 0xC3 | 0xC5..=0xC7 | 0xC9..=0xCB | 0xCD..=0xCF => {
                 return Err(DcError::Unsupported("not a sequential Huffman frame"));
@@ -671,10 +706,10 @@ pub fn decode(bytes: &[u8]) -> Result<RgbImage, DcError> {
         return corrupt("not all components have data");
     }
     let colour = colour_transform(&frame, jfif, adobe)?;
-    Ok(assemble(&frame, colour))
+    Ok(assemble(&frame, colour, denominator))
 }
 
-fn parse_sof(seg: &[u8]) -> Result<Frame, DcError> {
+fn parse_sof(seg: &[u8], per_block: u32) -> Result<Frame, DcError> {
     if seg.len() < 6 {
         return corrupt("short frame header");
     }
@@ -716,7 +751,8 @@ fn parse_sof(seg: &[u8]) -> Result<Frame, DcError> {
     }
     let hmax = comps.iter().map(|c| c.h).max().unwrap_or(1);
     let vmax = comps.iter().map(|c| c.v).max().unwrap_or(1);
-    // Each block of a component covers hmax/h × vmax/v output pixels: 1, 2 or 4 on each axis.
+    // Each block of a component covers hmax/h × vmax/v output pixels at 1/8 scale: 1, 2 or 4 on
+    // each axis; `per_block` times that at larger scales, at most 8 (a full inverse DCT).
     if comps
         .iter()
         .any(|c| !matches!(hmax / c.h, 1 | 2 | 4) || !matches!(vmax / c.v, 1 | 2 | 4))
@@ -724,12 +760,20 @@ fn parse_sof(seg: &[u8]) -> Result<Frame, DcError> {
     {
         return Err(DcError::Unsupported("sampling ratio other than 1, 2 or 4"));
     }
+    if comps
+        .iter()
+        .any(|c| per_block * hmax / c.h > 8 || per_block * vmax / c.v > 8)
+    {
+        return Err(DcError::Unsupported(
+            "chroma subsampled 4 times at 1/2 scale (more than 8 pixels per block)",
+        ));
+    }
     if n > 1 && comps.iter().map(|c| c.h * c.v).sum::<u32>() > 10 {
         return corrupt("more than 10 blocks per MCU");
     }
     let mcux = width.div_ceil(8 * hmax);
     let mcuy = height.div_ceil(8 * vmax);
-    let size = (mcux * hmax) as usize * (mcuy * vmax) as usize;
+    let size = (mcux * hmax * per_block) as usize * (mcuy * vmax * per_block) as usize;
     Ok(Frame {
         width,
         height,
@@ -739,6 +783,7 @@ fn parse_sof(seg: &[u8]) -> Result<Frame, DcError> {
         vmax,
         mcux,
         mcuy,
+        per_block,
     })
 }
 
@@ -863,7 +908,7 @@ fn decode_scan(
         f.comps[c].scanned = true;
         scan_comps.push(c);
         // Output pixels per block of this component, and blocks per MCU (1×1 when not interleaved).
-        let (rx, ry) = (f.hmax / comp.h, f.vmax / comp.v);
+        let (rx, ry) = (f.per_block * f.hmax / comp.h, f.per_block * f.vmax / comp.v);
         let (h, v) = if ns == 1 { (1, 1) } else { (comp.h, comp.v) };
         for by in 0..v {
             for bx in 0..h {
@@ -892,7 +937,7 @@ fn decode_scan(
         (f.mcux, f.mcuy)
     };
     let stride = f.stride() as usize;
-    let plane_rows = (f.mcuy * f.vmax) as usize;
+    let plane_rows = f.plane_rows() as usize;
     let mut planes: Vec<&mut [u8]> = f.planes.iter_mut().map(|p| p.as_mut_slice()).collect();
     let seg = unstuff(bytes, pos)?;
     let mut pred = [0i16; 4];
@@ -907,7 +952,7 @@ fn decode_scan(
     let mut r = BitReader::new(&seg.data, 0);
     let mut limit = interval_end(0) * 8;
     let mut left = restart_interval;
-    let mut cells = [0f32; 16];
+    let mut cells = [0f32; MAX_CELLS];
     for uy in 0..units_y {
         for ux in 0..units_x {
             if restart_interval > 0 {
@@ -944,7 +989,9 @@ fn decode_scan(
                             2 => decode_box::<2>(&mut r, b.ac, idct, *p, &mut cells)?,
                             4 => decode_box::<4>(&mut r, b.ac, idct, *p, &mut cells)?,
                             8 => decode_box::<8>(&mut r, b.ac, idct, *p, &mut cells)?,
-                            _ => decode_box::<16>(&mut r, b.ac, idct, *p, &mut cells)?,
+                            16 => decode_box::<16>(&mut r, b.ac, idct, *p, &mut cells)?,
+                            32 => decode_box::<32>(&mut r, b.ac, idct, *p, &mut cells)?,
+                            _ => decode_box::<64>(&mut r, b.ac, idct, *p, &mut cells)?,
                         }
                         let (rx, ry) = (idct.rx as usize, idct.ry as usize);
                         if x + rx <= stride && y + ry <= plane_rows {
@@ -997,10 +1044,10 @@ fn f2f(x: f32) -> i32 {
     (x * (1 << FIXED) as f32 + 0.5) as i32
 }
 
-/// Component planes → interleaved RGB, cut to `⌈W/8⌉×⌈H/8⌉`.
-fn assemble(f: &Frame, colour: Option<Colour>) -> RgbImage {
-    let out_w = f.width.div_ceil(8) as usize;
-    let out_h = f.height.div_ceil(8) as usize;
+/// Component planes → interleaved RGB, cut to `⌈W/d⌉×⌈H/d⌉`.
+fn assemble(f: &Frame, colour: Option<Colour>, denominator: u32) -> RgbImage {
+    let out_w = f.width.div_ceil(denominator) as usize;
+    let out_h = f.height.div_ceil(denominator) as usize;
     let stride = f.stride() as usize;
     let mut data = vec![0u8; out_w * out_h * 3];
     let (cr_r, cb_g, cr_g, cb_b) = (f2f(1.40200), f2f(0.34414), f2f(0.71414), f2f(1.77200));

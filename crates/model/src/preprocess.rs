@@ -4,10 +4,11 @@
 //! 1. Sniff the format (JPEG or PNG) and read the size from the header; refuse images over
 //!    [`MAX_PIXELS`] before any pixel is decoded.
 //! 2. Decode. A JPEG at least twice the needed size is decoded at 1/2, 1/4 or 1/8 scale in the DCT
-//!    domain (the largest reduction that still leaves at least the needed pixels). At 1/8 a baseline
-//!    JPEG goes through [`crate::jpeg_dc`] (luma from the DC terms, subsampled chroma from a reduced
-//!    IDCT, as libjpeg's scaled decode; several times faster than `jpeg-decoder`); other variants,
-//!    and data that decoder finds corrupt, go through `jpeg-decoder`.
+//!    domain (the largest reduction that still leaves at least the needed pixels). A baseline JPEG
+//!    goes through [`crate::jpeg_dc`] (at 1/8 luma from the DC terms; otherwise each output pixel
+//!    the mean of the inverse DCT over its cell, computed from the coefficients; several times
+//!    faster than `jpeg-decoder`); other variants, and data that decoder finds corrupt, go through
+//!    `jpeg-decoder` at the same scale.
 //! 3. Resize and crop by the model's [`ResizePolicy`] with `fast_image_resize` (SIMD, bilinear
 //!    convolution filter). An image already at the target size is not resampled.
 //! 4. Normalize to `(rgb / 255 − mean) / std` with the ImageNet mean/std, planar `[3, H, W]`.
@@ -89,8 +90,8 @@ pub struct PreprocessInfo {
     pub decoded: (u32, u32),
     /// Whether a resample was needed (false when the decoded image already had the target size).
     pub resampled: bool,
-    /// Whether the JPEG was decoded by the fast 1/8-scale decoder ([`crate::jpeg_dc`]) rather than
-    /// `jpeg-decoder`.
+    /// Whether the JPEG was decoded by the fast reduced-scale decoder ([`crate::jpeg_dc`]) rather
+    /// than `jpeg-decoder`.
     pub fast_jpeg: bool,
 }
 
@@ -213,7 +214,7 @@ impl Preprocessor {
     }
 
     /// Decodes a JPEG at the reduction [`Preprocessor::jpeg_reduction`] picks; the flag tells
-    /// whether the fast 1/8-scale decoder did it.
+    /// whether the fast reduced-scale decoder did it.
     fn decode_jpeg(
         &self,
         bytes: &[u8],
@@ -221,15 +222,15 @@ impl Preprocessor {
         height: u32,
     ) -> Result<(RgbImage, bool), ImageError> {
         let d = self.jpeg_reduction(width, height);
-        if d == 8 {
-            match crate::jpeg_dc::decode(bytes) {
+        if d > 1 {
+            match crate::jpeg_dc::decode_scaled(bytes, d) {
                 Ok(image)
-                    if (image.width, image.height) == (width.div_ceil(8), height.div_ceil(8)) =>
+                    if (image.width, image.height) == (width.div_ceil(d), height.div_ceil(d)) =>
                 {
                     return Ok((image, true));
                 }
                 Ok(image) => tracing::debug!(
-                    "1/8-scale decode gave {}x{} for a {width}x{height} JPEG; using jpeg-decoder",
+                    "1/{d}-scale decode gave {}x{} for a {width}x{height} JPEG; using jpeg-decoder",
                     image.width,
                     image.height
                 ),

@@ -124,13 +124,18 @@ fn encode(img: &RgbImage, e: Enc) -> Vec<u8> {
 
 /// Mean of each 8×8 block (partial blocks at the right and bottom: the pixels that exist).
 fn block_means(img: &RgbImage) -> Vec<f64> {
+    cell_means(img, 8)
+}
+
+/// Mean of each `d×d` cell (partial cells at the right and bottom: the pixels that exist).
+fn cell_means(img: &RgbImage, d: usize) -> Vec<f64> {
     let (w, h) = (img.width as usize, img.height as usize);
-    let (bw, bh) = (w.div_ceil(8), h.div_ceil(8));
+    let (bw, bh) = (w.div_ceil(d), h.div_ceil(d));
     let mut sums = vec![0f64; bw * bh * 3];
     let mut counts = vec![0f64; bw * bh];
     for y in 0..h {
         for x in 0..w {
-            let b = (y / 8) * bw + x / 8;
+            let b = (y / d) * bw + x / d;
             counts[b] += 1.0;
             for c in 0..3 {
                 sums[b * 3 + c] += img.data[(y * w + x) * 3 + c] as f64;
@@ -281,54 +286,89 @@ fn is_subsampled(name: &str) -> bool {
 }
 
 #[test]
-fn pixels_match_the_block_means_of_a_full_decode() {
-    // What a 1/8-scale decode should give: the mean of each 8×8 block of the full-resolution
-    // image (jpeg-decoder, full IDCT and upsampling). Sizes that are not multiples of the MCU, so
+fn pixels_match_the_cell_means_of_a_full_decode_at_every_scale() {
+    // What a 1/d-scale decode should give: the mean of each d×d cell of the full-resolution image
+    // (jpeg-decoder, full IDCT and upsampling). Sizes that are not multiples of the MCU, so
     // partial MCUs and edge blocks are covered.
     let images = [photo(517, 389, 7), sparse(517, 389, 8)];
-    for ((name, e), img) in configs()
-        .into_iter()
-        .flat_map(|c| images.iter().map(move |img| (c, img)))
-        // jpeg-encoder 0.7.1 panics building optimized tables for the sparse image ("Got zero size
-        // code").
-        .filter(|((_, e), img)| !(e.optimized && std::ptr::eq(*img, &images[1])))
-    {
-        let bytes = encode(img, e);
-        if e.restart > 0 {
+    for d in [8u32, 4, 2] {
+        for ((name, e), img) in configs()
+            .into_iter()
+            .flat_map(|c| images.iter().map(move |img| (c, img)))
+            // jpeg-encoder 0.7.1 panics building optimized tables for the sparse image ("Got zero
+            // size code").
+            .filter(|((_, e), img)| !(e.optimized && std::ptr::eq(*img, &images[1])))
+        {
+            let bytes = encode(img, e);
+            if e.restart > 0 {
+                assert!(
+                    bytes.windows(2).any(|w| w == [0xFF, 0xD0])
+                        && bytes.windows(2).any(|w| w == [0xFF, 0xD7]),
+                    "{name}: the encoder wrote no restart markers"
+                );
+            }
+            let ours = match jpeg_dc::decode_scaled(&bytes, d) {
+                Ok(image) => image,
+                // 4:1:1 chroma would need 16 pixels per block across at 1/2 scale.
+                Err(DcError::Unsupported(_)) if d == 2 && name.starts_with("4:1:1") => continue,
+                Err(err) => panic!("{name} at 1/{d}: {err}"),
+            };
+            let (ow, oh) = (517u32.div_ceil(d), 389u32.div_ceil(d));
+            assert_eq!((ours.width, ours.height), (ow, oh), "{name} at 1/{d}");
+            let means = cell_means(&decode_rgb(&bytes).unwrap(), d as usize);
+            let (mean, _) = diff(ours.data.iter().map(|&v| v as f64), means.iter().copied());
+            // Luma alone: full resolution in every layout, so no chroma interpolation in it.
+            let luma = |p: &[f64]| 0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2];
+            let ours_f: Vec<f64> = ours.data.iter().map(|&v| v as f64).collect();
+            let (luma_mean, _) = diff(
+                ours_f.chunks_exact(3).map(luma),
+                means.chunks_exact(3).map(luma),
+            );
+            // The maximum over interior cells (edge blocks hold the encoder's padding in their DCT).
+            let interior = |i: &usize| {
+                let (x, y) = ((i / 3) as u32 % ow, (i / 3) as u32 / ow);
+                (x + 1) * d <= 512 && (y + 1) * d <= 384
+            };
+            let (_, max) = diff(
+                ours.data
+                    .iter()
+                    .enumerate()
+                    .filter(|(i, _)| interior(i))
+                    .map(|(_, &v)| v as f64),
+                means
+                    .iter()
+                    .enumerate()
+                    .filter(|(i, _)| interior(i))
+                    .map(|(_, &v)| v),
+            );
+            println!(
+                "1/{d} {name}: {} bytes, |ours - cell mean| mean {mean:.3} max {max:.1}, luma mean {luma_mean:.3}",
+                bytes.len()
+            );
             assert!(
-                bytes.windows(2).any(|w| w == [0xFF, 0xD0])
-                    && bytes.windows(2).any(|w| w == [0xFF, 0xD7]),
-                "{name}: the encoder wrote no restart markers"
+                luma_mean <= 0.6,
+                "{name} at 1/{d}: mean luma |ours - cell mean| = {luma_mean}"
+            );
+            // Subsampled chroma: the cell means of the chroma block against the means of the full
+            // decode's interpolated chroma (jpeg-decoder's triangle filter), which differ at sharp
+            // colour edges (OpenCV's IMREAD_REDUCED_COLOR_8 shows the same), the more the smaller
+            // the cells: at 1/2 scale of 4:2:0 each output pixel is one chroma sample, exact, where
+            // the reference blurs it with its neighbours.
+            let (mean_limit, max_limit) = match (is_subsampled(name), d) {
+                (false, _) => (0.8, 4.0),
+                (true, 8) => (0.8, 12.0),
+                (true, 4) => (1.0, 24.0),
+                (true, _) => (2.5, 64.0),
+            };
+            assert!(
+                mean <= mean_limit,
+                "{name} at 1/{d}: mean |ours - cell mean| = {mean}"
+            );
+            assert!(
+                max <= max_limit,
+                "{name} at 1/{d}: max |ours - cell mean| = {max}"
             );
         }
-        let dc = jpeg_dc::decode(&bytes).unwrap_or_else(|err| panic!("{name}: {err}"));
-        assert_eq!((dc.width, dc.height), (65, 49), "{name}");
-        let means = block_means(&decode_rgb(&bytes).unwrap());
-        let (mean, _) = diff(dc.data.iter().map(|&v| v as f64), means.iter().copied());
-        // The maximum over interior blocks (edge blocks hold the encoder's padding in their DCT).
-        let interior = |i: &usize| (i / 3) % 65 < 64 && (i / 3) / 65 < 48;
-        let (_, max) = diff(
-            dc.data
-                .iter()
-                .enumerate()
-                .filter(|(i, _)| interior(i))
-                .map(|(_, &v)| v as f64),
-            means
-                .iter()
-                .enumerate()
-                .filter(|(i, _)| interior(i))
-                .map(|(_, &v)| v),
-        );
-        println!(
-            "{name}: {} bytes, |ours - block mean| mean {mean:.3} max {max:.1}",
-            bytes.len()
-        );
-        // Subsampled chroma: the cell means of the chroma block against the means of the full
-        // decode's interpolated chroma, which differ at sharp colour edges (OpenCV's
-        // IMREAD_REDUCED_COLOR_8 shows the same).
-        let max_limit = if is_subsampled(name) { 12.0 } else { 4.0 };
-        assert!(mean <= 0.8, "{name}: mean |ours - block mean| = {mean}");
-        assert!(max <= max_limit, "{name}: max |ours - block mean| = {max}");
     }
 }
 
@@ -435,6 +475,37 @@ fn preprocessing_a_big_jpeg_takes_the_dct_path_and_agrees_with_the_old_path() {
 }
 
 #[test]
+fn preprocessing_a_vga_jpeg_takes_the_dct_path_at_half_scale() {
+    // 640×480 for a 224×224 model: 480/224 ≥ 2, so a 1/2-scale decode (320×240) is enough.
+    let img = photo(640, 480, 5);
+    let pre = Preprocessor::new(224, 224, ResizePolicy::CoverCenterCrop);
+    for (name, e) in [configs()[0], configs()[1]] {
+        let bytes = encode(&img, e);
+        let mut fast = vec![0.0; pre.tensor_len()];
+        let info = pre.run_into(&bytes, &mut fast).unwrap();
+        assert!(
+            info.fast_jpeg,
+            "{name}: the DCT-domain decoder was not used"
+        );
+        assert_eq!(info.decoded, (320, 240), "{name}");
+        // The ideal: 2×2 means of the full-resolution decode, then the same resize and crop.
+        let means = cell_means(&decode_rgb(&bytes).unwrap(), 2);
+        let ideal = pre
+            .run_rgb(&RgbImage {
+                width: 320,
+                height: 240,
+                data: means.iter().map(|&m| m.round() as u8).collect(),
+            })
+            .unwrap();
+        let f64s = |t: &[f32]| t.iter().map(|&v| v as f64).collect::<Vec<_>>();
+        let (err, max) = diff(f64s(&fast), f64s(&ideal));
+        println!("{name}: tensor |fast - ideal| mean {err:.5} max {max:.5}");
+        // 0.017 is one 8-bit level in normalized units; the ideal's chroma is interpolated.
+        assert!(err <= 0.02, "{name}: mean |fast - ideal| = {err}");
+    }
+}
+
+#[test]
 fn unsupported_variants_fall_back_to_jpeg_decoder() {
     let img = photo(640, 480, 5);
     let mut buf = Vec::new();
@@ -466,9 +537,13 @@ fn unsupported_variants_fall_back_to_jpeg_decoder() {
     ));
     let info = pre.run_into(&buf, &mut out).unwrap();
     assert!(!info.fast_jpeg);
-    // A JPEG whose reduction is not 1/8 never takes the fast path.
+    // A JPEG at 1/2 scale takes the fast path; one that needs every pixel does not.
     let small = encode(&photo(200, 150, 6), configs()[1].1);
     let info = pre.run_into(&small, &mut out).unwrap();
+    assert!(info.fast_jpeg);
+    assert_eq!(info.decoded, (100, 75));
+    let full = encode(&photo(100, 75, 6), configs()[1].1);
+    let info = pre.run_into(&full, &mut out).unwrap();
     assert!(!info.fast_jpeg);
     assert_eq!(info.decoded, (100, 75));
 }
@@ -773,6 +848,35 @@ fn timing_against_jpeg_decoder() {
         bytes.len(),
         median(&mut fast),
         median(&mut decode),
+        median(&mut old)
+    );
+    // 640×480 for the same model: the 1/2-scale paths.
+    let vga = match std::env::var_os("JPEG_DC_BENCH_VGA") {
+        Some(path) => std::fs::read(path).unwrap(),
+        None => encode(&photo(640, 480, 5), configs()[1].1),
+    };
+    let (mut fast, mut old) = (vec![], vec![]);
+    for _ in 0..200 {
+        fast.push(time(&mut || {
+            assert!(pre.run_into(&vga, &mut out).unwrap().fast_jpeg)
+        }));
+        old.push(time(&mut || {
+            let mut dec = jpeg_decoder::Decoder::new(vga.as_slice());
+            dec.read_info().unwrap();
+            dec.scale(320, 240).unwrap();
+            let data = dec.decode().unwrap();
+            pre.run_rgb(&RgbImage {
+                width: 320,
+                height: 240,
+                data,
+            })
+            .unwrap();
+        }));
+    }
+    println!(
+        "{} bytes (640x480): preprocess median {:.3} ms; old path (jpeg-decoder 1/2 + same resize) {:.3} ms",
+        vga.len(),
+        median(&mut fast),
         median(&mut old)
     );
 }
