@@ -855,10 +855,13 @@ fn timing_against_jpeg_decoder() {
         Some(path) => std::fs::read(path).unwrap(),
         None => encode(&photo(640, 480, 5), configs()[1].1),
     };
-    let (mut fast, mut old) = (vec![], vec![]);
+    let (mut fast, mut old, mut decode) = (vec![], vec![], vec![]);
     for _ in 0..200 {
         fast.push(time(&mut || {
             assert!(pre.run_into(&vga, &mut out).unwrap().fast_jpeg)
+        }));
+        decode.push(time(&mut || {
+            jpeg_dc::decode_scaled(&vga, 2).unwrap();
         }));
         old.push(time(&mut || {
             let mut dec = jpeg_decoder::Decoder::new(vga.as_slice());
@@ -874,9 +877,10 @@ fn timing_against_jpeg_decoder() {
         }));
     }
     println!(
-        "{} bytes (640x480): preprocess median {:.3} ms; old path (jpeg-decoder 1/2 + same resize) {:.3} ms",
+        "{} bytes (640x480): preprocess median {:.3} ms (decode alone {:.3} ms); old path (jpeg-decoder 1/2 + same resize) {:.3} ms",
         vga.len(),
         median(&mut fast),
+        median(&mut decode),
         median(&mut old)
     );
 }
