@@ -176,15 +176,7 @@ async fn every_kind_of_bad_input_answers_its_4xx_json_error_and_the_server_keeps
         .unwrap();
     assert_eq!(error_code(r).await, (405, "method_not_allowed".to_owned()));
     // No 5xx was ever answered.
-    let text = app
-        .client
-        .get(format!("{}/metrics", app.http))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = app.metrics_text().await;
     // (Only /readyz may have answered 503, while the service started.)
     let server_errors: Vec<&str> = text
         .lines()
@@ -311,15 +303,7 @@ async fn too_many_requests_in_flight_are_shed_with_503_and_retry_after(db: Db) {
         shed >= 1,
         "with one slot and 12 concurrent requests some are shed"
     );
-    let text = app
-        .client
-        .get(format!("{}/metrics", app.http))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = app.metrics_text().await;
     assert!(
         text.contains(&format!(
             "squeezepose_localize_shed_total{{reason=\"overloaded\"}} {shed}"

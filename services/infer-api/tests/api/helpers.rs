@@ -246,6 +246,18 @@ impl TestApp {
         panic!("the service did not become ready");
     }
 
+    /// The text of `GET /metrics`.
+    pub(crate) async fn metrics_text(&self) -> String {
+        let r = self
+            .client
+            .get(format!("{}/metrics", self.http))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        r.text().await.unwrap()
+    }
+
     /// Stops the service and waits for it to drain.
     pub(crate) async fn stop(mut self) {
         if let Some(tx) = self.shutdown.take() {

@@ -66,15 +66,7 @@ async fn health_and_readiness_answer_ok_and_metrics_are_prometheus_text(db: Db) 
             .await
             .unwrap();
     }
-    let text = app
-        .client
-        .get(format!("{}/metrics", app.http))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = app.metrics_text().await;
     for line in [
         r#"squeezepose_jobs{kind="render",status="queued"} 2"#,
         r#"squeezepose_jobs{kind="retrain",status="queued"} 1"#,
@@ -110,16 +102,6 @@ async fn health_and_readiness_answer_ok_and_metrics_are_prometheus_text(db: Db) 
         .find(|j| j.kind == JobKind::Retrain)
         .unwrap();
     app.store.jobs().cancel(queued.id).await.unwrap();
-    let scrape = || async {
-        app.client
-            .get(format!("{}/metrics", app.http))
-            .send()
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap()
-    };
     let value = |text: &str, series: &str| -> Option<f64> {
         text.lines()
             .find_map(|l| l.strip_prefix(series)?.trim().parse().ok())
@@ -128,7 +110,7 @@ async fn health_and_readiness_answer_ok_and_metrics_are_prometheus_text(db: Db) 
     let sum = r#"squeezepose_job_duration_seconds_sum{kind="render",status="succeeded"}"#;
     for _ in 0..2 {
         // A second scrape counts nothing twice.
-        let text = scrape().await;
+        let text = app.metrics_text().await;
         assert_eq!(value(&text, count), Some(1.0), "{text}");
         let seconds = value(&text, sum).unwrap();
         assert!((0.2..30.0).contains(&seconds), "{seconds} s in {text}");
@@ -181,15 +163,7 @@ async fn a_jpeg_and_a_png_are_localized_with_the_engines_own_prediction(db: Db) 
         assert!(answer.geodetic.is_none());
         assert!(answer.decode_ms > 0.0 && answer.inference_ms > 0.0);
     }
-    let text = app
-        .client
-        .get(format!("{}/metrics", app.http))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = app.metrics_text().await;
     assert!(
         text.contains(r#"squeezepose_http_requests_total{route="/v1/environments/{env}/localize",method="POST",status="200"} 2"#),
         "{text}"
