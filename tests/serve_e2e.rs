@@ -313,6 +313,14 @@ fn acceptance(root: &Path, database_url: &str) {
     assert_eq!(rendered.as_array().unwrap().len(), 8);
     let jobs = run(&["jobs", "list", "--env", "atrium", "--status", "succeeded"]);
     assert_eq!(jobs.as_array().unwrap().len(), 4, "{jobs}");
+    // The four jobs' run times are on /metrics (read from the store when scraped).
+    let metrics = http_get(&server.http, "/metrics");
+    for kind in ["render", "train", "evaluate", "retrain"] {
+        let series = format!(
+            r#"squeezepose_job_duration_seconds_count{{kind="{kind}",status="succeeded"}} 1"#
+        );
+        assert!(metrics.contains(&series), "{series} in {metrics}");
+    }
     let model = run(&["models", "get", "atrium", "1"]);
     assert_eq!(model["status"], "active", "{model}");
     assert_eq!(model["metrics"]["count"], 6, "{model}");
@@ -444,4 +452,20 @@ fn acceptance(root: &Path, database_url: &str) {
         assert_eq!(n, test_images.len());
     });
     server.stop();
+}
+
+/// The body of a plain `GET` on `base` (`http://HOST:PORT`) + `path`, over a raw HTTP/1.0 connection.
+fn http_get(base: &str, path: &str) -> String {
+    use std::io::{Read, Write};
+    let host = base.trim_start_matches("http://");
+    let mut stream = std::net::TcpStream::connect(host).unwrap();
+    write!(stream, "GET {path} HTTP/1.0\r\nHost: {host}\r\n\r\n").unwrap();
+    let mut answer = String::new();
+    stream.read_to_string(&mut answer).unwrap();
+    let (head, body) = answer.split_once("\r\n\r\n").unwrap();
+    assert!(
+        head.starts_with("HTTP/1.0 200") || head.starts_with("HTTP/1.1 200"),
+        "{head}"
+    );
+    body.to_owned()
 }
