@@ -530,9 +530,11 @@ fn decode_box<const N: usize>(
     dc: i16,
     out: &mut [f32; MAX_CELLS],
 ) -> Result<(), DcError> {
+    // A local accumulator (not `out`) so that it stays in registers across the loop.
+    let mut acc = [0f32; N];
     let w0 = &idct.weights[0];
     for o in 0..N {
-        out[o] = dc as f32 * w0[o];
+        acc[o] = dc as f32 * w0[o];
     }
     let mut k = 1usize;
     while k < 64 {
@@ -546,10 +548,11 @@ fn decode_box<const N: usize>(
         let v = extend(mag, size) as f32;
         let w = &idct.weights[k + ((e >> 9) & 15) as usize];
         for o in 0..N {
-            out[o] += v * w[o];
+            acc[o] += v * w[o];
         }
         k += packed_advance(e) as usize;
     }
+    out[..N].copy_from_slice(&acc);
     Ok(())
 }
 
