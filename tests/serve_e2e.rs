@@ -13,9 +13,11 @@ use std::time::{Duration, Instant};
 use squeezepose_proto::v1::localizer_client::LocalizerClient;
 use squeezepose_proto::v1::{LocalizeRequest, localize_stream_response};
 
-const PG_ENV: &str = "SQUEEZEPOSE_TEST_POSTGRES";
-
 mod common;
+// The store's test harness: a fresh database per test on either backend (dropped afterwards), and
+// the loud skip when PostgreSQL is not configured.
+#[path = "../crates/store/tests/common/mod.rs"]
+mod store_harness;
 
 use common::{ok, p};
 
@@ -135,48 +137,21 @@ impl Drop for Server {
     }
 }
 
-/// A fresh PostgreSQL database on the server `SQUEEZEPOSE_TEST_POSTGRES` names.
-fn postgres_database(server: &str, name: &str) -> String {
-    let rt = tokio::runtime::Runtime::new().unwrap();
-    rt.block_on(async {
-        use sqlx::Connection;
-        let mut admin = sqlx::postgres::PgConnection::connect(server)
-            .await
-            .unwrap_or_else(|e| panic!("{PG_ENV}={server} is set but unreachable: {e}"));
-        sqlx::query(&format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"))
-            .execute(&mut admin)
-            .await
-            .unwrap();
-        sqlx::query(&format!("CREATE DATABASE {name}"))
-            .execute(&mut admin)
-            .await
-            .unwrap();
-    });
-    let (base, _) = server.rsplit_once('/').unwrap();
-    format!("{base}/{name}")
-}
-
 #[test]
 fn serve_retrains_through_its_workers_and_localizes_like_predict_on_sqlite() {
     let tmp = tempfile::tempdir().unwrap();
-    let db = format!("sqlite://{}/squeezepose.db", tmp.path().display());
-    acceptance(tmp.path(), &db);
+    let db = store_harness::TestDb::sqlite();
+    acceptance(tmp.path(), &db.url);
 }
 
 #[test]
 fn serve_retrains_through_its_workers_and_localizes_like_predict_on_postgres() {
-    let Ok(server) = std::env::var(PG_ENV) else {
-        use std::io::Write;
-        let _ = writeln!(
-            std::io::stderr(),
-            "*** SKIP serve_e2e postgres: {PG_ENV} is not set (e.g. postgres://postgres@127.0.0.1:5432/postgres) ***"
-        );
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let Some(db) = rt.block_on(store_harness::TestDb::postgres("serve_e2e postgres")) else {
         return;
     };
     let tmp = tempfile::tempdir().unwrap();
-    let name = format!("sp_serve_e2e_{}", std::process::id());
-    let db = postgres_database(&server, &name);
-    acceptance(tmp.path(), &db);
+    acceptance(tmp.path(), &db.url);
 }
 
 fn acceptance(root: &Path, database_url: &str) {
