@@ -1,10 +1,10 @@
 //! `squeezepose demo`: the paper's experiment end to end on a generated environment.
 
-use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
 use clap::Args;
 use squeezepose_demo::experiment::{DemoConfig, format_report, run as run_demo};
+use squeezepose_infer_api::ListenAddrs;
 use squeezepose_store::keys::Role;
 
 use crate::cli::serve::{Ready, ServeArgs, WorkerSet, print_ready, serve_until_ctrl_c};
@@ -22,16 +22,9 @@ pub(crate) struct DemoArgs {
     /// environment `demo-atrium` of `squeezepose serve`'s default store (./squeezepose-data).
     #[arg(long, env = "SQUEEZEPOSE_DEMO_NO_SERVE")]
     no_serve: bool,
-    /// HTTP address the demo serves its model on.
-    #[arg(long, env = "SQUEEZEPOSE_LISTEN", default_value = "127.0.0.1:8080")]
-    listen: SocketAddr,
-    /// gRPC address the demo serves its model on.
-    #[arg(
-        long,
-        env = "SQUEEZEPOSE_GRPC_LISTEN",
-        default_value = "127.0.0.1:50051"
-    )]
-    grpc_listen: SocketAddr,
+    /// Where the demo serves its model.
+    #[command(flatten)]
+    addrs: ListenAddrs,
     /// Regenerate everything instead of reusing what exists under the data folder.
     #[arg(long, env = "SQUEEZEPOSE_DEMO_FRESH")]
     fresh: bool,
@@ -73,8 +66,7 @@ pub(crate) fn run(args: DemoArgs) -> anyhow::Result<()> {
         squeezepose_store::DEFAULT_DATABASE_URL,
         squeezepose_store::DEFAULT_STORAGE_URL,
     );
-    serve.listen = args.listen;
-    serve.grpc_listen = args.grpc_listen;
+    serve.addrs = args.addrs;
     serve.publish = vec![(ENVIRONMENT.to_owned(), model)];
     // Only localization: the demo's model is already trained.
     serve.run_workers = WorkerSet {

@@ -14,7 +14,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use squeezepose_infer_api::{App, Config, Listeners};
+use squeezepose_infer_api::{App, Config, ListenAddrs, Listeners};
 use squeezepose_store::Store;
 use squeezepose_store::blobs::BlobStore;
 use squeezepose_store::keys::Role;
@@ -80,16 +80,8 @@ fn parse_workers(s: &str) -> Result<WorkerSet, String> {
 /// Flags of `squeezepose serve`.
 #[derive(Debug, Clone, Args)]
 pub(crate) struct ServeArgs {
-    /// HTTP address (port 0: any free port, printed on start).
-    #[arg(long, env = "SQUEEZEPOSE_LISTEN", default_value = "127.0.0.1:8080")]
-    pub(crate) listen: SocketAddr,
-    /// gRPC address (port 0: any free port, printed on start).
-    #[arg(
-        long,
-        env = "SQUEEZEPOSE_GRPC_LISTEN",
-        default_value = "127.0.0.1:50051"
-    )]
-    pub(crate) grpc_listen: SocketAddr,
+    #[command(flatten)]
+    pub(crate) addrs: ListenAddrs,
     /// Workers to run in this process: all, none, or a comma-separated list of render, train.
     #[arg(long = "workers", env = "SQUEEZEPOSE_WORKERS", default_value = "all", value_parser = parse_workers)]
     pub(crate) run_workers: WorkerSet,
@@ -110,8 +102,7 @@ impl ServeArgs {
     /// The defaults of `squeezepose serve` over the given database and blob store.
     pub(crate) fn new(database_url: impl Into<String>, storage: impl Into<String>) -> Self {
         Self {
-            listen: "127.0.0.1:8080".parse().expect("a valid address"),
-            grpc_listen: "127.0.0.1:50051".parse().expect("a valid address"),
+            addrs: ListenAddrs::default(),
             run_workers: WorkerSet::ALL,
             publish: Vec::new(),
             no_admin_key: false,
@@ -173,12 +164,7 @@ pub(crate) async fn serve(
     } else {
         first_admin_key(&store).await?
     };
-    let http = tokio::net::TcpListener::bind(args.listen)
-        .await
-        .with_context(|| format!("binding {}", args.listen))?;
-    let grpc = tokio::net::TcpListener::bind(args.grpc_listen)
-        .await
-        .with_context(|| format!("binding {}", args.grpc_listen))?;
+    let (http, grpc) = args.addrs.bind().await?;
     let ready = Ready {
         http: http.local_addr()?,
         grpc: grpc.local_addr()?,
@@ -346,8 +332,8 @@ mod tests {
         T::command().debug_assert();
         let t = T::try_parse_from(["serve", "--workers", "render"]).unwrap();
         assert!(t.serve.run_workers.render && !t.serve.run_workers.train);
-        assert_eq!(t.serve.listen.to_string(), "127.0.0.1:8080");
-        assert_eq!(t.serve.grpc_listen.to_string(), "127.0.0.1:50051");
+        assert_eq!(t.serve.addrs.listen.to_string(), "127.0.0.1:8080");
+        assert_eq!(t.serve.addrs.grpc_listen.to_string(), "127.0.0.1:50051");
     }
 
     #[test]

@@ -137,6 +137,44 @@ impl Config {
     }
 }
 
+/// The two addresses a server listens on: the flags `squeezepose serve`, `squeezepose demo` and
+/// `squeezepose-infer-api` share.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::Args)]
+pub struct ListenAddrs {
+    /// HTTP address (port 0: any free port, printed on start).
+    #[arg(long, env = "SQUEEZEPOSE_LISTEN", default_value = "127.0.0.1:8080")]
+    pub listen: std::net::SocketAddr,
+    /// gRPC address (port 0: any free port, printed on start).
+    #[arg(
+        long,
+        env = "SQUEEZEPOSE_GRPC_LISTEN",
+        default_value = "127.0.0.1:50051"
+    )]
+    pub grpc_listen: std::net::SocketAddr,
+}
+
+impl Default for ListenAddrs {
+    fn default() -> Self {
+        Self {
+            listen: std::net::SocketAddr::from(([127, 0, 0, 1], 8080)),
+            grpc_listen: std::net::SocketAddr::from(([127, 0, 0, 1], 50051)),
+        }
+    }
+}
+
+impl ListenAddrs {
+    /// Binds both addresses: `(http, grpc)`; an error names the address that could not be bound.
+    pub async fn bind(&self) -> anyhow::Result<(tokio::net::TcpListener, tokio::net::TcpListener)> {
+        use anyhow::Context;
+        let bind = |addr: std::net::SocketAddr| async move {
+            tokio::net::TcpListener::bind(addr)
+                .await
+                .with_context(|| format!("binding {addr}"))
+        };
+        Ok((bind(self.listen).await?, bind(self.grpc_listen).await?))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

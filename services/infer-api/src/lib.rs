@@ -42,7 +42,7 @@ use squeezepose_store::blobs::BlobStore;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 
-pub use config::{Config, DatabaseUrl};
+pub use config::{Config, DatabaseUrl, ListenAddrs};
 pub use error::{ApiError, ErrorCode};
 pub use service::{InferService, Localization, PoseService};
 

@@ -2,26 +2,15 @@
 //! blob store, e.g. several replicas over one PostgreSQL. `--help` lists every flag and its
 //! `SQUEEZEPOSE_*` environment twin.
 
-use std::net::SocketAddr;
-
-use anyhow::Context;
 use clap::Parser;
-use squeezepose_infer_api::{Config, Listeners};
+use squeezepose_infer_api::{Config, ListenAddrs, Listeners};
 
 /// The squeezepose inference API.
 #[derive(Debug, Parser)]
 #[command(version, about)]
 struct Cli {
-    /// HTTP address.
-    #[arg(long, env = "SQUEEZEPOSE_LISTEN", default_value = "127.0.0.1:8080")]
-    listen: SocketAddr,
-    /// gRPC address.
-    #[arg(
-        long,
-        env = "SQUEEZEPOSE_GRPC_LISTEN",
-        default_value = "127.0.0.1:50051"
-    )]
-    grpc_listen: SocketAddr,
+    #[command(flatten)]
+    addrs: ListenAddrs,
     #[command(flatten)]
     config: Config,
 }
@@ -34,12 +23,7 @@ async fn main() -> anyhow::Result<()> {
         )
         .init();
     let cli = Cli::parse();
-    let http = tokio::net::TcpListener::bind(cli.listen)
-        .await
-        .with_context(|| format!("binding {}", cli.listen))?;
-    let grpc = tokio::net::TcpListener::bind(cli.grpc_listen)
-        .await
-        .with_context(|| format!("binding {}", cli.grpc_listen))?;
+    let (http, grpc) = cli.addrs.bind().await?;
     squeezepose_infer_api::run(
         cli.config,
         Listeners {
