@@ -106,6 +106,12 @@ async fn fixture(db: &TestDb) -> Fixture {
 }
 
 /// Runs both workers until the queue has nothing runnable for them.
+/// The version of the environment's active model (there must be one).
+async fn active_version(f: &Fixture) -> i64 {
+    let active = f.store.models().active(f.env.id).await.unwrap();
+    active.expect("an active model").version
+}
+
 async fn drain(f: &Fixture) -> Vec<(i64, JobStatus)> {
     let render = RenderWorker::new(f.store.clone(), f.blobs.clone());
     let trainer = TrainerWorker::new(f.store.clone(), f.blobs.clone());
@@ -221,16 +227,7 @@ async fn a_candidate_worse_than_the_active_model_is_not_promoted(db: &TestDb) {
     let chain = retrain_chain(f.env.id, &small_retrain(), 0, None);
     f.store.jobs().enqueue_chain(chain).await.unwrap();
     drain(&f).await;
-    assert_eq!(
-        f.store
-            .models()
-            .active(f.env.id)
-            .await
-            .unwrap()
-            .unwrap()
-            .version,
-        1
-    );
+    assert_eq!(active_version(&f).await, 1);
     // An untrained model that answers the same pose everywhere, far away: version 2.
     let spec = ModelSpec::squeezenet11(48, 36);
     let meta = ModelMeta {
@@ -263,16 +260,7 @@ async fn a_candidate_worse_than_the_active_model_is_not_promoted(db: &TestDb) {
     let retrain = f.store.jobs().require(jobs[1].job.id).await.unwrap();
     assert_eq!(retrain.status, JobStatus::Succeeded);
     assert_eq!(retrain.result.unwrap()["promoted"], false);
-    assert_eq!(
-        f.store
-            .models()
-            .active(f.env.id)
-            .await
-            .unwrap()
-            .unwrap()
-            .version,
-        1
-    );
+    assert_eq!(active_version(&f).await, 1);
 }
 
 async fn jobs_that_can_never_succeed_fail_at_once_without_retries(db: &TestDb) {
