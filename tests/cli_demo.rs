@@ -3,7 +3,7 @@
 use std::process::Command;
 
 #[test]
-fn quick_demo_runs_end_to_end_and_augmentation_helps() {
+fn quick_demo_runs_both_protocols_and_augmentation_helps_where_coverage_is_missing() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("demo");
     let out = Command::new(env!("CARGO_BIN_EXE_squeezepose"))
@@ -21,44 +21,55 @@ fn quick_demo_runs_end_to_end_and_augmentation_helps() {
         stdout.contains("report:") && stdout.contains("paper"),
         "{stdout}"
     );
+    assert!(
+        stdout.contains("puzzle protocol") && stdout.contains("atrium protocol"),
+        "{stdout}"
+    );
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(data.join("report.json")).unwrap()).unwrap();
-    for cell in [
-        "baseline_medium",
-        "baseline_low",
-        "augmented_medium",
-        "augmented_low",
+    for (protocol, splits) in [
+        ("puzzle", ["train", "oblique", "all_round"]),
+        ("atrium", ["train", "medium", "low"]),
     ] {
-        let c = &report[cell];
-        assert!(c["position_mean_m"].as_f64().unwrap() > 0.0, "{cell}: {c}");
-        assert!(
-            c["rotation_mean_deg"].as_f64().unwrap() > 0.0,
-            "{cell}: {c}"
-        );
-        // Each figure comes from an eval JSON written in this run.
-        let eval: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(c["eval_json"].as_str().unwrap()).unwrap())
-                .unwrap();
-        assert_eq!(eval["position_error_m"]["mean"], c["position_mean_m"]);
-        assert!(
-            eval["per_image"].as_array().unwrap().len() as u64 == eval["count"].as_u64().unwrap()
-        );
+        let r = &report[protocol];
+        let run = &r["runs"][0];
+        assert!(run["rendered_images"].as_u64().unwrap() > 0, "{run}");
+        for (k, split) in splits.iter().enumerate() {
+            let s = &r["mean"][k];
+            assert_eq!(s["split"], *split, "{s}");
+            for model in ["plain", "augmented"] {
+                let c = &s[model];
+                assert!(c["position_mean_m"].as_f64().unwrap() > 0.0, "{c}");
+                assert!(c["rotation_mean_deg"].as_f64().unwrap() > 0.0, "{c}");
+                // Each figure comes from an eval JSON written in this run.
+                let json = data
+                    .join(protocol)
+                    .join("seed-1/reports")
+                    .join(format!("{model}_{split}.json"));
+                let eval: serde_json::Value =
+                    serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+                assert_eq!(eval["position_error_m"]["mean"], c["position_mean_m"]);
+                assert_eq!(
+                    eval["per_image"].as_array().unwrap().len() as u64,
+                    eval["count"].as_u64().unwrap()
+                );
+            }
+        }
     }
-    // The paper's point: rendered views lower the low-coverage flight's mean position and rotation
-    // errors and the medium flight's rotation error (the run is seeded and deterministic on CPU). On
-    // the quick run the medium flight's position barely moves (−5 % in the session's run; +22 % on
-    // the default run), so it is reported, not asserted.
-    for key in [
-        "improvement_medium_rotation_pct",
-        "improvement_low_position_pct",
-        "improvement_low_rotation_pct",
-    ] {
-        let pct = report[key].as_f64().unwrap();
-        assert!(
-            pct > 0.0,
-            "augmentation did not help: {key} = {pct}: {report}"
-        );
+    // The paper's point: rendered views lower the errors where the training flight has no
+    // coverage (the Puzzle's oblique views, the Atrium's high flight); the run is seeded and
+    // deterministic on CPU.
+    for (protocol, k) in [("puzzle", 1), ("atrium", 2)] {
+        let s = &report[protocol]["mean"][k];
+        for key in ["position_improvement_pct", "rotation_improvement_pct"] {
+            let pct = s[key].as_f64().unwrap();
+            assert!(
+                pct > 0.0,
+                "augmentation did not help {protocol}: {key} = {pct}: {s}"
+            );
+        }
     }
-    assert!(data.join("scene/atrium.obj").is_file());
-    assert!(data.join("models/augmented.onnx").is_file());
+    assert!(data.join("atrium/seed-1/scene/atrium.obj").is_file());
+    assert!(data.join("atrium/seed-1/models/augmented.onnx").is_file());
+    assert!(data.join("puzzle/seed-1/scene/puzzle.obj").is_file());
 }

@@ -96,6 +96,8 @@ fn render_train_eval_predict_pipeline() {
         "2",
         "--input",
         "48x36",
+        "--val-fraction",
+        "0.25",
         "--quiet",
         "--out",
         p(&model),

@@ -1,5 +1,6 @@
 //! `squeezepose bench`: inference and preprocessing latency, printed as JSON (last line), for side by
-//! side comparison with `../shared/bench/ort_bench.py` in the same run.
+//! side comparison with `../shared/bench/ort_bench.py` in the same run; and `bench accuracy`, the
+//! paper's two protocols end to end (plain vs augmented, Table-3 style).
 
 use std::path::PathBuf;
 
@@ -15,6 +16,46 @@ pub(crate) enum BenchCommand {
     Infer(InferArgs),
     /// Latency of decode + preprocess of one image file.
     Preprocess(PreprocessArgs),
+    /// The paper's protocols end to end: generate the environment and its flights, train without
+    /// and with rendered views (the defaults of `squeezepose train`), evaluate, and print the
+    /// Table-3 line (mean over seeds); the JSON report is written beside.
+    Accuracy(AccuracyArgs),
+}
+
+/// Flags of `squeezepose bench accuracy`.
+#[derive(Debug, Args)]
+pub(crate) struct AccuracyArgs {
+    /// puzzle (a 1.14 × 0.83 m plane: 19 nadir training views, oblique and all-round test
+    /// splits) or atrium (a 39 × 36 × 18 m hall: ground-level training flight, medium- and
+    /// low-coverage test flights).
+    #[arg(long, value_parser = ["puzzle", "atrium"])]
+    protocol: String,
+    /// Number of seeds (each its own environment textures, flights and training run): 1, 2, …
+    #[arg(long, default_value_t = 3)]
+    seeds: u64,
+    /// First seed.
+    #[arg(long, default_value_t = 1)]
+    first_seed: u64,
+    /// Views rendered for the augmented model (default: 479 for puzzle, as the paper, 600 for
+    /// atrium).
+    #[arg(long)]
+    renders: Option<usize>,
+    /// A shorter run (a third of the epochs and renders).
+    #[arg(long)]
+    quick: bool,
+    /// Regenerate environments and flights that already exist under --dir.
+    #[arg(long)]
+    fresh: bool,
+    /// Where environments, models and reports are written (default:
+    /// squeezepose-data/bench/PROTOCOL).
+    #[arg(long)]
+    dir: Option<PathBuf>,
+    /// Also write the JSON report here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Hide progress output.
+    #[arg(long)]
+    quiet: bool,
 }
 
 /// Engine selection shared by `predict` and `bench infer`.
@@ -78,7 +119,34 @@ pub(crate) fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Infer(args) => infer(args),
         BenchCommand::Preprocess(args) => preprocess(args),
+        BenchCommand::Accuracy(args) => accuracy(args),
     }
+}
+
+fn accuracy(args: AccuracyArgs) -> anyhow::Result<()> {
+    use squeezepose_demo::protocol::{Protocol, ProtocolConfig, format_report, run};
+    anyhow::ensure!(args.seeds >= 1, "--seeds must be at least 1");
+    let protocol = Protocol::parse(&args.protocol).context("--protocol puzzle|atrium")?;
+    let dir = args
+        .dir
+        .unwrap_or_else(|| PathBuf::from("squeezepose-data/bench").join(protocol.as_str()));
+    let config = ProtocolConfig {
+        protocol,
+        dir: dir.clone(),
+        seeds: (args.first_seed..args.first_seed + args.seeds).collect(),
+        renders: args.renders,
+        quick: args.quick,
+        fresh: args.fresh,
+        progress: !args.quiet,
+    };
+    let report = run(&config)?;
+    let json = serde_json::to_string_pretty(&report)?;
+    if let Some(path) = &args.json {
+        std::fs::write(path, &json).with_context(|| format!("writing {}", path.display()))?;
+    }
+    print!("{}", format_report(&report));
+    println!("report: {}", dir.join("report.json").display());
+    Ok(())
 }
 
 fn infer(args: InferArgs) -> anyhow::Result<()> {

@@ -1,4 +1,5 @@
-//! `squeezepose demo`: the paper's experiment end to end on a generated environment.
+//! `squeezepose demo`: the paper's two protocols end to end on generated environments, then the
+//! Atrium's augmented model served.
 
 use std::path::{Path, PathBuf};
 
@@ -15,7 +16,7 @@ const ENVIRONMENT: &str = "demo-atrium";
 /// Flags of `squeezepose demo`.
 #[derive(Debug, Args)]
 pub(crate) struct DemoArgs {
-    /// A smaller run (under 3 minutes on 2 cores).
+    /// A smaller run (a third of the epochs and renders).
     #[arg(long, env = "SQUEEZEPOSE_DEMO_QUICK")]
     quick: bool,
     /// Stop after the report instead of serving the trained model (with rendered views) as
@@ -52,8 +53,9 @@ pub(crate) fn run(args: DemoArgs) -> anyhow::Result<()> {
     println!("report: {}", report.report_txt.display());
     println!("report JSON: {}", config.dir.join("report.json").display());
     println!(
-        "eval JSON and plots: {}",
-        config.dir.join("reports").display()
+        "eval JSON per protocol, seed, model and split: {}/*/seed-{}/reports",
+        config.dir.display(),
+        config.seed
     );
     if args.no_serve {
         return Ok(());
@@ -61,7 +63,7 @@ pub(crate) fn run(args: DemoArgs) -> anyhow::Result<()> {
     let Some(model) = report.models.last().cloned() else {
         anyhow::bail!("the demo trained no model to serve");
     };
-    let image = first_image(&config.dir.join("flights").join("test_low").join("images"));
+    let image = first_image(&report.low_flight.join("images"));
     let mut serve = ServeArgs::new(
         squeezepose_store::DEFAULT_DATABASE_URL,
         squeezepose_store::DEFAULT_STORAGE_URL,

@@ -15,6 +15,7 @@ use anyhow::{Context, bail};
 use clap::{Args, ValueEnum};
 use squeezepose_dataset::{Dataset, LoadOptions as DatasetOptions, PosedImage, colmap};
 use squeezepose_geom::{Camera, Pose};
+use squeezepose_render::envelope::EnvelopeConfig;
 use squeezepose_render::sampler::{PerturbConfig, Sampler, VolumeConfig};
 use squeezepose_render::{
     LoadOptions, PhotometricConfig, PhotometricParams, RenderOptions, Renderer, load_scene,
@@ -34,8 +35,9 @@ pub(crate) struct RenderArgs {
     /// Render at the poses of this DATASET, keeping each image's name.
     #[arg(long, env = "SQUEEZEPOSE_POSES", conflicts_with = "sampler")]
     poses: Option<PathBuf>,
-    /// Sample poses instead: perturb (around --train poses), volume (above the mesh) or trajectory
-    /// (the --train poses themselves).
+    /// Sample poses instead: envelope (where the --train flight has no coverage: closer, higher,
+    /// oblique), perturb (around --train poses), volume (above the mesh) or trajectory (the --train
+    /// poses themselves).
     #[arg(long, value_enum, env = "SQUEEZEPOSE_SAMPLER", requires = "count")]
     sampler: Option<SamplerKind>,
     /// Number of views to sample.
@@ -45,9 +47,10 @@ pub(crate) struct RenderArgs {
     /// default ranges from (volume).
     #[arg(long, env = "SQUEEZEPOSE_TRAIN")]
     train: Option<PathBuf>,
-    /// perturb: standard deviation of the position offset per axis, metres.
-    #[arg(long, default_value_t = 0.5, env = "SQUEEZEPOSE_SIGMA_POSITION")]
-    sigma_position: f64,
+    /// perturb: standard deviation of the position offset per axis, metres (default: 3 % of the
+    /// mesh's largest extent).
+    #[arg(long, env = "SQUEEZEPOSE_SIGMA_POSITION")]
+    sigma_position: Option<f64>,
     /// perturb: standard deviation of the rotation per axis, degrees.
     #[arg(long, default_value_t = 5.0, env = "SQUEEZEPOSE_SIGMA_ANGLE")]
     sigma_angle: f64,
@@ -58,15 +61,24 @@ pub(crate) struct RenderArgs {
     #[arg(long, value_parser = parse_range, env = "SQUEEZEPOSE_VOLUME_Y")]
     y_range: Option<(f64, f64)>,
     /// volume: altitude (world z, z up) range `MIN,MAX` (default: training minimum to well above
-    /// the training maximum).
+    /// the training maximum); envelope: altitude above the surface under the camera (default:
+    /// derived from the training flight and the mesh).
     #[arg(long, value_parser = parse_range, env = "SQUEEZEPOSE_ALTITUDE")]
     altitude: Option<(f64, f64)>,
     /// volume: pitch below the horizon `MIN,MAX` in degrees (0 horizontal, 90 nadir).
     #[arg(long, value_parser = parse_range, default_value = "0,90", env = "SQUEEZEPOSE_PITCH")]
     pitch: (f64, f64),
-    /// volume: least share of the image that must show the mesh.
-    #[arg(long, default_value_t = 0.5, env = "SQUEEZEPOSE_MIN_COVERAGE")]
-    min_coverage: f64,
+    /// envelope: tilt of the optical axis from nadir `MIN,MAX` in degrees (0 nadir, 90 horizontal;
+    /// default: the training flight's widened by 50°).
+    #[arg(long, value_parser = parse_range, env = "SQUEEZEPOSE_TILT")]
+    tilt: Option<(f64, f64)>,
+    /// envelope: largest heading offset from a training camera's heading, degrees (180: any).
+    #[arg(long, default_value_t = 45.0, env = "SQUEEZEPOSE_HEADING_SPREAD")]
+    heading_spread: f64,
+    /// volume, envelope: least share of the image that must show the mesh (volume: default 0.5;
+    /// envelope: 0.5, or less when the training views themselves see less).
+    #[arg(long, env = "SQUEEZEPOSE_MIN_COVERAGE")]
+    min_coverage: Option<f64>,
     /// Seed of the samplers and of --augment.
     #[arg(long, default_value_t = 0, env = "SQUEEZEPOSE_SEED")]
     seed: u64,
@@ -99,6 +111,8 @@ pub(crate) struct RenderArgs {
 /// `--sampler` values.
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub(crate) enum SamplerKind {
+    /// Where the training flight has no coverage (closer, higher, oblique).
+    Envelope,
     /// Jitter around the training poses.
     Perturb,
     /// Cameras in a box above the mesh, aimed at it.
@@ -196,6 +210,13 @@ pub(crate) fn run(args: RenderArgs) -> anyhow::Result<()> {
                 None => Vec::new(),
             };
             let sampler = match kind {
+                SamplerKind::Envelope => Sampler::Envelope(EnvelopeConfig {
+                    altitude: args.altitude,
+                    tilt_deg: args.tilt,
+                    heading_spread_deg: args.heading_spread,
+                    min_coverage: args.min_coverage,
+                    ..EnvelopeConfig::default()
+                }),
                 SamplerKind::Perturb => Sampler::Perturb(PerturbConfig {
                     sigma_position: args.sigma_position,
                     sigma_angle_deg: args.sigma_angle,
@@ -205,16 +226,16 @@ pub(crate) fn run(args: RenderArgs) -> anyhow::Result<()> {
                     y: args.y_range,
                     altitude: args.altitude,
                     pitch_deg: args.pitch,
-                    min_coverage: args.min_coverage,
+                    min_coverage: args.min_coverage.unwrap_or(0.5),
                     ..VolumeConfig::default()
                 }),
                 SamplerKind::Trajectory => Sampler::Trajectory,
             };
             if training.is_empty() && !matches!(kind, SamplerKind::Volume) {
-                let name = if matches!(kind, SamplerKind::Perturb) {
-                    "perturb"
-                } else {
-                    "trajectory"
+                let name = match kind {
+                    SamplerKind::Envelope => "envelope",
+                    SamplerKind::Perturb => "perturb",
+                    _ => "trajectory",
                 };
                 bail!("--sampler {name} needs the training poses: pass --train DATASET");
             }

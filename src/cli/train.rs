@@ -7,7 +7,8 @@ use anyhow::Context;
 use clap::Args;
 use squeezepose_dataset::LoadOptions;
 use squeezepose_model::{ModelSpec, Preprocessor, ResizePolicy};
-use squeezepose_train::{Init, Mode, TrainConfig, TrainData, load_init, load_samples};
+use squeezepose_train::pipeline::rendered_views;
+use squeezepose_train::{Init, Mode, Recipe, load_init, load_samples};
 
 /// Flags of `squeezepose train`.
 #[derive(Debug, Args)]
@@ -15,7 +16,8 @@ pub(crate) struct TrainArgs {
     /// Training dataset (COLMAP folder, Cambridge dataset_*.txt or 7-Scenes sequence).
     #[arg(long = "train", env = "SQUEEZEPOSE_TRAIN_SET")]
     train: PathBuf,
-    /// Validation dataset; without it, --val-fraction of the training images are held out.
+    /// Validation dataset; without it, --val-fraction of the training images are held out (by
+    /// default only from sets of at least 100 images).
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_VAL")]
     val: Option<PathBuf>,
     /// Datasets of rendered views (e.g. the output of `squeezepose render`), added to the training
@@ -29,18 +31,37 @@ pub(crate) struct TrainArgs {
     /// Number of views to render from --scene and add to the training split (marked rendered).
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_RENDER", requires = "scene")]
     render: Option<usize>,
-    /// Pose sampler of the rendered views: perturb (around the training poses), volume (above the
-    /// mesh) or trajectory (the training poses).
-    #[arg(long, env = "SQUEEZEPOSE_TRAIN_SAMPLER", default_value = "perturb", value_parser = ["perturb", "volume", "trajectory"])]
+    /// Pose sampler of the rendered views: envelope (where the training set has no coverage:
+    /// closer, higher and oblique views inside an envelope derived from the training poses and the
+    /// mesh; printed), perturb (around the training poses), volume (above the mesh) or trajectory
+    /// (the training poses).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_SAMPLER", default_value = "envelope", value_parser = ["envelope", "perturb", "volume", "trajectory"])]
     sampler: String,
+    /// envelope: altitude above the surface `MIN,MAX` in metres (default: from 0.4 × the lowest
+    /// training altitude to near the mesh's top, or for an open scene to the highest training
+    /// altitude plus half the scene's extent).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_ALTITUDE", value_parser = parse_range)]
+    altitude: Option<(f64, f64)>,
+    /// envelope: tilt of the optical axis from nadir `MIN,MAX` in degrees (0 nadir, 90
+    /// horizontal; default: the training flight's range widened by 50° each way).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_TILT", value_parser = parse_range)]
+    tilt: Option<(f64, f64)>,
+    /// envelope: largest heading offset from a training camera's heading, degrees (180: any
+    /// heading).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_HEADING_SPREAD", default_value_t = 45.0)]
+    heading_spread: f64,
     /// Camera of the rendered views, `fx,fy,cx,cy,width,height` or a DATASET (default: the training
     /// set's first camera).
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_CAMERA")]
     camera: Option<String>,
     /// Photometric augmentation (exposure, white balance, gamma, blur, noise, JPEG) of every training
-    /// batch, on the fly (full mode).
-    #[arg(long, env = "SQUEEZEPOSE_TRAIN_AUGMENT")]
+    /// batch, real and rendered images alike, on the fly (full mode). On by default; kept for
+    /// scripts that pass it.
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_AUGMENT", conflicts_with = "no_augment")]
     augment: bool,
+    /// Turn the photometric augmentation off.
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_NO_AUGMENT")]
+    no_augment: bool,
     /// Test dataset, evaluated with the exported model after training.
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_TEST")]
     test: Option<PathBuf>,
@@ -55,33 +76,46 @@ pub(crate) struct TrainArgs {
     /// the FC layers on cached features (fast; good with --init from a pretrained SqueezeNet).
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_MODE", default_value = "full", value_parser = parse_mode)]
     mode: Mode,
-    /// Maximum number of epochs.
-    #[arg(long, env = "SQUEEZEPOSE_TRAIN_EPOCHS", default_value_t = 60)]
-    epochs: usize,
-    /// β of the PoseNet loss (metres per unit of quaternion distance).
-    #[arg(long, env = "SQUEEZEPOSE_TRAIN_BETA", default_value_t = 500.0)]
-    beta: f64,
-    /// Network input size WxH.
-    #[arg(long, env = "SQUEEZEPOSE_TRAIN_INPUT", default_value = "160x120", value_parser = parse_size)]
-    input: (usize, usize),
+    /// Number of epochs, instead of the recipe's budget of optimizer steps.
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_EPOCHS", conflicts_with = "steps")]
+    epochs: Option<usize>,
+    /// Budget of optimizer steps (mini-batches): as many epochs as that takes (default: the
+    /// recipe's, which costs the same on a small set as on a large one).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_STEPS")]
+    steps: Option<usize>,
+    /// The paper's fixed β of the PoseNet loss (metres per unit of quaternion distance, e.g. 500).
+    /// Without it the position/rotation balance is learned from the data (Kendall & Cipolla's
+    /// homoscedastic weighting), which suits a scene of any size.
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_BETA")]
+    beta: Option<f64>,
+    /// Network input size WxH (default: the recipe's).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_INPUT", value_parser = parse_size)]
+    input: Option<(usize, usize)>,
     /// Seed of initialization, validation split and batch order.
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_SEED", default_value_t = 42)]
     seed: u64,
-    /// Images per mini-batch.
-    #[arg(long, env = "SQUEEZEPOSE_TRAIN_BATCH_SIZE", default_value_t = 32)]
-    batch_size: usize,
-    /// Base learning rate (Adam; cosine schedule with one warm-up epoch).
-    #[arg(long, env = "SQUEEZEPOSE_TRAIN_LR", default_value_t = 1e-3)]
-    lr: f64,
-    /// Decoupled weight decay (AdamW); 0 is plain Adam.
-    #[arg(long, env = "SQUEEZEPOSE_TRAIN_WEIGHT_DECAY", default_value_t = 0.0)]
-    weight_decay: f64,
-    /// Share of the training images held out for validation when --val is not given (0: none).
-    #[arg(long, env = "SQUEEZEPOSE_TRAIN_VAL_FRACTION", default_value_t = 0.1)]
-    val_fraction: f64,
-    /// Early stopping: epochs without a better validation score (0: never stop early).
-    #[arg(long, env = "SQUEEZEPOSE_TRAIN_PATIENCE", default_value_t = 20)]
-    patience: usize,
+    /// Images per mini-batch (default: the recipe's).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_BATCH_SIZE")]
+    batch_size: Option<usize>,
+    /// Base learning rate (Adam; cosine schedule with one warm-up epoch; default: the recipe's).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_LR")]
+    lr: Option<f64>,
+    /// Decoupled weight decay (AdamW); 0 is plain Adam (default: the recipe's).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_WEIGHT_DECAY")]
+    weight_decay: Option<f64>,
+    /// Share of the training images held out for validation when --val is not given (0: none;
+    /// default 0.1 for sets of at least 100 images, none for smaller ones).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_VAL_FRACTION")]
+    val_fraction: Option<f64>,
+    /// Early stopping: epochs without a better validation score (0: never stop early; default:
+    /// the recipe's).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_PATIENCE")]
+    patience: Option<usize>,
+    /// Least share of real images among each epoch's samples when rendered views are mixed in
+    /// (real images are repeated in place of rendered ones until they make up this share; 0 mixes
+    /// them as they come; default: the recipe's).
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_REAL_SHARE")]
+    real_share: Option<f64>,
     /// How images are brought to the input size.
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_RESIZE", default_value = "cover_center_crop", value_parser = parse_policy)]
     resize: ResizePolicy,
@@ -132,17 +166,48 @@ pub(crate) fn parse_size(s: &str) -> Result<(usize, usize), String> {
     Ok((w, h))
 }
 
+fn parse_range(s: &str) -> Result<(f64, f64), String> {
+    let (a, b) = s
+        .split_once(',')
+        .ok_or_else(|| format!("{s:?} is not MIN,MAX"))?;
+    let a: f64 = a
+        .trim()
+        .parse()
+        .map_err(|_| format!("bad minimum in {s:?}"))?;
+    let b: f64 = b
+        .trim()
+        .parse()
+        .map_err(|_| format!("bad maximum in {s:?}"))?;
+    if !(a.is_finite() && b.is_finite() && a <= b) {
+        return Err(format!(
+            "{s:?}: MIN and MAX must be numbers with MIN <= MAX"
+        ));
+    }
+    Ok((a, b))
+}
+
 fn parse_policy(s: &str) -> Result<ResizePolicy, String> {
     ResizePolicy::parse(s)
         .ok_or_else(|| format!("unknown resize policy {s:?} (cover_center_crop or stretch)"))
 }
 
 pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
-    let (w, h) = args.input;
+    let mut recipe = Recipe::default();
+    let (w, h) = args.input.unwrap_or(recipe.input);
+    recipe.input = (w, h);
+    recipe.photometric = !args.no_augment;
     let spec = ModelSpec::squeezenet11(w, h);
     spec.validate()
         .map_err(anyhow::Error::msg)
         .context("--input")?;
+    if recipe.photometric && args.mode == Mode::Head {
+        if args.augment {
+            anyhow::bail!(
+                "--augment needs --mode full (head mode caches trunk features once per image)"
+            );
+        }
+        recipe.photometric = false;
+    }
     let pre = Preprocessor::new(w as u32, h as u32, args.resize);
     let opts = LoadOptions::default();
     let load = |path: &PathBuf, what: &str| -> anyhow::Result<_> {
@@ -160,10 +225,39 @@ pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
         Some(p) => Some(load(p, "validation")?.1),
         None => None,
     };
-    let mut data = TrainData::split(&pre, train_samples, val, args.val_fraction, args.seed)?;
+    let t = &mut recipe.train;
+    t.mode = args.mode;
+    if let Some(e) = args.epochs {
+        t.epochs = e;
+        t.steps = None;
+    }
+    t.steps = args.steps.or(t.steps);
+    t.batch_size = args.batch_size.unwrap_or(t.batch_size);
+    t.beta = args.beta;
+    t.lr = args.lr.unwrap_or(t.lr);
+    t.adam.weight_decay = args.weight_decay.unwrap_or(t.adam.weight_decay);
+    t.seed = args.seed;
+    t.real_share = args.real_share.unwrap_or(t.real_share);
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&t.real_share),
+        "--real-share must be within 0–1"
+    );
+    if let Some(p) = args.patience {
+        t.patience = (p > 0).then_some(p);
+    }
+    t.checkpoint = Some(
+        args.checkpoint
+            .clone()
+            .unwrap_or_else(|| args.out.with_extension("ckpt")),
+    );
+    t.resume = !args.no_resume;
+    t.progress = !args.quiet;
+    t.environment = args.environment.clone();
+    t.version = args.model_version.clone();
+    let mut rendered = Vec::new();
     for path in &args.rendered {
         let (_, samples) = load(path, "rendered")?;
-        data.add_train(samples.into_iter().map(|s| squeezepose_train::Sample {
+        rendered.extend(samples.into_iter().map(|s| squeezepose_train::Sample {
             rendered: true,
             ..s
         }));
@@ -171,26 +265,20 @@ pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
     if let (Some(scene), Some(count)) = (&args.scene, args.render) {
         let samples = render_views(&args, scene, count, &train_ds, &pre)?;
         eprintln!("rendered {} views from {}", samples.len(), scene.display());
-        data.add_train(samples);
+        rendered.extend(samples);
     }
-    if args.augment {
-        if args.mode == Mode::Head {
-            anyhow::bail!(
-                "--augment needs --mode full (head mode caches trunk features once per image)"
-            );
-        }
-        data.augment = Some(std::sync::Arc::new(Photometric {
-            config: squeezepose_render::PhotometricConfig::default(),
-            pre,
-        }));
-    }
+    let data = recipe.data(&pre, train_samples, val, rendered, args.val_fraction)?;
     eprintln!(
-        "training on {} images ({} validation), {}x{}, mode {}",
+        "training on {} images ({} validation), {}x{}, mode {}, {}",
         data.train.len(),
         data.val.len(),
         w,
         h,
-        args.mode.as_str()
+        args.mode.as_str(),
+        match args.beta {
+            Some(b) => format!("fixed β {b}"),
+            None => "learned weighting".into(),
+        }
     );
     let init = match &args.init {
         Some(p) => {
@@ -209,30 +297,7 @@ pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
         }
         None => Init::Scratch,
     };
-    let config = TrainConfig {
-        mode: args.mode,
-        epochs: args.epochs,
-        batch_size: args.batch_size,
-        beta: args.beta,
-        lr: args.lr,
-        adam: squeezepose_train::AdamConfig {
-            weight_decay: args.weight_decay,
-            ..Default::default()
-        },
-        seed: args.seed,
-        patience: (args.patience > 0).then_some(args.patience),
-        checkpoint: Some(
-            args.checkpoint
-                .clone()
-                .unwrap_or_else(|| args.out.with_extension("ckpt")),
-        ),
-        resume: !args.no_resume,
-        progress: !args.quiet,
-        environment: args.environment.clone(),
-        version: args.model_version.clone(),
-        ..TrainConfig::default()
-    };
-    let outcome = squeezepose_train::train(&spec, &config, &data, &init)?;
+    let outcome = squeezepose_train::train(&spec, &recipe.train, &data, &init)?;
     let bytes = outcome.to_onnx()?;
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -269,8 +334,8 @@ pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Renders `count` views of the scene at poses drawn by `--sampler`, preprocessed like the real
-/// images and marked rendered.
+/// Renders `count` views of the scene at poses drawn by `--sampler` (the envelope it used is
+/// printed), preprocessed like the real images and marked rendered.
 fn render_views(
     args: &TrainArgs,
     scene_path: &std::path::Path,
@@ -278,6 +343,7 @@ fn render_views(
     train: &squeezepose_dataset::Dataset,
     pre: &Preprocessor,
 ) -> anyhow::Result<Vec<squeezepose_train::Sample>> {
+    use squeezepose_render::envelope::EnvelopeConfig;
     use squeezepose_render::sampler::{PerturbConfig, Sampler, VolumeConfig};
     let scene = squeezepose_render::load_scene(scene_path, &Default::default())
         .with_context(|| format!("loading {}", scene_path.display()))?;
@@ -300,87 +366,22 @@ fn render_views(
             "the training set has no camera intrinsics; pass --camera fx,fy,cx,cy,width,height",
         )?,
     };
-    // Render no larger than twice the network input (distortion-free cameras only).
-    let camera = if camera.has_distortion() {
-        camera
-    } else {
-        let f = (2.0 * pre.width as f64 / camera.width as f64).min(1.0);
-        let (fx, fy) = camera.focal();
-        let (cx, cy) = camera.principal_point();
-        squeezepose_geom::Camera::pinhole(
-            fx * f,
-            fy * f,
-            cx * f,
-            cy * f,
-            ((camera.width as f64 * f).round() as u32).max(1),
-            ((camera.height as f64 * f).round() as u32).max(1),
-        )
-    };
     let sampler = match args.sampler.as_str() {
         "volume" => Sampler::Volume(VolumeConfig::default()),
         "trajectory" => Sampler::Trajectory,
-        _ => Sampler::Perturb(PerturbConfig::default()),
+        "perturb" => Sampler::Perturb(PerturbConfig::default()),
+        _ => Sampler::Envelope(EnvelopeConfig {
+            altitude: args.altitude,
+            tilt_deg: args.tilt,
+            heading_spread_deg: args.heading_spread,
+            ..EnvelopeConfig::default()
+        }),
     };
     let training: Vec<_> = train.images.iter().map(|i| i.pose).collect();
-    let poses = sampler.sample(&scene, &camera, &training, count, args.seed)?;
-    let renderer = squeezepose_render::Renderer::new(
-        &scene,
-        &camera,
-        &squeezepose_render::RenderOptions::default(),
-    )?;
-    let images = renderer.render_all(&poses);
-    poses
-        .iter()
-        .zip(images)
-        .enumerate()
-        .map(|(i, (pose, img))| {
-            let (width, height) = img.dimensions();
-            let rgb = squeezepose_model::RgbImage {
-                width,
-                height,
-                data: img.into_raw(),
-            };
-            Ok::<_, anyhow::Error>(squeezepose_train::Sample {
-                name: format!("rendered_{i:05}"),
-                image: pre.run_rgb(&rgb)?,
-                pose: *pose,
-                rendered: true,
-            })
-        })
-        .collect()
-}
-
-/// Photometric augmentation of training batches with `crates/render`'s augmenter.
-struct Photometric {
-    config: squeezepose_render::PhotometricConfig,
-    pre: Preprocessor,
-}
-
-impl squeezepose_train::Augment for Photometric {
-    fn augment(
-        &self,
-        batch: &mut [f32],
-        _rendered: &[bool],
-        ctx: &squeezepose_train::AugmentContext,
-    ) {
-        let len = 3 * ctx.width * ctx.height;
-        for (i, slot) in batch.chunks_exact_mut(len).enumerate() {
-            let rgb = squeezepose_train::data::tensor_to_rgb(slot, ctx.width, ctx.height);
-            let Some(img) = squeezepose_render::RgbImage::from_raw(rgb.width, rgb.height, rgb.data)
-            else {
-                continue;
-            };
-            let params =
-                squeezepose_render::PhotometricParams::for_view(&self.config, ctx.seed, i as u64);
-            let out = params.apply(&img);
-            let rgb = squeezepose_model::RgbImage {
-                width: out.width(),
-                height: out.height(),
-                data: out.into_raw(),
-            };
-            if let Ok(t) = self.pre.run_rgb(&rgb) {
-                slot.copy_from_slice(&t);
-            }
-        }
+    let (samples, envelope) =
+        rendered_views(&scene, &camera, &training, &sampler, count, args.seed, pre)?;
+    if let Some(e) = envelope {
+        eprintln!("envelope: {e}");
     }
+    Ok(samples)
 }

@@ -7,4 +7,6 @@
 pub mod capture;
 pub mod experiment;
 pub mod flights;
+pub mod protocol;
+pub mod puzzle;
 pub mod scene;

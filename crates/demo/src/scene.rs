@@ -89,7 +89,13 @@ impl ValueNoise {
 
 /// Paints one procedural texture: a base hue field, noise at three scales, large discs, rectangles
 /// and stripes, a grid, and big digits (the `label`) in several places.
-fn texture(rng: &mut ChaCha8Rng, width: u32, height: u32, hue: f64, label: u32) -> RgbImage {
+pub(crate) fn texture(
+    rng: &mut ChaCha8Rng,
+    width: u32,
+    height: u32,
+    hue: f64,
+    label: u32,
+) -> RgbImage {
     let noises: Vec<ValueNoise> = [96.0, 24.0, 6.0]
         .iter()
         .map(|&c| ValueNoise::new(rng, width, height, c))

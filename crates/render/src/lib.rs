@@ -43,6 +43,7 @@
 //! ```
 
 pub mod augment;
+pub mod envelope;
 mod load;
 mod raster;
 pub mod sampler;

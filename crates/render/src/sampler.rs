@@ -1,5 +1,7 @@
-//! View samplers, all seeded and reproducible: [`perturb`] jitters real training poses, [`volume`]
-//! draws cameras in a box above the mesh aimed at points of it, [`trajectory`] takes given poses.
+//! View samplers, all seeded and reproducible: [`envelope`](crate::envelope) (the default) places
+//! views where the training flight has no coverage, [`perturb`] jitters real training poses,
+//! [`volume`] draws cameras in a box above the mesh aimed at points of it, [`trajectory`] takes
+//! given poses. No default is in metres: each is relative to the scene's size.
 //!
 //! The world is z-up for "altitude" (camera centre z) and "pitch" (angle of the optical axis below
 //! the horizontal plane: 0° horizontal, 90° nadir), as in ENU environments (DESIGN §3).
@@ -11,14 +13,17 @@ use rayon::prelude::*;
 use squeezepose_geom::{Camera, Pose};
 
 use crate::RenderError;
+use crate::envelope::{EnvelopeConfig, envelope};
 use crate::raster::{RenderOptions, Renderer};
 use crate::scene::Scene;
 
 /// Jitter of [`perturb`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct PerturbConfig {
-    /// Standard deviation of the position offset per axis, metres.
-    pub sigma_position: f64,
+    /// Standard deviation of the position offset per axis, metres. `None`: 3 % of the scene's size
+    /// (the mesh's largest extent through [`Sampler::sample`], else the poses' bounding box
+    /// diagonal).
+    pub sigma_position: Option<f64>,
     /// Standard deviation of the rotation per camera axis, degrees (a rotation vector with
     /// independent N(0, σ) components, applied in the camera frame).
     pub sigma_angle_deg: f64,
@@ -27,11 +32,14 @@ pub struct PerturbConfig {
 impl Default for PerturbConfig {
     fn default() -> Self {
         Self {
-            sigma_position: 0.5,
+            sigma_position: None,
             sigma_angle_deg: 5.0,
         }
     }
 }
+
+/// [`PerturbConfig::sigma_position`]'s default as a share of the scene's size.
+pub const RELATIVE_SIGMA: f64 = 0.03;
 
 /// `count` poses around `poses`: pose `i` jitters `poses[i % poses.len()]` (round robin, so every
 /// training pose gets its share) by a Gaussian position offset and a Gaussian rotation.
@@ -46,7 +54,26 @@ pub fn perturb(
             "perturb needs at least one pose".into(),
         ));
     }
-    if !(config.sigma_position >= 0.0 && config.sigma_angle_deg >= 0.0) {
+    let sigma_position = match config.sigma_position {
+        Some(s) => s,
+        None => {
+            let (lo, hi) = poses.iter().filter(|p| p.is_finite()).fold(
+                (
+                    Vector3::repeat(f64::INFINITY),
+                    Vector3::repeat(f64::NEG_INFINITY),
+                ),
+                |(lo, hi), p| (lo.inf(&p.position), hi.sup(&p.position)),
+            );
+            let diagonal = (hi - lo).norm();
+            if !(diagonal.is_finite() && diagonal > 0.0) {
+                return Err(RenderError::Sampler(
+                    "perturb: the poses do not span a size to scale the jitter by; give sigma_position".into(),
+                ));
+            }
+            RELATIVE_SIGMA * diagonal
+        }
+    };
+    if !(sigma_position >= 0.0 && config.sigma_angle_deg >= 0.0) {
         return Err(RenderError::Sampler(
             "perturb sigmas must be non-negative".into(),
         ));
@@ -56,7 +83,7 @@ pub fn perturb(
     Ok((0..count)
         .map(|i| {
             let base = &poses[i % poses.len()];
-            let dp = Vector3::from_fn(|_, _| normal(&mut rng)) * config.sigma_position;
+            let dp = Vector3::from_fn(|_, _| normal(&mut rng)) * sigma_position;
             let w = Vector3::from_fn(|_, _| normal(&mut rng)) * sa;
             let q = base.orientation * UnitQuaternion::from_scaled_axis(w);
             Pose::new(base.position + dp, q)
@@ -234,6 +261,8 @@ pub fn volume(
 /// A sampler chosen at run time (the CLI's `--sampler`).
 #[derive(Clone, Debug, PartialEq)]
 pub enum Sampler {
+    /// [`crate::envelope::envelope`]: where the training flight has no coverage (the default).
+    Envelope(EnvelopeConfig),
     /// [`perturb`] around the training poses.
     Perturb(PerturbConfig),
     /// [`volume`] above the mesh.
@@ -253,7 +282,17 @@ impl Sampler {
         seed: u64,
     ) -> Result<Vec<Pose>, RenderError> {
         match self {
-            Self::Perturb(c) => perturb(training, count, c, seed),
+            Self::Envelope(c) => envelope(scene, camera, training, count, c, seed),
+            Self::Perturb(c) => {
+                let (lo, hi) = scene.bounds();
+                let c = PerturbConfig {
+                    sigma_position: c
+                        .sigma_position
+                        .or(Some(RELATIVE_SIGMA * (hi - lo).amax()).filter(|s| *s > 0.0)),
+                    ..c.clone()
+                };
+                perturb(training, count, &c, seed)
+            }
             Self::Volume(c) => volume(scene, camera, training, count, c, seed),
             Self::Trajectory => Ok(trajectory(training, Some(count))),
         }
@@ -282,7 +321,7 @@ mod tests {
             Pose::new(Vector3::new(10.0, 0.0, 0.0), UnitQuaternion::identity()),
         ];
         let cfg = PerturbConfig {
-            sigma_position: 0.3,
+            sigma_position: Some(0.3),
             sigma_angle_deg: 2.0,
         };
         let a = perturb(&base, 4000, &cfg, 11).unwrap();

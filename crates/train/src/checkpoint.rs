@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use squeezepose_model::{Tensor as ModelTensor, Weights};
 
 use crate::TrainError;
+use crate::loss::LearnedWeighting;
 use crate::train::{EpochRecord, Mode};
 
 /// What a checkpoint must agree with to be resumed by a run.
@@ -51,6 +52,8 @@ pub struct Checkpoint {
     pub history: Vec<EpochRecord>,
     /// Best validation epoch so far, its score and weights.
     pub best: Option<(usize, f64, Weights)>,
+    /// The learned loss weighting's state (when the run learns it).
+    pub weighting: Option<LearnedWeighting>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -60,6 +63,8 @@ struct State {
     adam_t: u64,
     history: Vec<EpochRecord>,
     best: Option<(usize, f64)>,
+    #[serde(default)]
+    weighting: Option<LearnedWeighting>,
 }
 
 fn err(path: &Path, message: impl Into<String>) -> TrainError {
@@ -115,6 +120,7 @@ pub fn save(path: &Path, ck: &Checkpoint) -> Result<(), TrainError> {
         adam_t: ck.adam_t,
         history: ck.history.clone(),
         best: ck.best.as_ref().map(|(e, s, _)| (*e, *s)),
+        weighting: ck.weighting,
     };
     let json = serde_json::to_vec(&state).expect("state serializes");
     let len = json.len();
@@ -160,5 +166,6 @@ pub fn load(path: &Path, device: &Device) -> Result<Checkpoint, TrainError> {
         adam_v,
         history: state.history,
         best,
+        weighting: state.weighting,
     })
 }

@@ -38,14 +38,16 @@ pub mod loss;
 pub mod native;
 pub mod net;
 pub mod optim;
+pub mod pipeline;
 pub mod plots;
 pub mod train;
 
 pub use data::{Augment, AugmentContext, Sample, TrainData, load_samples};
 pub use eval::{EvalReport, ImageResult, evaluate_file, evaluate_model};
-pub use loss::posenet_loss;
+pub use loss::{LearnedWeighting, LossWeights, posenet_loss};
 pub use net::{BnMode, Net};
 pub use optim::{AdamConfig, LrSchedule};
+pub use pipeline::{Photometric, Recipe, render_camera, render_samples};
 pub use train::{
     Engine, EpochRecord, Init, Mode, StopReason, TrainConfig, TrainOutcome, ValMetrics, load_init,
     train, train_observed,

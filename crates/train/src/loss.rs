@@ -8,6 +8,7 @@
 //! tiny epsilon under the square root so the gradient stays finite at zero error.
 
 use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
 
 /// Added under each square root (squared norms), keeping gradients finite at zero.
 pub const NORM_EPSILON: f64 = 1e-12;
@@ -60,4 +61,154 @@ pub fn posenet_loss_one(
         .map(|i| (rotation_gt[i] - rotation[i] / qn).powi(2))
         .sum();
     dp.sqrt() + beta * dq.sqrt()
+}
+
+/// Weights of the two terms: `L = position · ‖x − x̂‖ + rotation · ‖q − q̂/‖q̂‖‖`. A fixed β is
+/// `{position: 1, rotation: β}` (`From<f64>`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LossWeights {
+    /// Weight of the position term.
+    pub position: f64,
+    /// Weight of the rotation term.
+    pub rotation: f64,
+}
+
+impl From<f64> for LossWeights {
+    fn from(beta: f64) -> Self {
+        Self {
+            position: 1.0,
+            rotation: beta,
+        }
+    }
+}
+
+/// Kendall & Cipolla's (2017) learned homoscedastic weighting:
+/// `L = Lx · exp(−s_x) + s_x + Lq · exp(−s_q) + s_q`, with the log-variances `s_x`, `s_q` trained
+/// beside the network (Adam). At its optimum `exp(s) = L` for each term, so the balance between
+/// position and rotation follows the data: positions are regressed normalized by the training
+/// split's scale, which makes the whole loss independent of the scene's size.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LearnedWeighting {
+    /// `s_x`, the position term's log-variance.
+    pub s_position: f64,
+    /// `s_q`, the rotation term's log-variance.
+    pub s_rotation: f64,
+    /// Adam first moments of `(s_x, s_q)`.
+    m: [f64; 2],
+    /// Adam second moments.
+    v: [f64; 2],
+    /// Adam steps taken.
+    t: u64,
+}
+
+impl Default for LearnedWeighting {
+    /// Kendall & Cipolla's initialization: `s_x = 0`, `s_q = −3`.
+    fn default() -> Self {
+        Self::new(0.0, -3.0)
+    }
+}
+
+impl LearnedWeighting {
+    /// Starts from the given log-variances.
+    pub fn new(s_position: f64, s_rotation: f64) -> Self {
+        Self {
+            s_position,
+            s_rotation,
+            m: [0.0; 2],
+            v: [0.0; 2],
+            t: 0,
+        }
+    }
+
+    /// The current weights `exp(−s)` of the two terms.
+    pub fn weights(&self) -> LossWeights {
+        LossWeights {
+            position: (-self.s_position).exp(),
+            rotation: (-self.s_rotation).exp(),
+        }
+    }
+
+    /// The loss for mean term values `lx`, `lq`.
+    pub fn loss(&self, lx: f64, lq: f64) -> f64 {
+        let w = self.weights();
+        lx * w.position + self.s_position + lq * w.rotation + self.s_rotation
+    }
+
+    /// `(∂L/∂s_x, ∂L/∂s_q)` at mean term values `lx`, `lq`.
+    pub fn gradient(&self, lx: f64, lq: f64) -> [f64; 2] {
+        let w = self.weights();
+        [1.0 - lx * w.position, 1.0 - lq * w.rotation]
+    }
+
+    /// One Adam step (β₁ 0.9, β₂ 0.999) of the log-variances at rate `lr`.
+    pub fn step(&mut self, lx: f64, lq: f64, lr: f64) {
+        let g = self.gradient(lx, lq);
+        self.t += 1;
+        let t = self.t as i32;
+        let mut s = [self.s_position, self.s_rotation];
+        for i in 0..2 {
+            self.m[i] = 0.9 * self.m[i] + 0.1 * g[i];
+            self.v[i] = 0.999 * self.v[i] + 0.001 * g[i] * g[i];
+            let m = self.m[i] / (1.0 - 0.9f64.powi(t));
+            let v = self.v[i] / (1.0 - 0.999f64.powi(t));
+            s[i] -= lr * m / (v.sqrt() + 1e-8);
+        }
+        [self.s_position, self.s_rotation] = s;
+    }
+}
+
+/// The two mean terms of a batch, `(mean ‖x − x̂‖, mean ‖q − q̂/‖q̂‖‖)`, as scalar tensors (candle
+/// path; see [`posenet_loss`] for the shapes).
+pub fn posenet_terms(
+    position: &Tensor,
+    rotation: &Tensor,
+    position_gt: &Tensor,
+    rotation_gt: &Tensor,
+) -> candle_core::Result<(Tensor, Tensor)> {
+    let dp = (position - position_gt)?.sqr()?.sum(1)?;
+    let lp = dp.affine(1.0, NORM_EPSILON)?.sqrt()?.mean_all()?;
+    let qnorm = rotation
+        .sqr()?
+        .sum_keepdim(1)?
+        .affine(1.0, NORM_EPSILON)?
+        .sqrt()?;
+    let qn = rotation.broadcast_div(&qnorm)?;
+    let lq = (rotation_gt - qn)?
+        .sqr()?
+        .sum(1)?
+        .affine(1.0, NORM_EPSILON)?
+        .sqrt()?
+        .mean_all()?;
+    Ok((lp, lq))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn learned_weighting_gradient_matches_finite_differences() {
+        let w = LearnedWeighting::new(0.3, -1.7);
+        let (lx, lq) = (0.8, 0.05);
+        let g = w.gradient(lx, lq);
+        let h = 1e-6;
+        let fd = |dx: f64, dq: f64| {
+            let a = LearnedWeighting::new(0.3 + dx, -1.7 + dq).loss(lx, lq);
+            let b = LearnedWeighting::new(0.3 - dx, -1.7 - dq).loss(lx, lq);
+            (a - b) / (2.0 * h)
+        };
+        assert!((g[0] - fd(h, 0.0)).abs() < 1e-6, "{g:?}");
+        assert!((g[1] - fd(0.0, h)).abs() < 1e-6, "{g:?}");
+    }
+
+    #[test]
+    fn learned_weighting_converges_to_the_log_of_each_term() {
+        // With constant terms the optimum is s = ln L for each.
+        let mut w = LearnedWeighting::default();
+        for _ in 0..20_000 {
+            w.step(0.5, 0.02, 1e-2);
+        }
+        assert!((w.s_position - 0.5f64.ln()).abs() < 0.02, "{w:?}");
+        assert!((w.s_rotation - 0.02f64.ln()).abs() < 0.02, "{w:?}");
+    }
 }

@@ -37,7 +37,7 @@ use rayon::prelude::*;
 use squeezepose_model::{ConvLayer, FcLayer, Layer, MaxPoolLayer};
 
 use crate::TrainError;
-use crate::loss::NORM_EPSILON;
+use crate::loss::{LossWeights, NORM_EPSILON};
 use crate::net::{BatchStat, BnMode, Net};
 
 /// The element types the engine computes in: f32 (training) and f64 (gradient checks).
@@ -314,6 +314,8 @@ pub struct NativeForward<T> {
 pub struct NativeStep {
     /// The PoseNet loss of the batch.
     pub loss: f64,
+    /// Its unweighted mean terms `[position, rotation]`.
+    pub terms: [f64; 2],
     /// Gradients of the loss by parameter name (every trainable parameter the step reached).
     pub grads: Grads,
     /// BatchNorm batch statistics (full step; empty for a head step).
@@ -1207,8 +1209,31 @@ pub fn posenet_loss_grad<T: Real>(
     position_gt: &[T],
     rotation_gt: &[T],
     n: usize,
-    beta: f64,
+    weights: impl Into<LossWeights>,
 ) -> (f64, Vec<T>, Vec<T>) {
+    let (loss, dpos, drot, _) = posenet_loss_terms_grad(
+        position,
+        rotation,
+        position_gt,
+        rotation_gt,
+        n,
+        weights.into(),
+    );
+    (loss, dpos, drot)
+}
+
+/// [`posenet_loss_grad`] with per-term weights; also returns the two unweighted mean terms
+/// `[mean ‖x − x̂‖, mean ‖q − q̂/‖q̂‖‖]`.
+pub fn posenet_loss_terms_grad<T: Real>(
+    position: &[T],
+    rotation: &[T],
+    position_gt: &[T],
+    rotation_gt: &[T],
+    n: usize,
+    weights: LossWeights,
+) -> (f64, Vec<T>, Vec<T>, [f64; 2]) {
+    let (wx, beta) = (weights.position, weights.rotation);
+    let mut terms = [0.0; 2];
     let mut loss = 0.0;
     let mut dpos = vec![c::<T>(0.0); 3 * n];
     let mut drot = vec![c::<T>(0.0); 4 * n];
@@ -1221,9 +1246,11 @@ pub fn posenet_loss_grad<T: Real>(
         let s = (q.iter().map(|v| v * v).sum::<f64>() + NORM_EPSILON).sqrt();
         let e: [f64; 4] = std::array::from_fn(|i| rotation_gt[b * 4 + i].to_f64() - q[i] / s);
         let lq = (e.iter().map(|v| v * v).sum::<f64>() + NORM_EPSILON).sqrt();
-        loss += (lp + beta * lq) * inv_n;
+        loss += (wx * lp + beta * lq) * inv_n;
+        terms[0] += lp * inv_n;
+        terms[1] += lq * inv_n;
         for i in 0..3 {
-            dpos[i * n + b] = c(d[i] / lp * inv_n);
+            dpos[i * n + b] = c(wx * d[i] / lp * inv_n);
         }
         // ∂L/∂(q/s) = −β e / lq / N; ∂(q/s)_j/∂q_k = δ_jk / s − q_j q_k / s³.
         let g: [f64; 4] = std::array::from_fn(|i| -beta * e[i] / lq * inv_n);
@@ -1232,7 +1259,7 @@ pub fn posenet_loss_grad<T: Real>(
             drot[k * n + b] = c(g[k] / s - qg * q[k] / (s * s * s));
         }
     }
-    (loss, dpos, drot)
+    (loss, dpos, drot, terms)
 }
 
 fn check<T: Real>(net: &Net, images: usize, n: usize) -> Result<(), TrainError> {
@@ -1355,7 +1382,7 @@ pub fn train_step<T: Real>(
     n: usize,
     position_gt: &[T],
     rotation_gt: &[T],
-    beta: f64,
+    weights: impl Into<LossWeights>,
 ) -> Result<NativeStep, TrainError> {
     train_step_with(
         &mut Workspace::new(),
@@ -1364,7 +1391,7 @@ pub fn train_step<T: Real>(
         n,
         position_gt,
         rotation_gt,
-        beta,
+        weights,
     )
 }
 
@@ -1376,7 +1403,7 @@ pub fn train_step_with<T: Real>(
     n: usize,
     position_gt: &[T],
     rotation_gt: &[T],
-    beta: f64,
+    weights: impl Into<LossWeights>,
 ) -> Result<NativeStep, TrainError> {
     check::<T>(net, images.len(), n)?;
     if position_gt.len() != 3 * n || rotation_gt.len() != 4 * n {
@@ -1389,13 +1416,15 @@ pub fn train_step_with<T: Real>(
     let mut batch_stats = Vec::new();
     let (features, tapes, inputs) = e.trunk(x, &mut batch_stats)?;
     let (p, r, heads) = e.head(features)?;
-    let (loss, dp, dr) = posenet_loss_grad(&p, &r, position_gt, rotation_gt, n, beta);
+    let (loss, dp, dr, terms) =
+        posenet_loss_terms_grad(&p, &r, position_gt, rotation_gt, n, weights.into());
     let mut grads = Grads::new();
     let df = e.head_backward(&heads, dp, dr, &mut grads)?;
     e.trunk_backward(&tapes, &inputs, df, &mut grads)?;
     e.recycle(tapes, inputs);
     Ok(NativeStep {
         loss,
+        terms,
         grads,
         batch_stats,
     })
@@ -1409,18 +1438,20 @@ pub fn head_step<T: Real>(
     n: usize,
     position_gt: &[T],
     rotation_gt: &[T],
-    beta: f64,
+    weights: impl Into<LossWeights>,
 ) -> Result<NativeStep, TrainError> {
     check_features::<T>(net, features.len(), n)?;
     let mut ws = Workspace::new();
     let e = Engine::new(net, n, BnMode::Inference, true, &mut ws);
     let channels = features.len() / n;
     let (p, r, heads) = e.head(transpose(features, n, channels))?;
-    let (loss, dp, dr) = posenet_loss_grad(&p, &r, position_gt, rotation_gt, n, beta);
+    let (loss, dp, dr, terms) =
+        posenet_loss_terms_grad(&p, &r, position_gt, rotation_gt, n, weights.into());
     let mut grads = Grads::new();
     e.head_backward(&heads, dp, dr, &mut grads)?;
     Ok(NativeStep {
         loss,
+        terms,
         grads,
         batch_stats: Vec::new(),
     })
@@ -1637,5 +1668,26 @@ mod tests {
             )
         };
         assert!((l - (one(0) + one(1)) / 2.0).abs() < 1e-5);
+        // Per-term weights (the learned weighting's): position scaled, terms unweighted.
+        let w = LossWeights {
+            position: 0.7,
+            rotation: 3.0,
+        };
+        let (lw, dpw, _, terms) = posenet_loss_terms_grad(&p, &r, &pg, &rg, n, w);
+        let (_, dp1, _, _) = posenet_loss_terms_grad(&p, &r, &pg, &rg, n, LossWeights::from(0.0));
+        for (a, b) in dpw.iter().zip(&dp1) {
+            assert!((a - 0.7 * b).abs() < 1e-12);
+        }
+        assert!((lw - (0.7 * terms[0] + 3.0 * terms[1])).abs() < 1e-12);
+        let lx = |b: usize| {
+            crate::loss::posenet_loss_one(
+                [p[b], p[n + b], p[2 * n + b]],
+                [1.0, 0.0, 0.0, 0.0],
+                [pg[3 * b], pg[3 * b + 1], pg[3 * b + 2]],
+                [1.0, 0.0, 0.0, 0.0],
+                0.0,
+            )
+        };
+        assert!((terms[0] - (lx(0) + lx(1)) / 2.0).abs() < 1e-5);
     }
 }

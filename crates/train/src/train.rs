@@ -30,7 +30,7 @@ use squeezepose_model::{
 use crate::TrainError;
 use crate::checkpoint::{self, Checkpoint, Fingerprint};
 use crate::data::{AugmentContext, Sample, TrainData};
-use crate::loss::{posenet_loss, posenet_loss_one};
+use crate::loss::{LearnedWeighting, LossWeights, posenet_loss_one, posenet_terms};
 use crate::native;
 use crate::net::{BatchStat, BnMode, Net};
 use crate::optim::{Adam, AdamConfig, LrSchedule};
@@ -100,12 +100,20 @@ impl Engine {
 pub struct TrainConfig {
     /// Head-only or full training.
     pub mode: Mode,
-    /// Maximum number of epochs.
+    /// Maximum number of epochs (when [`TrainConfig::steps`] is `None`).
     pub epochs: usize,
+    /// A budget of optimizer steps instead of epochs: the run takes as many epochs as it needs
+    /// for this many mini-batches (so a run costs the same on 19 images and on 1000; a small set
+    /// gets many epochs, a large one few). `None`: [`TrainConfig::epochs`].
+    #[serde(default)]
+    pub steps: Option<usize>,
     /// Images per mini-batch (capped at the training set's size).
     pub batch_size: usize,
-    /// β of the PoseNet loss, metres per unit of quaternion distance.
-    pub beta: f64,
+    /// β of the paper's fixed PoseNet weighting, metres per unit of quaternion distance; `None`
+    /// (the default) learns the balance instead ([`LearnedWeighting`], Kendall & Cipolla 2017),
+    /// which needs no knowledge of the scene's size.
+    #[serde(default)]
+    pub beta: Option<f64>,
     /// Base learning rate.
     pub lr: f64,
     /// Adam / AdamW hyper-parameters.
@@ -136,6 +144,11 @@ pub struct TrainConfig {
     /// this says).
     #[serde(default)]
     pub engine: Engine,
+    /// Least share of real images among each epoch's samples when rendered views are mixed in:
+    /// real images are drawn repeatedly (and rendered ones left out) until they make up this
+    /// share; `0` mixes them as they come. An epoch keeps its length.
+    #[serde(default)]
+    pub real_share: f64,
 }
 
 impl Default for TrainConfig {
@@ -143,8 +156,9 @@ impl Default for TrainConfig {
         Self {
             mode: Mode::Full,
             epochs: 60,
+            steps: None,
             batch_size: 32,
-            beta: 500.0,
+            beta: None,
             lr: 1e-3,
             adam: AdamConfig::default(),
             schedule: LrSchedule::default(),
@@ -159,6 +173,29 @@ impl Default for TrainConfig {
             version: "1".into(),
             gpu: None,
             engine: Engine::Native,
+            real_share: 0.0,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Mini-batches per epoch over `n` training images (full mode drops a trailing batch of one:
+    /// batch statistics need two images).
+    pub fn batches_per_epoch(&self, n: usize) -> usize {
+        let batch = self.batch_size.min(n).max(1);
+        if self.mode == Mode::Full && n % batch == 1 && n > 1 {
+            n / batch
+        } else {
+            n.div_ceil(batch)
+        }
+    }
+
+    /// Epochs a run over `n` training images takes: [`TrainConfig::epochs`], or as many as the
+    /// step budget needs.
+    pub fn planned_epochs(&self, n: usize) -> usize {
+        match self.steps {
+            Some(steps) => steps.div_ceil(self.batches_per_epoch(n).max(1)),
+            None => self.epochs,
         }
     }
 }
@@ -337,15 +374,16 @@ pub fn train_observed(
             data.width, data.height, spec.input_width, spec.input_height
         )));
     }
-    if config.epochs == 0 || config.batch_size == 0 {
+    if config.epochs == 0 || config.batch_size == 0 || config.steps == Some(0) {
         return Err(TrainError::Config(
             "epochs and batch size must be at least 1".into(),
         ));
     }
-    if !(config.beta.is_finite() && config.beta >= 0.0 && config.lr.is_finite() && config.lr > 0.0)
+    if config.beta.is_some_and(|b| !(b.is_finite() && b >= 0.0))
+        || !(config.lr.is_finite() && config.lr > 0.0)
     {
         return Err(TrainError::Config(format!(
-            "beta ({}) must be >= 0 and the learning rate ({}) > 0",
+            "beta ({:?}) must be >= 0 and the learning rate ({}) > 0",
             config.beta, config.lr
         )));
     }
@@ -425,12 +463,7 @@ pub fn train_observed(
 
     let n = data.train.len();
     let batch_size = config.batch_size.min(n);
-    // Full mode needs two images per batch for batch statistics: a trailing batch of one is dropped.
-    let batches_per_epoch = if !head_only && n % batch_size == 1 && n > 1 {
-        n / batch_size
-    } else {
-        n.div_ceil(batch_size)
-    };
+    let batches_per_epoch = config.batches_per_epoch(n);
     let rendered = data.train.iter().filter(|s| s.rendered).count();
     let fingerprint = Fingerprint {
         mode: config.mode,
@@ -443,6 +476,9 @@ pub fn train_observed(
     };
 
     let mut adam = Adam::new(config.adam);
+    // The loss weighting: the paper's fixed β (metres, so β / scale on normalized positions), or
+    // learned log-variances.
+    let mut learned = config.beta.is_none().then(LearnedWeighting::default);
     let mut history: Vec<EpochRecord> = Vec::new();
     let mut best: Option<(usize, f64, Weights)> = None;
     let mut start_epoch = 1;
@@ -464,20 +500,25 @@ pub fn train_observed(
             adam.v = ck.adam_v;
             history = ck.history;
             best = ck.best;
+            if learned.is_some() {
+                learned = ck.weighting.or(learned);
+            }
             start_epoch = ck.epoch + 1;
             tracing::info!(path = %path.display(), epoch = ck.epoch, "resumed from checkpoint");
         }
     }
 
+    let epochs = config.planned_epochs(n);
     let bar = progress_bar(
         config,
-        (config.epochs.saturating_sub(start_epoch - 1)) * batches_per_epoch,
+        epochs,
+        (epochs.saturating_sub(start_epoch - 1)) * batches_per_epoch,
     );
     let mut stop = StopReason::Completed;
     let mut lr = config.lr;
     // The native engine's buffers, reused by every step.
     let mut workspace = native::Workspace::<f32>::new();
-    for epoch in start_epoch..=config.epochs {
+    for epoch in start_epoch..=epochs {
         if let Some((best_epoch, _, _)) = &best {
             if config.patience.is_some_and(|p| epoch - 1 - best_epoch >= p) {
                 stop = StopReason::EarlyStopped;
@@ -485,16 +526,17 @@ pub fn train_observed(
             }
         }
         let t0 = Instant::now();
-        let mut order: Vec<usize> = (0..n).collect();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(epoch_seed(
-            config.seed,
-            epoch,
-        )));
+        let order = epoch_order(
+            &data.train,
+            n,
+            config.real_share,
+            epoch_seed(config.seed, epoch),
+        );
         let mut loss_sum = 0.0;
         for b in 0..batches_per_epoch {
             let idx = &order[b * batch_size..((b + 1) * batch_size).min(n)];
             let progress = (epoch - 1) as f64 + b as f64 / batches_per_epoch as f64;
-            lr = config.schedule.rate(config.lr, progress, config.epochs);
+            lr = config.schedule.rate(config.lr, progress, epochs);
             let ids = Tensor::from_vec(
                 idx.iter().map(|&i| i as u32).collect::<Vec<_>>(),
                 idx.len(),
@@ -502,14 +544,17 @@ pub fn train_observed(
             )?;
             let pos_gt = train_split.positions.index_select(&ids, 0)?;
             let rot_gt = train_split.rotations.index_select(&ids, 0)?;
-            let loss_beta = config.beta / scale as f64;
-            let (value, grads, stats) = if native {
+            let weights = match (&learned, config.beta) {
+                (Some(l), _) => l.weights(),
+                (None, beta) => LossWeights::from(beta.unwrap_or_default() / scale as f64),
+            };
+            let (value, terms, grads, stats) = if native {
                 let pg = pos_gt.flatten_all()?.to_vec1::<f32>()?;
                 let rg = rot_gt.flatten_all()?.to_vec1::<f32>()?;
                 let step = match &train_split.features {
                     Some(f) => {
                         let fb = f.index_select(&ids, 0)?.flatten_all()?.to_vec1::<f32>()?;
-                        native::head_step(&net, &fb, idx.len(), &pg, &rg, loss_beta)?
+                        native::head_step(&net, &fb, idx.len(), &pg, &rg, weights)?
                     }
                     None => {
                         let x = batch_buffer(data, idx, epoch, b + 1, config.seed);
@@ -520,12 +565,13 @@ pub fn train_observed(
                             idx.len(),
                             &pg,
                             &rg,
-                            loss_beta,
+                            weights,
                         )?
                     }
                 };
                 (
                     step.loss as f32,
+                    step.terms,
                     StepGrads::Named(step.grads),
                     step.batch_stats,
                 )
@@ -541,9 +587,15 @@ pub fn train_observed(
                         (fw.position, fw.rotation, fw.batch_stats)
                     }
                 };
-                let loss = posenet_loss(&pos, &rot, &pos_gt, &rot_gt, loss_beta)?;
+                let (lp, lq) = posenet_terms(&pos, &rot, &pos_gt, &rot_gt)?;
+                let loss =
+                    (lp.affine(weights.position, 0.0)? + lq.affine(weights.rotation, 0.0)?)?;
                 let value = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
-                (value, StepGrads::Candle(loss), stats)
+                let terms = [
+                    lp.to_dtype(DType::F64)?.to_scalar::<f64>()?,
+                    lq.to_dtype(DType::F64)?.to_scalar::<f64>()?,
+                ];
+                (value, terms, StepGrads::Candle(loss), stats)
             };
             if !value.is_finite() {
                 bar.abandon_with_message(format!("epoch {epoch}: loss is {value}"));
@@ -554,7 +606,13 @@ pub fn train_observed(
                     checkpoint: config.checkpoint.clone().filter(|p| p.exists()),
                 });
             }
-            loss_sum += value as f64;
+            loss_sum += match &learned {
+                Some(l) => l.loss(terms[0], terms[1]),
+                None => value as f64,
+            };
+            if let Some(l) = &mut learned {
+                l.step(terms[0], terms[1], WEIGHTING_LR_FACTOR * lr);
+            }
             match grads {
                 StepGrads::Named(g) => adam.step_named(&vars, &g, lr)?,
                 StepGrads::Candle(loss) => adam.step(&vars, &loss.backward()?, lr)?,
@@ -580,7 +638,7 @@ pub fn train_observed(
             seconds: t0.elapsed().as_secs_f64(),
             images_per_s: (batches_per_epoch * batch_size).min(n) as f64 / train_seconds.max(1e-9),
         };
-        bar.set_message(describe(&record, config.epochs));
+        bar.set_message(describe(&record, epochs));
         if let Some(v) = &record.val {
             if best.as_ref().is_none_or(|(_, s, _)| v.score < *s) {
                 best = Some((epoch, v.score, net.to_weights()?));
@@ -599,6 +657,7 @@ pub fn train_observed(
                     adam_v: adam.v.clone(),
                     history: history.clone(),
                     best: best.clone(),
+                    weighting: learned,
                 },
             )?;
         }
@@ -630,6 +689,14 @@ pub fn train_observed(
         "rendered_images": rendered,
         "val_images": data.val.len(),
         "beta": config.beta,
+        "weighting": match &learned {
+            Some(l) => serde_json::json!({
+                "kind": "learned",
+                "s_position": l.s_position,
+                "s_rotation": l.s_rotation,
+            }),
+            None => serde_json::json!({"kind": "fixed", "beta": config.beta}),
+        },
         "lr": config.lr,
         "batch_size": batch_size,
         "seed": config.seed,
@@ -657,12 +724,37 @@ pub fn train_observed(
     })
 }
 
+/// The learned weighting's log-variances move at this multiple of the network's learning rate (they
+/// must travel a few units within a run of a few hundred steps).
+const WEIGHTING_LR_FACTOR: f64 = 10.0;
+
+/// The samples of one epoch, shuffled: every sample once, or (with `real_share` above the real
+/// images' own share) real images repeated in place of rendered ones until they make up
+/// `real_share` of the `n` slots.
+fn epoch_order(samples: &[Sample], n: usize, real_share: f64, seed: u64) -> Vec<usize> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let real: Vec<usize> = (0..n).filter(|&i| !samples[i].rendered).collect();
+    let mut order: Vec<usize> = (0..n).collect();
+    let share = real_share.clamp(0.0, 1.0);
+    let want = (share * n as f64).round() as usize;
+    if real.is_empty() || real.len() >= want {
+        order.shuffle(&mut rng);
+        return order;
+    }
+    let mut rendered: Vec<usize> = (0..n).filter(|&i| samples[i].rendered).collect();
+    rendered.shuffle(&mut rng);
+    let mut picked: Vec<usize> = (0..want).map(|k| real[k % real.len()]).collect();
+    picked.extend_from_slice(&rendered[..n - want]);
+    picked.shuffle(&mut rng);
+    picked
+}
+
 fn epoch_seed(seed: u64, epoch: usize) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)
         .wrapping_add(epoch as u64)
 }
 
-fn progress_bar(config: &TrainConfig, steps: usize) -> ProgressBar {
+fn progress_bar(config: &TrainConfig, epochs: usize, steps: usize) -> ProgressBar {
     if !config.progress {
         return ProgressBar::hidden();
     }
@@ -673,7 +765,7 @@ fn progress_bar(config: &TrainConfig, steps: usize) -> ProgressBar {
         )
         .expect("valid template"),
     );
-    bar.set_message(format!("epoch 1/{}", config.epochs));
+    bar.set_message(format!("epoch 1/{epochs}"));
     bar
 }
 
@@ -862,7 +954,14 @@ fn validate(
         errors.push(PoseError::between(&est, &s.pose));
         let t = s.pose.position;
         let o = s.pose.orientation;
-        score += posenet_loss_one(*p, *q, [t.x, t.y, t.z], [o.w, o.i, o.j, o.k], config.beta);
+        score += match config.beta {
+            Some(beta) => posenet_loss_one(*p, *q, [t.x, t.y, t.z], [o.w, o.i, o.j, o.k], beta),
+            // Scale-free: positions in units of the training split's scale, β = 1.
+            None => {
+                let n = |v: [f64; 3]| [0, 1, 2].map(|i| (v[i] - centre[i] as f64) / scale as f64);
+                posenet_loss_one(n(*p), *q, n([t.x, t.y, t.z]), [o.w, o.i, o.j, o.k], 1.0)
+            }
+        };
     }
     let summary = ErrorSummary::of(&errors);
     Ok(ValMetrics {

@@ -19,6 +19,7 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use squeezepose_geom::{Camera, Pose};
+use squeezepose_render::envelope::EnvelopeConfig;
 use squeezepose_render::sampler::{PerturbConfig, Sampler, VolumeConfig};
 use squeezepose_render::{RenderOptions, Renderer};
 use squeezepose_store::Store;
@@ -32,8 +33,12 @@ use tokio_util::sync::CancellationToken;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SamplerKind {
-    /// Around the training poses.
+    /// Where the training images have no coverage: closer, higher and oblique views in an
+    /// envelope derived from the training poses and the mesh (the default, as for `squeezepose
+    /// train --scene --render N`).
     #[default]
+    Envelope,
+    /// Around the training poses.
     Perturb,
     /// Above the mesh, in its bounding volume.
     Volume,
@@ -61,7 +66,7 @@ impl Default for RenderParams {
     fn default() -> Self {
         Self {
             count: 50,
-            sampler: SamplerKind::Perturb,
+            sampler: SamplerKind::Envelope,
             seed: 0,
             max_width: 640,
             jpeg_quality: 92,
@@ -284,6 +289,7 @@ fn render_views(
         other => JobError::permanent(other),
     })?;
     let sampler = match params.sampler {
+        SamplerKind::Envelope => Sampler::Envelope(EnvelopeConfig::default()),
         SamplerKind::Perturb => Sampler::Perturb(PerturbConfig::default()),
         SamplerKind::Volume => Sampler::Volume(VolumeConfig::default()),
         SamplerKind::Trajectory => Sampler::Trajectory,

@@ -32,7 +32,7 @@ use squeezepose_store::blobs::BlobStore;
 use squeezepose_store::images::{ImageFilter, Source, Split};
 use squeezepose_store::jobs::{JobKind, NewJob};
 use squeezepose_store::worker::{JobContext, JobError, Outcome, Worker, WorkerConfig};
-use squeezepose_train::{EvalReport, ImageResult, Init, Mode, Sample, TrainConfig, TrainData};
+use squeezepose_train::{EvalReport, ImageResult, Init, Mode, Recipe, Sample, TrainConfig};
 use tokio_util::sync::CancellationToken;
 
 /// The kinds this worker claims.
@@ -53,57 +53,50 @@ pub enum TrainMode {
     Full,
 }
 
-/// The payload of a `train` job (every field optional).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// The payload of a `train` job (every field optional; a missing one takes the default recipe's
+/// value, [`squeezepose_train::Recipe::default`], the same that `squeezepose train` uses).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainParams {
     /// `head` or `full`.
     pub mode: TrainMode,
-    /// Maximum epochs (1–10000).
-    pub epochs: usize,
-    /// Network input `WxH` (at least 32x32).
-    pub input: String,
-    /// Images per mini-batch.
-    pub batch_size: usize,
-    /// Base learning rate.
-    pub lr: f64,
-    /// β of the PoseNet loss.
-    pub beta: f64,
+    /// Number of epochs instead of the recipe's step budget (1–10000).
+    pub epochs: Option<usize>,
+    /// Budget of optimizer steps (1–1000000; default: the recipe's).
+    pub steps: Option<usize>,
+    /// Network input `WxH` (at least 32x32; default: the recipe's).
+    pub input: Option<String>,
+    /// Images per mini-batch (default: the recipe's).
+    pub batch_size: Option<usize>,
+    /// Base learning rate (default: the recipe's).
+    pub lr: Option<f64>,
+    /// The paper's fixed β of the PoseNet loss; without it the balance is learned.
+    pub beta: Option<f64>,
     /// Seed of initialization, split and batch order.
-    pub seed: u64,
-    /// Early-stopping patience in epochs (0: none).
-    pub patience: usize,
-    /// Share of real training images held out for validation when there is no val split.
-    pub val_fraction: f64,
-    /// Add the environment's rendered views to the training split.
-    pub rendered: bool,
+    pub seed: Option<u64>,
+    /// Early-stopping patience in epochs (0: none; default: the recipe's).
+    pub patience: Option<usize>,
+    /// Share of real training images held out for validation when there is no val split
+    /// (default: 0.1 from sets of at least 100 real images, else none).
+    pub val_fraction: Option<f64>,
+    /// Least share of real images in each epoch when rendered views are mixed in (0–1).
+    pub real_share: Option<f64>,
+    /// Photometric augmentation of the training batches (default: the recipe's).
+    pub photometric: Option<bool>,
+    /// Add the environment's rendered views to the training split (default true).
+    pub rendered: Option<bool>,
     /// Continue from this model version of the environment instead of from scratch.
     pub init_version: Option<i64>,
 }
 
-impl Default for TrainParams {
-    fn default() -> Self {
-        Self {
-            mode: TrainMode::Full,
-            epochs: 60,
-            input: "160x120".into(),
-            batch_size: 32,
-            lr: 1e-3,
-            beta: 500.0,
-            seed: 42,
-            patience: 20,
-            val_fraction: 0.1,
-            rendered: true,
-            init_version: None,
-        }
-    }
-}
-
 impl TrainParams {
-    /// The input size, or a message naming the field.
+    /// The input size (the recipe's when unset), or a message naming the field.
     pub fn input_size(&self) -> Result<(usize, usize), String> {
-        let bad = || format!("input must be WxH, e.g. 160x120 (got {:?})", self.input);
-        let (w, h) = self.input.split_once(['x', 'X']).ok_or_else(bad)?;
+        let Some(input) = &self.input else {
+            return Ok(Recipe::default().input);
+        };
+        let bad = || format!("input must be WxH, e.g. 160x120 (got {input:?})");
+        let (w, h) = input.split_once(['x', 'X']).ok_or_else(bad)?;
         let w: usize = w.trim().parse().map_err(|_| bad())?;
         let h: usize = h.trim().parse().map_err(|_| bad())?;
         ModelSpec::squeezenet11(w, h)
@@ -112,28 +105,68 @@ impl TrainParams {
         Ok((w, h))
     }
 
+    /// Whether the environment's rendered views join training.
+    pub fn with_rendered(&self) -> bool {
+        self.rendered.unwrap_or(true)
+    }
+
     /// Checks the ranges; the message names the field.
     pub fn validate(&self) -> Result<(), String> {
         self.input_size()?;
-        if !(1..=10_000).contains(&self.epochs) {
-            return Err(format!("epochs must be 1–10000 (got {})", self.epochs));
+        if self.epochs.is_some_and(|e| !(1..=10_000).contains(&e)) {
+            return Err(format!("epochs must be 1–10000 (got {:?})", self.epochs));
         }
-        if !(1..=4096).contains(&self.batch_size) {
+        if self.steps.is_some_and(|e| !(1..=1_000_000).contains(&e)) {
+            return Err(format!("steps must be 1–1000000 (got {:?})", self.steps));
+        }
+        if self.epochs.is_some() && self.steps.is_some() {
+            return Err("give epochs or steps, not both".into());
+        }
+        if self.batch_size.is_some_and(|b| !(1..=4096).contains(&b)) {
             return Err(format!(
-                "batch_size must be 1–4096 (got {})",
+                "batch_size must be 1–4096 (got {:?})",
                 self.batch_size
             ));
         }
-        if !(self.lr.is_finite() && self.lr > 0.0) {
+        if self.lr.is_some_and(|lr| !(lr.is_finite() && lr > 0.0)) {
             return Err("lr must be a positive number".into());
         }
-        if !(self.beta.is_finite() && self.beta > 0.0) {
+        if self.beta.is_some_and(|b| !(b.is_finite() && b > 0.0)) {
             return Err("beta must be a positive number".into());
         }
-        if !(0.0..0.9).contains(&self.val_fraction) {
+        if self.val_fraction.is_some_and(|v| !(0.0..0.9).contains(&v)) {
             return Err("val_fraction must be in [0, 0.9)".into());
         }
+        if self.real_share.is_some_and(|v| !(0.0..=1.0).contains(&v)) {
+            return Err("real_share must be in [0, 1]".into());
+        }
         Ok(())
+    }
+
+    /// The recipe of this job: [`Recipe::default`] with every given field applied.
+    pub fn recipe(&self) -> Result<Recipe, String> {
+        let mut r = Recipe::default();
+        r.input = self.input_size()?;
+        r.photometric = self.photometric.unwrap_or(r.photometric) && self.mode == TrainMode::Full;
+        let t = &mut r.train;
+        t.mode = match self.mode {
+            TrainMode::Head => Mode::Head,
+            TrainMode::Full => Mode::Full,
+        };
+        if let Some(e) = self.epochs {
+            t.epochs = e;
+            t.steps = None;
+        }
+        t.steps = self.steps.or(t.steps);
+        t.batch_size = self.batch_size.unwrap_or(t.batch_size);
+        t.lr = self.lr.unwrap_or(t.lr);
+        t.beta = self.beta;
+        t.seed = self.seed.unwrap_or(t.seed);
+        if let Some(p) = self.patience {
+            t.patience = (p > 0).then_some(p);
+        }
+        t.real_share = self.real_share.unwrap_or(t.real_share);
+        Ok(r)
     }
 }
 
@@ -342,7 +375,7 @@ impl TrainerWorker {
                 env.name
             )));
         }
-        if params.rendered {
+        if params.with_rendered() {
             train_images.extend(
                 self.fetch(env_id, Split::Train, Some(Source::Rendered))
                     .await?,
@@ -355,6 +388,7 @@ impl TrainerWorker {
             None => None,
         };
         let (w, h) = params.input_size().map_err(JobError::Permanent)?;
+        let recipe = params.recipe().map_err(JobError::Permanent)?;
         let env_name = env.name.clone();
         let ctx2 = ctx.clone();
         let params2 = params.clone();
@@ -370,10 +404,10 @@ impl TrainerWorker {
             } else {
                 Some(preprocess(&val_images, &pre)?)
             };
-            let mut data = TrainData::split(&pre, real, val, params2.val_fraction, params2.seed)
-                .map_err(JobError::permanent)?;
             let n_rendered = rendered.len();
-            data.add_train(rendered);
+            let data = recipe
+                .data(&pre, real, val, rendered, params2.val_fraction)
+                .map_err(JobError::permanent)?;
             let init = match &init {
                 Some(bytes) => {
                     squeezepose_train::load_init(bytes, &spec).map_err(JobError::permanent)?
@@ -381,23 +415,13 @@ impl TrainerWorker {
                 None => Init::Scratch,
             };
             let config = TrainConfig {
-                mode: match params2.mode {
-                    TrainMode::Head => Mode::Head,
-                    TrainMode::Full => Mode::Full,
-                },
-                epochs: params2.epochs,
-                batch_size: params2.batch_size,
-                beta: params2.beta,
-                lr: params2.lr,
-                seed: params2.seed,
-                patience: (params2.patience > 0).then_some(params2.patience),
                 checkpoint: None,
                 progress: false,
                 environment: env_name,
                 version: format!("job-{job_id}"),
-                ..TrainConfig::default()
+                ..recipe.train.clone()
             };
-            let epochs = params2.epochs.max(1) as f64;
+            let epochs = config.planned_epochs(data.train.len()).max(1) as f64;
             let mut observer = |r: &squeezepose_train::EpochRecord| {
                 ctx2.set_progress(
                     0.05 + 0.8 * r.epoch as f64 / epochs,
@@ -433,7 +457,7 @@ impl TrainerWorker {
                 "rendered_images": n_rendered,
                 "validation_images": data.val.len(),
                 "mode": params2.mode,
-                "input": params2.input,
+                "input": format!("{w}x{h}"),
                 "best_val": outcome.best_val(),
             });
             Ok::<_, JobError>((onnx, summary, training, report_files))

@@ -1,0 +1,135 @@
+//! The training defaults on the Puzzle protocol's scene: they fit a small training set, and they
+//! do not depend on the scene's size (the same scene at 1×, 10× and 100× gives the same errors in
+//! units of the scene's size).
+
+use std::path::Path;
+
+use squeezepose_dataset::Dataset;
+use squeezepose_demo::{capture, puzzle};
+use squeezepose_model::{ModelSpec, Preprocessor, ResizePolicy};
+use squeezepose_render::{LoadOptions, load_scene};
+use squeezepose_train::pipeline::{default_sampler, rendered_views};
+use squeezepose_train::{EvalReport, Init, Recipe, evaluate_file, load_samples};
+
+/// The Puzzle at `scale`: its mesh, training flight and the first `tests` oblique test views.
+fn puzzle_at(
+    dir: &Path,
+    scale: f64,
+    tests: usize,
+) -> (squeezepose_render::Scene, Dataset, Dataset) {
+    let obj = puzzle::generate(&dir.join("scene"), 5, scale).unwrap();
+    let mesh = load_scene(&obj, &LoadOptions::default()).unwrap();
+    let f = puzzle::flights(5, scale);
+    let camera = capture::demo_camera();
+    let effects = capture::camera_effects();
+    let train = capture::capture(
+        &mesh,
+        &camera,
+        &f.train,
+        &dir.join("train"),
+        5,
+        Some(&effects),
+        "train",
+    )
+    .unwrap();
+    let test = capture::capture(
+        &mesh,
+        &camera,
+        &f.test_oblique[..tests],
+        &dir.join("test"),
+        6,
+        Some(&effects),
+        "test",
+    )
+    .unwrap();
+    (mesh, train, test)
+}
+
+/// Trains with `recipe` (plus `renders` views from the mesh) and evaluates on each dataset.
+fn train_and_eval(
+    dir: &Path,
+    recipe: &Recipe,
+    mesh: &squeezepose_render::Scene,
+    train: &Dataset,
+    renders: usize,
+    evals: &[&Dataset],
+) -> Vec<EvalReport> {
+    let (w, h) = recipe.input;
+    let pre = Preprocessor::new(w as u32, h as u32, ResizePolicy::CoverCenterCrop);
+    let real = load_samples(train, &pre).unwrap();
+    let poses: Vec<_> = train.images.iter().map(|i| i.pose).collect();
+    let rendered = if renders > 0 {
+        let camera = *train.cameras.values().next().unwrap();
+        rendered_views(mesh, &camera, &poses, &default_sampler(), renders, 9, &pre)
+            .unwrap()
+            .0
+    } else {
+        Vec::new()
+    };
+    let data = recipe.data(&pre, real, None, rendered, None).unwrap();
+    let outcome = squeezepose_train::train(
+        &ModelSpec::squeezenet11(w, h),
+        &recipe.train,
+        &data,
+        &Init::Scratch,
+    )
+    .unwrap();
+    let model = dir.join("model.onnx");
+    std::fs::write(&model, outcome.to_onnx().unwrap()).unwrap();
+    evals
+        .iter()
+        .map(|d| evaluate_file(&model, d).unwrap())
+        .collect()
+}
+
+#[test]
+fn the_defaults_fit_the_puzzles_19_training_images() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (mesh, train, _) = puzzle_at(tmp.path(), 1.0, 1);
+    let recipe = Recipe::default();
+    let fit = &train_and_eval(tmp.path(), &recipe, &mesh, &train, 0, &[&train])[0].summary;
+    let (p, r) = (fit.position_error_m.mean, fit.rotation_error_deg.mean);
+    eprintln!("fit on the 19 training images: {p:.4} m, {r:.3}°");
+    assert!(
+        p <= 0.05 && r <= 3.0,
+        "the defaults do not fit: {p} m, {r}°"
+    );
+}
+
+#[test]
+fn the_same_scene_at_1_10_and_100_times_gives_the_same_errors_in_scene_units() {
+    let mut recipe = Recipe::default();
+    recipe.input = (64, 48);
+    recipe.train.epochs = 40;
+    let mut results = Vec::new();
+    for scale in [1.0, 10.0, 100.0] {
+        let tmp = tempfile::tempdir().unwrap();
+        let (mesh, train, test) = puzzle_at(tmp.path(), scale, 12);
+        let r = train_and_eval(tmp.path(), &recipe, &mesh, &train, 48, &[&train, &test]);
+        let unit = |e: &EvalReport| {
+            (
+                e.summary.position_error_m.mean / scale,
+                e.summary.rotation_error_deg.mean,
+            )
+        };
+        results.push((scale, unit(&r[0]), unit(&r[1])));
+    }
+    eprintln!("(scale, train (size units, °), test (size units, °)): {results:?}");
+    let (_, train1, test1) = results[0];
+    for &(scale, train, test) in &results[1..] {
+        for (a, b, what) in [(train1, train, "train"), (test1, test, "test")] {
+            assert!(
+                (a.0 - b.0).abs() <= 0.1 * a.0 + 1e-3,
+                "{what} position at {scale}×: {} vs {} (scene units)",
+                b.0,
+                a.0
+            );
+            assert!(
+                (a.1 - b.1).abs() <= 0.1 * a.1 + 0.05,
+                "{what} rotation at {scale}×: {}° vs {}°",
+                b.1,
+                a.1
+            );
+        }
+    }
+}

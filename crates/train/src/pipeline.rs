@@ -1,0 +1,247 @@
+//! The one home of the training pipeline that `squeezepose train`, the service's render and train
+//! jobs, the demo and `squeezepose bench accuracy` share: the default [`Recipe`], rendering views
+//! from the environment's mesh and preprocessing them like real images ([`render_samples`]), the
+//! camera those views are rendered with ([`render_camera`]), and photometric augmentation of real
+//! and rendered images alike ([`Photometric`]).
+
+use std::sync::Arc;
+
+use squeezepose_geom::{Camera, Pose};
+use squeezepose_model::{IMAGENET_MEAN, IMAGENET_STD, Preprocessor};
+use squeezepose_render::envelope::{Envelope, EnvelopeConfig};
+use squeezepose_render::sampler::Sampler;
+use squeezepose_render::{PhotometricConfig, PhotometricParams, RenderOptions, Renderer, Scene};
+
+use crate::data::{Augment, AugmentContext, Sample, TrainData, tensor_to_rgb};
+use crate::{TrainConfig, TrainError};
+
+/// Validation is held out only from training sets at least this large (smaller ones train on
+/// every image and never stop early: a handful of held-out images is no validation set).
+pub const MIN_REAL_FOR_VALIDATION: usize = 100;
+
+/// The default recipe: what every entry point trains with unless told otherwise. Each choice and
+/// the measurement behind it is recorded in the README's accuracy section.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Recipe {
+    /// Network input `(width, height)`.
+    pub input: (usize, usize),
+    /// Share of the real training images held out for validation when the set has at least
+    /// [`MIN_REAL_FOR_VALIDATION`] of them.
+    pub val_fraction: f64,
+    /// Photometric augmentation of every training batch (real and rendered images alike).
+    pub photometric: bool,
+    /// Training hyper-parameters (epochs, learning rate, weighting, mixing).
+    pub train: TrainConfig,
+}
+
+impl Default for Recipe {
+    fn default() -> Self {
+        Self {
+            input: (80, 60),
+            val_fraction: 0.1,
+            photometric: true,
+            train: TrainConfig {
+                steps: Some(1000),
+                batch_size: 16,
+                patience: None,
+                real_share: 0.25,
+                ..TrainConfig::default()
+            },
+        }
+    }
+}
+
+impl Recipe {
+    /// The validation fraction for a set of `real` training images: [`Recipe::val_fraction`], or 0
+    /// below [`MIN_REAL_FOR_VALIDATION`].
+    pub fn val_fraction_for(&self, real: usize) -> f64 {
+        if real >= MIN_REAL_FOR_VALIDATION {
+            self.val_fraction
+        } else {
+            0.0
+        }
+    }
+}
+
+impl Recipe {
+    /// The training data of a run: `real` split into training and validation (`val` when given,
+    /// else [`Recipe::val_fraction_for`] held out), the `rendered` views added to training, and
+    /// photometric augmentation when the recipe has it.
+    pub fn data(
+        &self,
+        pre: &Preprocessor,
+        real: Vec<Sample>,
+        val: Option<Vec<Sample>>,
+        rendered: Vec<Sample>,
+        val_fraction: Option<f64>,
+    ) -> Result<TrainData, TrainError> {
+        let fraction = val_fraction.unwrap_or_else(|| self.val_fraction_for(real.len()));
+        let mut data = TrainData::split(pre, real, val, fraction, self.train.seed)?;
+        data.add_train(rendered);
+        if self.photometric {
+            data.augment = Some(Arc::new(Photometric(PhotometricConfig::default())));
+        }
+        Ok(data)
+    }
+}
+
+/// The default sampler of rendered training views: [`squeezepose_render::envelope`] with its
+/// derived envelope.
+pub fn default_sampler() -> Sampler {
+    Sampler::Envelope(EnvelopeConfig::default())
+}
+
+/// Draws `count` poses with `sampler` around the `training` poses (the envelope it drew in, for
+/// the envelope sampler) and renders them like [`render_samples`] with [`render_camera`].
+pub fn rendered_views(
+    scene: &Scene,
+    camera: &Camera,
+    training: &[Pose],
+    sampler: &Sampler,
+    count: usize,
+    seed: u64,
+    pre: &Preprocessor,
+) -> Result<(Vec<Sample>, Option<Envelope>), TrainError> {
+    let camera = render_camera(camera, pre.width as usize);
+    let sampling =
+        |e: squeezepose_render::RenderError| TrainError::Config(format!("sampling: {e}"));
+    let envelope = match sampler {
+        Sampler::Envelope(c) => {
+            Some(Envelope::derive_with(scene, training, c, Some(&camera)).map_err(sampling)?)
+        }
+        _ => None,
+    };
+    let poses = match (&envelope, sampler) {
+        (Some(env), Sampler::Envelope(c)) => {
+            squeezepose_render::envelope::sample_in(scene, &camera, env, count, c, seed)
+        }
+        _ => sampler.sample(scene, &camera, training, count, seed),
+    }
+    .map_err(sampling)?;
+    Ok((
+        render_samples(scene, &camera, &poses, pre, "rendered_")?,
+        envelope,
+    ))
+}
+
+/// The camera rendered training views use: `camera` scaled down so that its width is at most twice
+/// the network input's (rendering more pixels than the network sees buys nothing); a camera with
+/// lens distortion is kept as it is.
+pub fn render_camera(camera: &Camera, input_width: usize) -> Camera {
+    if camera.has_distortion() {
+        return *camera;
+    }
+    let f = (2.0 * input_width as f64 / camera.width as f64).min(1.0);
+    if f >= 1.0 {
+        return *camera;
+    }
+    let (fx, fy) = camera.focal();
+    let (cx, cy) = camera.principal_point();
+    Camera::pinhole(
+        fx * f,
+        fy * f,
+        cx * f,
+        cy * f,
+        ((camera.width as f64 * f).round() as u32).max(1),
+        ((camera.height as f64 * f).round() as u32).max(1),
+    )
+}
+
+/// Renders `scene` at `poses` with `camera` (in parallel) and preprocesses each view like a real
+/// image; the samples are named `{prefix}{i:05}` and marked rendered.
+pub fn render_samples(
+    scene: &Scene,
+    camera: &Camera,
+    poses: &[Pose],
+    pre: &Preprocessor,
+    prefix: &str,
+) -> Result<Vec<Sample>, TrainError> {
+    let extent = {
+        let (lo, hi) = scene.bounds();
+        (hi - lo).amax()
+    };
+    let renderer = Renderer::new(
+        scene,
+        camera,
+        &RenderOptions {
+            near: (1e-4 * extent).clamp(1e-6, RenderOptions::default().near),
+            ..RenderOptions::default()
+        },
+    )
+    .map_err(|e| TrainError::Config(format!("rendering: {e}")))?;
+    let images = renderer.render_all(poses);
+    poses
+        .iter()
+        .zip(images)
+        .enumerate()
+        .map(|(i, (pose, img))| {
+            let (width, height) = img.dimensions();
+            let rgb = squeezepose_model::RgbImage {
+                width,
+                height,
+                data: img.into_raw(),
+            };
+            let name = format!("{prefix}{i:05}");
+            let image = pre.run_rgb(&rgb).map_err(|source| TrainError::Image {
+                name: name.clone(),
+                source,
+            })?;
+            Ok(Sample {
+                name,
+                image,
+                pose: *pose,
+                rendered: true,
+            })
+        })
+        .collect()
+}
+
+/// Photometric augmentation of training batches (exposure, white balance, gamma, blur, noise,
+/// JPEG; `crates/render`'s augmenter), applied to real and rendered images alike. It changes no
+/// geometry, so labels stay valid.
+#[derive(Clone, Debug, Default)]
+pub struct Photometric(pub PhotometricConfig);
+
+impl Augment for Photometric {
+    fn augment(&self, batch: &mut [f32], _rendered: &[bool], ctx: &AugmentContext) {
+        let plane = ctx.width * ctx.height;
+        for (i, image) in batch.chunks_mut(3 * plane).enumerate().take(ctx.n) {
+            let rgb = tensor_to_rgb(image, ctx.width, ctx.height);
+            let Some(rgb) = squeezepose_render::RgbImage::from_raw(rgb.width, rgb.height, rgb.data)
+            else {
+                continue;
+            };
+            let out = PhotometricParams::for_view(&self.0, ctx.seed, i as u64).apply(&rgb);
+            for (p, px) in out.pixels().enumerate() {
+                for c in 0..3 {
+                    image[c * plane + p] =
+                        (px[c] as f32 / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rendered_views_are_no_wider_than_twice_the_input() {
+        let c = Camera::pinhole(500.0, 500.0, 320.0, 240.0, 640, 480);
+        let r = render_camera(&c, 128);
+        assert_eq!((r.width, r.height), (256, 192));
+        assert!((r.focal().0 - 200.0).abs() < 1e-9);
+        // The field of view is unchanged.
+        let fov = |c: &Camera| (c.width as f64 / 2.0 / c.focal().0).atan();
+        assert!((fov(&c) - fov(&r)).abs() < 1e-9);
+        assert_eq!(render_camera(&c, 400), c);
+    }
+
+    #[test]
+    fn validation_is_held_out_only_from_large_sets() {
+        let r = Recipe::default();
+        assert_eq!(r.val_fraction_for(19), 0.0);
+        assert_eq!(r.val_fraction_for(MIN_REAL_FOR_VALIDATION), r.val_fraction);
+    }
+}
