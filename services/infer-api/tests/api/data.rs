@@ -324,7 +324,10 @@ async fn jobs_are_started_followed_listed_and_cancelled(db: Db) {
     assert_eq!(job["status"], "queued");
     assert_eq!(job["environment"], "site");
     assert_eq!(job["params"]["epochs"], 2);
-    assert_eq!(job["params"]["input"], "160x120", "defaults are filled in");
+    // Unset fields stay unset: the trainer applies the default recipe (the one `squeezepose
+    // train` uses) when the job runs.
+    assert!(job["params"]["input"].is_null(), "{job}");
+    assert_eq!(job["params"]["mode"], "head");
     let again = start(
         "site",
         serde_json::json!({"kind": "train", "idempotency_key": "k1"}),
