@@ -25,6 +25,9 @@ use squeezepose_train::{EvalReport, Init, Recipe, evaluate_file, load_samples};
 
 use crate::{capture, flights, puzzle, scene};
 
+/// A mean error `(metres, degrees)` where the paper gives one.
+type Figure = Option<(f64, f64)>;
+
 /// Which protocol.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -63,7 +66,7 @@ impl Protocol {
     }
 
     /// The paper's mean errors `(split, plain (m, °), augmented (m, °))` where it reports them.
-    fn paper(self, split: &str) -> Option<(Option<(f64, f64)>, Option<(f64, f64)>)> {
+    fn paper(self, split: &str) -> Option<(Figure, Figure)> {
         match (self, split) {
             (Self::Puzzle, "oblique") => Some((Some((0.47, 16.07)), Some((0.18, 7.53)))),
             (Self::Atrium, "medium") => Some((Some((5.19, 29.28)), None)),
@@ -505,9 +508,7 @@ pub fn format_report(r: &ProtocolReport) -> String {
             -split.rotation_improvement_pct
         ));
         if let Some((plain, aug)) = r.protocol.paper(&split.split) {
-            let f = |v: Option<(f64, f64)>| {
-                v.map_or("–".to_string(), |(m, d)| format!("{m:.2} m {d:.2}°"))
-            };
+            let f = |v: Figure| v.map_or("–".to_string(), |(m, d)| format!("{m:.2} m {d:.2}°"));
             let who = match r.protocol {
                 Protocol::Puzzle => "  paper¹",
                 Protocol::Atrium => "  paper²",

@@ -15,7 +15,7 @@ fn town(s: f64) -> Scene {
     let mut b = MeshBuilder::new();
     let ground = b.add_material(Material::colored("ground", [0.4, 0.6, 0.3]));
     let wall = b.add_material(Material::colored("wall", [0.8, 0.3, 0.2]));
-    let mut quad = |b: &mut MeshBuilder, c: [[f64; 3]; 4], m: u32| {
+    let quad = |b: &mut MeshBuilder, c: [[f64; 3]; 4], m: u32| {
         let v: Vec<u32> = c
             .iter()
             .map(|p| b.add_vertex(Vector3::new(p[0] * s, p[1] * s, p[2] * s), None, None))
@@ -213,7 +213,7 @@ fn a_tall_mesh_keeps_views_under_its_top() {
     let scene = {
         let mut b = MeshBuilder::new();
         let m = b.add_material(Material::colored("hall", [0.5, 0.5, 0.5]));
-        let mut quad = |b: &mut MeshBuilder, c: [[f64; 3]; 4]| {
+        let quad = |b: &mut MeshBuilder, c: [[f64; 3]; 4]| {
             let v: Vec<u32> = c
                 .iter()
                 .map(|p| b.add_vertex(Vector3::new(p[0], p[1], p[2]), None, None))
