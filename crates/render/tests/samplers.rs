@@ -133,9 +133,15 @@ fn the_sampler_enum_dispatches_and_validates() {
         .sample(&scene, &camera, &training, 5, 1)
         .unwrap();
     assert_eq!(p.len(), 5);
+    // The default jitter is relative to the scene: σ = 3 % of the terrain's 100 m per axis.
+    let sigma = sampler::RELATIVE_SIGMA * 100.0;
     assert!(
         p.iter()
-            .all(|q| (q.position - training[0].position).norm() < 5.0)
+            .all(|q| (q.position - training[0].position).norm() < 5.0 * sigma)
+    );
+    assert!(
+        p.iter()
+            .any(|q| (q.position - training[0].position).norm() > 0.3 * sigma)
     );
     let t = Sampler::Trajectory
         .sample(&scene, &camera, &training, 5, 1)
