@@ -18,8 +18,8 @@
 //! - **heading**: a random training camera's heading plus up to ±[`EnvelopeConfig::heading_spread_deg`],
 //!   so headings stay within the training heading spread plus a margin;
 //! - **footprint**: the training cameras' horizontal bounding box grown by a quarter of the mesh's
-//!   extent or by how far the highest, most oblique view reaches sideways, whichever is more;
-//!   kept inside the mesh's horizontal bounds when the mesh encloses the flight.
+//!   extent or by how far the highest, most oblique view reaches sideways, whichever is more
+//!   (views from outside an enclosing mesh see its back faces and are rejected).
 //!
 //! Every range can be set explicitly. A view is kept when its camera is above the surface under it
 //! (beyond the mesh's outline, above the mesh's lowest level) and enough of its pixels see the
@@ -347,18 +347,8 @@ impl Envelope {
             let ys: Vec<f64> = finite.iter().map(|p| p.position.y).collect();
             let reach = altitude.1 * tilt.1.min(75.0).to_radians().tan();
             let grow = (0.25 * (hi.x - lo.x).max(hi.y - lo.y)).max(reach);
-            let clip = |(a, b): (f64, f64), (l, h): (f64, f64)| {
-                let (a, b) = if tall {
-                    ((a - grow).max(l), (b + grow).min(h))
-                } else {
-                    (a - grow, b + grow)
-                };
-                if a <= b { (a, b) } else { (l, h) }
-            };
-            (
-                clip(range(&xs), (lo.x, hi.x)),
-                clip(range(&ys), (lo.y, hi.y)),
-            )
+            let widen = |(a, b): (f64, f64)| (a - grow, b + grow);
+            (widen(range(&xs)), widen(range(&ys)))
         });
         let min_coverage = match (config.min_coverage, camera) {
             (Some(c), _) => c,
