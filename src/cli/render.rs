@@ -130,7 +130,7 @@ pub(crate) enum ImageFormat {
     Jpeg,
 }
 
-fn parse_range(text: &str) -> Result<(f64, f64), String> {
+pub(crate) fn parse_range(text: &str) -> Result<(f64, f64), String> {
     let parts: Vec<&str> = text.split(',').map(str::trim).collect();
     let [a, b] = parts.as_slice() else {
         return Err(format!("expected MIN,MAX, got {text:?}"));

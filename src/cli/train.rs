@@ -40,11 +40,11 @@ pub(crate) struct TrainArgs {
     /// envelope: altitude above the surface `MIN,MAX` in metres (default: from 0.4 × the lowest
     /// training altitude to near the mesh's top, or for an open scene to the highest training
     /// altitude plus half the scene's extent).
-    #[arg(long, env = "SQUEEZEPOSE_TRAIN_ALTITUDE", value_parser = parse_range)]
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_ALTITUDE", value_parser = super::render::parse_range)]
     altitude: Option<(f64, f64)>,
     /// envelope: tilt of the optical axis from nadir `MIN,MAX` in degrees (0 nadir, 90
     /// horizontal; default: the training flight's range widened by 50° each way).
-    #[arg(long, env = "SQUEEZEPOSE_TRAIN_TILT", value_parser = parse_range)]
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_TILT", value_parser = super::render::parse_range)]
     tilt: Option<(f64, f64)>,
     /// envelope: largest heading offset from a training camera's heading, degrees (180: any
     /// heading).
@@ -164,26 +164,6 @@ pub(crate) fn parse_size(s: &str) -> Result<(usize, usize), String> {
         .parse()
         .map_err(|_| format!("bad height in {s:?}"))?;
     Ok((w, h))
-}
-
-fn parse_range(s: &str) -> Result<(f64, f64), String> {
-    let (a, b) = s
-        .split_once(',')
-        .ok_or_else(|| format!("{s:?} is not MIN,MAX"))?;
-    let a: f64 = a
-        .trim()
-        .parse()
-        .map_err(|_| format!("bad minimum in {s:?}"))?;
-    let b: f64 = b
-        .trim()
-        .parse()
-        .map_err(|_| format!("bad maximum in {s:?}"))?;
-    if !(a.is_finite() && b.is_finite() && a <= b) {
-        return Err(format!(
-            "{s:?}: MIN and MAX must be numbers with MIN <= MAX"
-        ));
-    }
-    Ok((a, b))
 }
 
 fn parse_policy(s: &str) -> Result<ResizePolicy, String> {

@@ -25,20 +25,8 @@ pub fn posenet_loss(
     rotation_gt: &Tensor,
     beta: f64,
 ) -> candle_core::Result<Tensor> {
-    let dp = (position - position_gt)?.sqr()?.sum(1)?;
-    let lp = dp.affine(1.0, NORM_EPSILON)?.sqrt()?;
-    let qnorm = rotation
-        .sqr()?
-        .sum_keepdim(1)?
-        .affine(1.0, NORM_EPSILON)?
-        .sqrt()?;
-    let qn = rotation.broadcast_div(&qnorm)?;
-    let lq = (rotation_gt - qn)?
-        .sqr()?
-        .sum(1)?
-        .affine(1.0, NORM_EPSILON)?
-        .sqrt()?;
-    (lp + lq.affine(beta, 0.0)?)?.mean_all()
+    let (lp, lq) = posenet_terms(position, rotation, position_gt, rotation_gt)?;
+    lp + lq.affine(beta, 0.0)?
 }
 
 /// [`posenet_loss`] for one sample in plain f64 (an independent implementation for tests and for

@@ -135,13 +135,7 @@ pub fn render_camera(camera: &Camera, input_width: usize) -> Camera {
     if f >= 1.0 {
         return *camera;
     }
-    let (fx, fy) = camera.focal();
-    let (cx, cy) = camera.principal_point();
-    Camera::pinhole(
-        fx * f,
-        fy * f,
-        cx * f,
-        cy * f,
+    camera.resized(
         ((camera.width as f64 * f).round() as u32).max(1),
         ((camera.height as f64 * f).round() as u32).max(1),
     )
