@@ -256,6 +256,9 @@ fn flight(
     )
 }
 
+/// The protocol's test splits: (name, poses).
+type TestSplits = Vec<(&'static str, Vec<Pose>)>;
+
 fn environment(
     protocol: Protocol,
     dir: &Path,
@@ -265,7 +268,7 @@ fn environment(
 ) -> anyhow::Result<Environment> {
     let scene_dir = dir.join("scene");
     let camera = capture::demo_camera();
-    let (obj, train, tests): (PathBuf, Vec<Pose>, Vec<(&str, Vec<Pose>)>) = match protocol {
+    let (obj, train, tests): (PathBuf, Vec<Pose>, TestSplits) = match protocol {
         Protocol::Puzzle => {
             let obj = scene_dir.join("puzzle.obj");
             if fresh || !obj.is_file() {
