@@ -118,17 +118,21 @@ fn the_same_scene_at_1_10_and_100_times_gives_the_same_errors_in_scene_units() {
         results.push((scale, unit(&r[0]), unit(&r[1])));
     }
     eprintln!("(scale, train (size units, °), test (size units, °)): {results:?}");
+    // Renders of the scaled scenes differ by float rounding, and 200 steps of training amplify
+    // that into differences of up to ~13 % between the scales (measured); a size-dependent default
+    // (a jitter or a weighting in metres) changes the errors by multiples.
+    const NOISE: f64 = 0.25;
     let (_, train1, test1) = results[0];
     for &(scale, train, test) in &results[1..] {
         for (a, b, what) in [(train1, train, "train"), (test1, test, "test")] {
             assert!(
-                (a.0 - b.0).abs() <= 0.1 * a.0 + 1e-3,
+                (a.0 - b.0).abs() <= NOISE * a.0 + 1e-3,
                 "{what} position at {scale}×: {} vs {} (scene units)",
                 b.0,
                 a.0
             );
             assert!(
-                (a.1 - b.1).abs() <= 0.1 * a.1 + 0.05,
+                (a.1 - b.1).abs() <= NOISE * a.1 + 0.05,
                 "{what} rotation at {scale}×: {}° vs {}°",
                 b.1,
                 a.1

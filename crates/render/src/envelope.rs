@@ -19,7 +19,11 @@
 //!   so headings stay within the training heading spread plus a margin;
 //! - **footprint**: the training cameras' horizontal bounding box grown by a quarter of the mesh's
 //!   extent or by how far the highest, most oblique view reaches sideways, whichever is more
-//!   (views from outside an enclosing mesh see its back faces and are rejected).
+//!   (views from outside an enclosing mesh see its back faces and are rejected);
+//! - **aim**: a view tilted less than [`AIM_TILT_DEG`] is aimed at a random point of the training
+//!   cameras' bounding box grown by a quarter of the mesh's extent (its camera stands back from
+//!   that point by `altitude · tan(tilt)` along its heading), so that it looks at the part of the
+//!   scene the training flight saw instead of past it; other views stand anywhere in the footprint.
 //!
 //! Every range can be set explicitly. A view is kept when its camera is above the surface under it
 //! (beyond the mesh's outline, above the mesh's lowest level) and enough of its pixels see the
@@ -106,6 +110,9 @@ pub struct Envelope {
     pub x: (f64, f64),
     /// Horizontal y range of camera centres.
     pub y: (f64, f64),
+    /// Horizontal `(x, y)` ranges of the points views are aimed at (the training flight's
+    /// footprint, grown by a quarter of the mesh's extent; the explicit footprint when one is set).
+    pub aim: ((f64, f64), (f64, f64)),
     /// Highest camera centre (z), when the mesh is taller than the flight.
     pub z_cap: Option<f64>,
     /// The scene's largest extent, metres (the unit every default is relative to).
@@ -342,14 +349,19 @@ impl Envelope {
                 (train_tilt.1 + m).min(train_tilt.1.max(90.0)),
             )
         });
+        let xs: Vec<f64> = finite.iter().map(|p| p.position.x).collect();
+        let ys: Vec<f64> = finite.iter().map(|p| p.position.y).collect();
+        let widen = |(a, b): (f64, f64), grow: f64| (a - grow, b + grow);
+        let margin = 0.25 * (hi.x - lo.x).max(hi.y - lo.y);
+        // Where views are aimed: what the training flight overflies, grown by a quarter of the
+        // mesh's extent.
+        let aim = (widen(range(&xs), margin), widen(range(&ys), margin));
         let footprint = config.footprint.unwrap_or_else(|| {
-            let xs: Vec<f64> = finite.iter().map(|p| p.position.x).collect();
-            let ys: Vec<f64> = finite.iter().map(|p| p.position.y).collect();
-            let reach = altitude.1 * tilt.1.min(75.0).to_radians().tan();
-            let grow = (0.25 * (hi.x - lo.x).max(hi.y - lo.y)).max(reach);
-            let widen = |(a, b): (f64, f64)| (a - grow, b + grow);
-            (widen(range(&xs)), widen(range(&ys)))
+            let reach = altitude.1 * tilt.1.min(AIM_TILT_DEG).to_radians().tan();
+            let grow = margin.max(reach);
+            (widen(range(&xs), grow), widen(range(&ys), grow))
         });
+        let aim = config.footprint.unwrap_or(aim);
         let min_coverage = match (config.min_coverage, camera) {
             (Some(c), _) => c,
             (None, None) => DEFAULT_COVERAGE,
@@ -389,6 +401,7 @@ impl Envelope {
             heading_spread_deg: config.heading_spread_deg.min(180.0),
             x: footprint.0,
             y: footprint.1,
+            aim,
             z_cap: tall.then_some(lo.z + 0.95 * height),
             extent,
             min_coverage,
@@ -403,21 +416,13 @@ impl Envelope {
 
     /// Draws one candidate pose (not yet checked for coverage); `None` when the drawn position has
     /// no surface below it or breaks the height cap.
+    ///
+    /// A view tilted less than [`AIM_TILT_DEG`] is aimed: a point is drawn in [`Envelope::aim`]
+    /// and the camera placed behind it along its heading, `altitude · tan(tilt)` away, so that its
+    /// optical axis meets the ground near that point (a view at a random place and heading mostly
+    /// looks past the scene). A near-horizontal view, or an aimed one that would stand outside
+    /// the footprint, stands at a random place of the footprint.
     fn candidate(&self, probe: &SurfaceProbe<'_>, rng: &mut impl Rng) -> Option<Pose> {
-        let x = uniform(rng, self.x);
-        let y = uniform(rng, self.y);
-        let above = Vector3::new(x, y, f64::INFINITY);
-        let top = probe.below(&above);
-        let ground = top.unwrap_or(self.ground);
-        let z = ground + uniform(rng, self.altitude);
-        if self.z_cap.is_some_and(|cap| z > cap) {
-            return None;
-        }
-        let eye = Vector3::new(x, y, z);
-        // The surface right under the camera must be what it stands over (not a roof above it).
-        if probe.below(&eye) != top {
-            return None;
-        }
         let base = self.headings[rng.random_range(0..self.headings.len())];
         let spread = self.heading_spread_deg.to_radians();
         let heading = base
@@ -426,8 +431,33 @@ impl Envelope {
             } else {
                 0.0
             };
-        let tilt = uniform(rng, self.tilt_deg).to_radians();
-        Some(pose_from_heading_tilt(eye, heading, tilt))
+        let tilt_deg = uniform(rng, self.tilt_deg);
+        let altitude = uniform(rng, self.altitude);
+        let inside = |(x, y): (f64, f64)| {
+            (self.x.0..=self.x.1).contains(&x) && (self.y.0..=self.y.1).contains(&y)
+        };
+        let aimed = (tilt_deg < AIM_TILT_DEG).then(|| {
+            let back = altitude * tilt_deg.to_radians().tan();
+            let (tx, ty) = (uniform(rng, self.aim.0), uniform(rng, self.aim.1));
+            (tx - back * heading.cos(), ty - back * heading.sin())
+        });
+        let (x, y) = match aimed {
+            Some(p) if inside(p) => p,
+            _ => (uniform(rng, self.x), uniform(rng, self.y)),
+        };
+        let above = Vector3::new(x, y, f64::INFINITY);
+        let top = probe.below(&above);
+        let ground = top.unwrap_or(self.ground);
+        let z = ground + altitude;
+        if self.z_cap.is_some_and(|cap| z > cap) {
+            return None;
+        }
+        let eye = Vector3::new(x, y, z);
+        // The surface right under the camera must be what it stands over (not a roof above it).
+        if probe.below(&eye) != top {
+            return None;
+        }
+        Some(pose_from_heading_tilt(eye, heading, tilt_deg.to_radians()))
     }
 }
 
@@ -448,6 +478,10 @@ pub fn envelope(
 
 /// [`EnvelopeConfig::min_coverage`]'s default ceiling.
 const DEFAULT_COVERAGE: f64 = 0.5;
+
+/// Views tilted less than this from nadir (degrees) are aimed at a point of the training
+/// footprint; the default footprint reaches as far as such a view stands back from it.
+pub const AIM_TILT_DEG: f64 = 75.0;
 
 /// The low-resolution renderer coverage is measured with.
 fn coverage_renderer<'a>(
