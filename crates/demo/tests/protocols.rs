@@ -98,8 +98,10 @@ fn the_defaults_fit_the_puzzles_19_training_images() {
 
 #[test]
 fn the_same_scene_at_1_10_and_100_times_gives_the_same_errors_in_scene_units() {
-    let mut recipe = Recipe::default();
-    recipe.input = (64, 48);
+    let mut recipe = Recipe {
+        input: (64, 48),
+        ..Recipe::default()
+    };
     recipe.train.steps = None;
     recipe.train.epochs = 40;
     let mut results = Vec::new();

@@ -523,7 +523,7 @@ mod tests {
             assert!((tilt_deg(&p) - t.to_degrees()).abs() < 1e-9);
             let dh = (heading(&p).unwrap() - h).rem_euclid(std::f64::consts::TAU);
             assert!(
-                dh < 1e-9 || dh > std::f64::consts::TAU - 1e-9,
+                !(1e-9..=std::f64::consts::TAU - 1e-9).contains(&dh),
                 "{h} {t} {dh}"
             );
             // No roll: camera x stays horizontal.
