@@ -16,8 +16,7 @@ use squeezepose_proto::v1::{LocalizeRequest, localize_stream_response};
 mod common;
 // The store's test harness: a fresh database per test on either backend (dropped afterwards), and
 // the loud skip when PostgreSQL is not configured.
-#[path = "../crates/store/tests/common/mod.rs"]
-mod store_harness;
+use squeezepose_store::testsuite as store_harness;
 
 use common::{ok, p};
 

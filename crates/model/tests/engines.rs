@@ -198,7 +198,10 @@ fn every_engine_agrees_with_onnxruntime() {
                 };
                 assert_eq!(load_engine(&bytes, &auto).unwrap().name(), "onnxruntime");
             }
-            None => eprintln!("SKIP ort crate engine: no libonnxruntime.so in the bench venv"),
+            None => common::skip(
+                "every_engine_agrees_with_onnxruntime (ort crate engine)",
+                "no libonnxruntime.so in the bench venv (or ORT_DYLIB_PATH)",
+            ),
         }
     }
 }

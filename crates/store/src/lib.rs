@@ -30,7 +30,8 @@
 //! server (each test creates and drops its own database; without the variable those tests print
 //! a `*** SKIP` line). The S3 blob test starts `moto_server` (install it with
 //! `bash crates/store/tests/setup_moto.sh`) on a free loopback port and skips loudly without it,
-//! or fails when `SQUEEZEPOSE_REQUIRE_S3=1`.
+//! or fails when `SQUEEZEPOSE_REQUIRE_S3=1`. The harness those tests use is [`testsuite`] (feature
+//! `testsuite`), which the other crates' tests use too.
 
 pub mod audit;
 pub mod blobs;
@@ -43,6 +44,8 @@ pub mod jobs;
 pub mod keys;
 pub mod models;
 pub mod scenes;
+#[cfg(feature = "testsuite")]
+pub mod testsuite;
 mod util;
 pub mod worker;
 

@@ -1,8 +1,6 @@
 //! The store's conformance suite: every test runs against SQLite and against PostgreSQL
 //! (`SQUEEZEPOSE_TEST_POSTGRES`; skipped loudly when unset), each on a fresh database.
 
-mod common;
-
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -18,7 +16,8 @@ use squeezepose_store::worker::{JobContext, JobError, Outcome, Worker, WorkerCon
 use squeezepose_store::{Error, ManualClock, Store};
 use tokio_util::sync::CancellationToken;
 
-use common::{Kind, TestDb};
+use squeezepose_store::both_backends;
+use squeezepose_store::testsuite::{Kind, TestDb};
 
 const SEC: i64 = 1000;
 

@@ -2,8 +2,6 @@
 //! worker finishes the job, and the job's effects (a model row and a blob, keyed by the job id)
 //! exist once. The killed worker is this very test binary, re-run in "child" mode.
 
-mod common;
-
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -15,7 +13,7 @@ use squeezepose_store::jobs::{JobKind, JobStatus, NewJob};
 use squeezepose_store::worker::{JobContext, JobError, Outcome, Worker, WorkerConfig};
 use squeezepose_store::{Store, StoreConfig};
 
-use common::TestDb;
+use squeezepose_store::testsuite::TestDb;
 
 const CHILD_URL: &str = "SQUEEZEPOSE_CRASH_CHILD_DB";
 const CHILD_BLOBS: &str = "SQUEEZEPOSE_CRASH_CHILD_BLOBS";

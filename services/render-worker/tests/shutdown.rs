@@ -2,17 +2,14 @@
 //! when `SQUEEZEPOSE_TEST_POSTGRES` is set; skipped loudly otherwise) and a `file://` blob folder:
 //! SIGTERM stops it cleanly (exit status 0) and promptly.
 
-// The store's own test harness: a fresh database per test on either backend (`TestDb`) and
-// `both_backends!`.
-#[path = "../../../crates/store/tests/common/mod.rs"]
-mod common;
-
 use std::process::Stdio;
 use std::time::Duration;
 
 use tokio::io::{AsyncBufReadExt, BufReader};
 
-use common::TestDb;
+// The store's test harness: a fresh database per test on either backend and `both_backends!`.
+use squeezepose_store::both_backends;
+use squeezepose_store::testsuite::TestDb;
 
 both_backends! {
     sigterm_stops_the_worker_cleanly

@@ -3,11 +3,6 @@
 //! fresh database: effects keyed by the job id (a re-run publishes nothing twice), permanent
 //! failures for jobs that can never succeed, and promotion only of a better model.
 
-// The store's own test harness: a fresh database per test on either backend (`TestDb`) and
-// `both_backends!`.
-#[path = "../../../crates/store/tests/common/mod.rs"]
-mod common;
-
 use bytes::Bytes;
 use serde_json::json;
 use squeezepose_model::{ModelMeta, ModelSpec, Weights, write_onnx};
@@ -21,7 +16,9 @@ use squeezepose_store::scenes::SceneFormat;
 use squeezepose_store::worker::{Outcome, Worker, WorkerConfig};
 use squeezepose_trainer_worker::{RetrainParams, TrainerWorker, retrain_chain};
 
-use common::TestDb;
+// The store's test harness: a fresh database per test on either backend and `both_backends!`.
+use squeezepose_store::both_backends;
+use squeezepose_store::testsuite::TestDb;
 
 both_backends! {
     a_retrain_renders_trains_evaluates_and_promotes_and_a_rerun_publishes_nothing_twice

@@ -247,13 +247,34 @@ pub fn reference_forward(
     )
 }
 
-/// `$BENCH_PY` when it points at an existing interpreter; otherwise prints a loud SKIP line.
+/// Set to `1` (CI does, once the bench environment is set up) to make a missing bench Python
+/// environment or onnxruntime library fail the tests that need it instead of skipping them.
+pub const REQUIRE_ENV: &str = "SQUEEZEPOSE_REQUIRE_ONNX";
+
+/// Whether `SQUEEZEPOSE_REQUIRE_ONNX=1`.
+pub fn onnx_required() -> bool {
+    std::env::var(REQUIRE_ENV).as_deref() == Ok("1")
+}
+
+/// Skips `test` loudly for `why`, or fails it when [`onnx_required`]. The SKIP line goes straight
+/// to the stderr stream, not through `eprintln!`, which the test harness would capture.
+pub fn skip(test: &str, why: &str) {
+    if onnx_required() {
+        panic!("{REQUIRE_ENV}=1 but {test} cannot run: {why}");
+    }
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "\n*** SKIP {test}: {why} ***\n");
+}
+
+/// `$BENCH_PY` when it points at an existing interpreter; otherwise a loud [`skip`] (or a failure
+/// when the environment is required).
 pub fn bench_py(test: &str) -> Option<PathBuf> {
     match std::env::var_os("BENCH_PY").map(PathBuf::from) {
         Some(p) if p.is_file() => Some(p),
         _ => {
-            eprintln!(
-                "SKIP {test}: BENCH_PY is not set or missing (eval \"$(../shared/bench/setup.sh)\")"
+            skip(
+                test,
+                "BENCH_PY is not set or missing (eval \"$(../shared/bench/setup.sh)\")",
             );
             None
         }

@@ -1,17 +1,22 @@
-//! Shared test harness: a fresh database per test on either backend, a store opened on it, and
-//! quiet tracing unless `RUST_LOG` asks.
-#![allow(dead_code, unreachable_pub)]
+//! The store's test harness, shared by every crate whose tests need a database: a fresh database
+//! per test on either backend (SQLite in a temporary folder, or a fresh PostgreSQL database on the
+//! server `SQUEEZEPOSE_TEST_POSTGRES` names, dropped afterwards), a store opened on it, quiet
+//! tracing unless `RUST_LOG` asks, and [`both_backends!`](crate::both_backends) to run a suite
+//! function on each. Enabled by the `testsuite` feature, as a dev-dependency:
+//! `squeezepose-store = { workspace = true, features = ["testsuite"] }`.
 
 use std::sync::Once;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Duration;
 
 use sqlx::Connection;
-use squeezepose_store::{ConnectRetry, Store, StoreConfig};
+
+use crate::{ConnectRetry, Store, StoreConfig};
 
 /// The environment variable naming the PostgreSQL server the postgres tests use.
 pub const PG_ENV: &str = "SQUEEZEPOSE_TEST_POSTGRES";
 
+/// Installs a test-writer tracing subscriber once, silent unless `RUST_LOG` asks for more.
 pub fn init_tracing() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {
@@ -24,15 +29,20 @@ pub fn init_tracing() {
     });
 }
 
+/// Which backend a [`TestDb`] runs on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kind {
+    /// An SQLite file in a temporary folder.
     Sqlite,
+    /// A fresh database on the server `SQUEEZEPOSE_TEST_POSTGRES` names.
     Postgres,
 }
 
 /// A fresh, empty database that is dropped with this value.
 pub struct TestDb {
+    /// The backend.
     pub kind: Kind,
+    /// The database URL.
     pub url: String,
     /// PostgreSQL: the server URL (admin database) and the test database's name.
     pg: Option<(String, String)>,
@@ -48,6 +58,7 @@ impl std::fmt::Debug for TestDb {
 static COUNTER: AtomicU32 = AtomicU32::new(0);
 
 impl TestDb {
+    /// A fresh SQLite database in its own temporary folder.
     pub fn sqlite() -> TestDb {
         init_tracing();
         let dir = tempfile::tempdir().expect("temp dir");
@@ -107,6 +118,7 @@ impl TestDb {
         }
     }
 
+    /// A store configuration for this database with short timeouts and retries.
     pub fn config(&self) -> StoreConfig {
         let mut c = StoreConfig::new(self.url.clone());
         c.max_connections = 12;
@@ -122,13 +134,16 @@ impl TestDb {
         c
     }
 
+    /// A store opened (and migrated) on this database.
     pub async fn store(&self) -> Store {
         Store::open(self.config()).await.expect("open store")
     }
 
+    /// PostgreSQL: the test database's name.
     pub fn pg_database(&self) -> Option<&str> {
         self.pg.as_ref().map(|(_, n)| n.as_str())
     }
+    /// PostgreSQL: the server URL (its admin database).
     pub fn pg_server(&self) -> Option<&str> {
         self.pg.as_ref().map(|(s, _)| s.as_str())
     }
@@ -165,6 +180,7 @@ pub fn with_database(server: &str, db: &str) -> String {
     u.to_string()
 }
 
+/// Eight random hexadecimal digits, for unique names.
 pub fn rand_suffix() -> String {
     use rand::Rng;
     let n: u32 = rand::rng().random();
@@ -172,19 +188,20 @@ pub fn rand_suffix() -> String {
 }
 
 /// Generates `$sqlite` and `$postgres` tests that run the async suite function `$suite` with
-/// a fresh [`TestDb`] of each backend.
+/// a fresh [`TestDb`](crate::testsuite::TestDb) of each backend; the PostgreSQL test skips
+/// loudly when `SQUEEZEPOSE_TEST_POSTGRES` is unset. The calling crate needs `tokio`.
 #[macro_export]
 macro_rules! both_backends {
     ($( $suite:ident => $sqlite:ident, $postgres:ident; )+) => {
         $(
             #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
             async fn $sqlite() {
-                let db = $crate::common::TestDb::sqlite();
+                let db = $crate::testsuite::TestDb::sqlite();
                 $suite(&db).await;
             }
             #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
             async fn $postgres() {
-                let Some(db) = $crate::common::TestDb::postgres(stringify!($postgres)).await else { return };
+                let Some(db) = $crate::testsuite::TestDb::postgres(stringify!($postgres)).await else { return };
                 $suite(&db).await;
             }
         )+
