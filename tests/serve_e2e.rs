@@ -47,7 +47,7 @@ fn tar_dir(dir: &Path) -> Vec<u8> {
         .iter()
         .map(|(n, b)| (n.as_str(), b.as_slice()))
         .collect();
-    squeezepose_render_worker::archive::tar_of(&refs)
+    squeezepose_dataset::archive::tar_of(&refs)
 }
 
 /// `squeezepose serve` in a child process; stopped with SIGTERM on drop.
@@ -211,7 +211,7 @@ fn acceptance(root: &Path, database_url: &str) {
             .iter()
             .map(|(n, b)| (n.as_str(), b.as_slice()))
             .collect();
-        squeezepose_render_worker::archive::zip_of(&refs)
+        squeezepose_dataset::archive::zip_of(&refs)
     };
     let archives = root.join("archives");
     std::fs::create_dir_all(&archives).unwrap();

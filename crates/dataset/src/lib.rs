@@ -6,7 +6,10 @@
 //! every image file. Bad rows are collected with their file and line; by default any bad row fails the
 //! whole load (nothing is imported), with [`LoadOptions::skip_bad`] they are dropped and listed in
 //! [`Dataset::skipped`].
+//!
+//! [`archive`] unpacks an uploaded dataset archive (tar, tar.gz, zip) safely into a folder.
 
+pub mod archive;
 pub mod cambridge;
 pub mod colmap;
 mod detect;

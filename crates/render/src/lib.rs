@@ -15,6 +15,8 @@
 //! - **Sampling** ([`sampler`]): `perturb`, `volume` and `trajectory` pose samplers, seeded.
 //! - **Augmentation** ([`augment`]): exposure, white balance, gamma, blur, noise and JPEG re-encoding
 //!   of an RGB image with a seeded RNG; never a geometric change.
+//! - **Uploads** ([`upload`]): a mesh from its bytes (a GLB file or a zip of OBJ + MTL + textures,
+//!   unpacked safely), as the API checks an upload and the render worker loads it.
 //!
 //! # Conventions
 //! Poses are [`squeezepose_geom::Pose`] (camera-to-world, OpenCV camera axes x right, y down,
@@ -48,6 +50,7 @@ mod load;
 mod raster;
 pub mod sampler;
 mod scene;
+pub mod upload;
 
 pub use augment::{PhotometricConfig, PhotometricParams, augment};
 pub use image::{Rgb, RgbImage};

@@ -2,7 +2,7 @@
 //! or 7-Scenes layout), single posed images, and the scene mesh.
 //!
 //! Uploads are untrusted: archives are unpacked into a temporary folder with
-//! [`squeezepose_render_worker::archive`] (no entry may leave it, sizes are bounded), read with
+//! [`squeezepose_dataset::archive`] (no entry may leave it, sizes are bounded), read with
 //! `crates/dataset`'s readers (bad rows fail the whole import, each named by file and line inside
 //! the archive), and every image's header is checked before anything is stored. An import is
 //! all-or-nothing: names are checked for conflicts first and, should a later insert fail, the
@@ -23,9 +23,11 @@ use serde::Serialize;
 use serde_json::Value;
 use squeezepose_dataset::{DatasetError, Format, LoadOptions};
 use squeezepose_geom::{Camera, Pose};
+use squeezepose_render::upload::{self, MeshFormat};
 use squeezepose_store::environments::EnvironmentFields;
 use squeezepose_store::images::{Image, ImageFilter, NewImage, Source, Split};
 use squeezepose_store::keys::Role;
+use squeezepose_store::scenes::SceneFormat;
 use utoipa::ToSchema;
 
 use crate::auth::Principal;
@@ -231,6 +233,17 @@ struct ReadArchive {
     warnings: Vec<String>,
 }
 
+/// The store's name for a mesh format.
+fn scene_format(format: MeshFormat) -> SceneFormat {
+    match format {
+        MeshFormat::Obj => SceneFormat::Obj,
+        MeshFormat::Gltf => SceneFormat::Gltf,
+        MeshFormat::Glb => SceneFormat::Glb,
+        MeshFormat::Ply => SceneFormat::Ply,
+        MeshFormat::Zip => SceneFormat::Zip,
+    }
+}
+
 /// Unpacks and reads a dataset archive (blocking).
 fn read_archive(
     archive: &Path,
@@ -240,13 +253,13 @@ fn read_archive(
     max_pixels: u64,
 ) -> Result<ReadArchive, ApiError> {
     let root = work.join("dataset");
-    squeezepose_render_worker::archive::extract(
+    squeezepose_dataset::archive::extract(
         archive,
         &root,
-        squeezepose_render_worker::archive::Limits::default(),
+        squeezepose_dataset::archive::Limits::default(),
     )
     .map_err(|e| match e {
-        squeezepose_render_worker::archive::ArchiveError::Io { .. } => ApiError::internal(e),
+        squeezepose_dataset::archive::ArchiveError::Io { .. } => ApiError::internal(e),
         other => invalid(other.to_string()),
     })?;
     let at = dataset_root(&root, format, split)?;
@@ -650,18 +663,17 @@ impl Manager {
         bytes: Bytes,
     ) -> Result<SceneBody, ApiError> {
         let env = self.environment(caller, env_name, Role::Operator).await?;
-        let format = squeezepose_render_worker::scene::sniff(&bytes)
+        let mesh_format = upload::sniff(&bytes)
             .map_err(|e| ApiError::new(ErrorCode::UnsupportedMediaType, e.to_string()))?;
+        let format = scene_format(mesh_format);
         let stats = {
             let bytes = bytes.clone();
             joined(
                 tokio::task::spawn_blocking(move || {
-                    squeezepose_render_worker::scene::load(&bytes, format)
+                    upload::load(&bytes, mesh_format)
                         .map(|s| *s.stats())
                         .map_err(|e| match e {
-                            squeezepose_render_worker::scene::SceneError::Io(e) => {
-                                ApiError::internal(e)
-                            }
+                            upload::SceneError::Io(e) => ApiError::internal(e),
                             other => invalid(other.to_string()),
                         })
                 })

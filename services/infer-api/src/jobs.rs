@@ -1,7 +1,7 @@
 //! Jobs (DESIGN §7, §8): start render, train, evaluate and retrain jobs on an environment, follow
 //! their progress, cancel them, list them. The workers (`services/render-worker`,
-//! `services/trainer-worker`) run them; this module only validates parameters and talks to the
-//! store's queue.
+//! `services/trainer-worker`) run them; this module only validates parameters (the contracts of
+//! `crates/jobs`, which the workers parse too) and talks to the store's queue.
 //!
 //! A retrain is the pipeline render → train → evaluate → retrain (promote), each step the child of
 //! the one before; the API answers the last job, whose result says which version was trained and
@@ -17,10 +17,9 @@ use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
-use squeezepose_render_worker::RenderParams;
+use squeezepose_jobs::{EvaluateParams, RenderParams, RetrainParams, TrainParams};
 use squeezepose_store::jobs::{Job, JobFilter, JobKind, JobStatus, NewJob};
 use squeezepose_store::keys::Role;
-use squeezepose_trainer_worker::{EvaluateParams, RetrainParams, TrainParams};
 use utoipa::ToSchema;
 
 use crate::auth::Principal;
@@ -181,7 +180,7 @@ impl Manager {
         let priority = new.priority.unwrap_or(0);
         let enqueued = if kind == JobKind::Retrain {
             let p: RetrainParams = serde_json::from_value(params).map_err(ApiError::internal)?;
-            let chain = squeezepose_trainer_worker::retrain_chain(
+            let chain = squeezepose_jobs::retrain_chain(
                 env.id,
                 &p,
                 priority,

@@ -14,6 +14,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, RwLock};
 
 use squeezepose_geom::{EnuFrame, Geodetic};
+use squeezepose_jobs::MODELS_CHANNEL;
 use squeezepose_model::{EngineOptions, PoseModel};
 use squeezepose_store::blobs::BlobStore;
 use squeezepose_store::environments::Environment;
@@ -23,9 +24,6 @@ use tokio_util::sync::CancellationToken;
 
 use crate::error::{ApiError, ErrorCode};
 use crate::metrics::Metrics;
-
-/// The PostgreSQL `NOTIFY` channel of model activations; the payload is the environment's name.
-pub const MODELS_CHANNEL: &str = "squeezepose_models";
 
 /// Tells every replica listening on PostgreSQL that `environment`'s active model changed (a no-op
 /// on SQLite, whose replicas poll). Call it after [`squeezepose_store::models::Models::activate`]

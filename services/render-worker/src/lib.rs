@@ -1,7 +1,7 @@
 //! `squeezepose-render-worker`: claims `render` jobs from the store's queue and renders
 //! augmentation views of the environment's current scene (DESIGN §6, §7).
 //!
-//! A render job (payload [`RenderParams`]) samples `count` poses around the environment's real
+//! A render job (payload [`squeezepose_jobs::RenderParams`]) samples `count` poses around the environment's real
 //! training poses (or above the mesh, or along them), renders them with the environment's camera
 //! (scaled down to at most `max_width` pixels wide), and stores each view as a JPEG blob and an
 //! image of the training split marked `rendered`, named `render/<job>/<n>.jpg`. Poses come from a
@@ -11,90 +11,22 @@
 //! Run it alone with `squeezepose-render-worker --database-url URL --storage URL`; embed it with
 //! [`run`] (as `squeezepose serve` does) or step it with [`RenderWorker::run_once`] in tests.
 
-pub mod archive;
-pub mod scene;
-
 use std::sync::Arc;
 
-use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use squeezepose_geom::{Camera, Pose};
+use squeezepose_jobs::{RenderParams, SamplerKind};
 use squeezepose_render::envelope::EnvelopeConfig;
 use squeezepose_render::sampler::{PerturbConfig, Sampler, VolumeConfig};
+use squeezepose_render::upload::{self, MeshFormat, SceneError};
 use squeezepose_render::{RenderOptions, Renderer};
 use squeezepose_store::Store;
 use squeezepose_store::blobs::BlobStore;
 use squeezepose_store::images::{ImageFilter, NewImage, Source, Split};
 use squeezepose_store::jobs::JobKind;
+use squeezepose_store::scenes::SceneFormat;
 use squeezepose_store::worker::{JobContext, JobError, Outcome, Worker, WorkerConfig};
 use tokio_util::sync::CancellationToken;
-
-/// How render poses are drawn.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum SamplerKind {
-    /// Where the training images have no coverage: closer, higher and oblique views in an
-    /// envelope derived from the training poses and the mesh (the default, as for `squeezepose
-    /// train --scene --render N`).
-    #[default]
-    Envelope,
-    /// Around the training poses.
-    Perturb,
-    /// Above the mesh, in its bounding volume.
-    Volume,
-    /// The training poses themselves.
-    Trajectory,
-}
-
-/// The payload of a `render` job (every field optional).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct RenderParams {
-    /// Views to render (1–10000).
-    pub count: usize,
-    /// Pose sampler.
-    pub sampler: SamplerKind,
-    /// Seed of the sampler.
-    pub seed: u64,
-    /// Largest rendered width, pixels (the camera is scaled down to it; 16–8192).
-    pub max_width: u32,
-    /// JPEG quality of the stored views (1–100).
-    pub jpeg_quality: u8,
-}
-
-impl Default for RenderParams {
-    fn default() -> Self {
-        Self {
-            count: 50,
-            sampler: SamplerKind::Envelope,
-            seed: 0,
-            max_width: 640,
-            jpeg_quality: 92,
-        }
-    }
-}
-
-impl RenderParams {
-    /// Checks the ranges; the message names the field.
-    pub fn validate(&self) -> Result<(), String> {
-        if !(1..=10_000).contains(&self.count) {
-            return Err(format!("count must be 1–10000 (got {})", self.count));
-        }
-        if !(16..=8192).contains(&self.max_width) {
-            return Err(format!(
-                "max_width must be 16–8192 (got {})",
-                self.max_width
-            ));
-        }
-        if !(1..=100).contains(&self.jpeg_quality) {
-            return Err(format!(
-                "jpeg_quality must be 1–100 (got {})",
-                self.jpeg_quality
-            ));
-        }
-        Ok(())
-    }
-}
 
 /// The kinds this worker claims.
 pub const KINDS: [JobKind; 1] = [JobKind::Render];
@@ -275,17 +207,28 @@ fn scaled(camera: &Camera, max_width: u32) -> Camera {
     )
 }
 
+/// The loader's name for a stored scene format.
+fn mesh_format(format: SceneFormat) -> MeshFormat {
+    match format {
+        SceneFormat::Obj => MeshFormat::Obj,
+        SceneFormat::Gltf => MeshFormat::Gltf,
+        SceneFormat::Glb => MeshFormat::Glb,
+        SceneFormat::Ply => MeshFormat::Ply,
+        SceneFormat::Zip => MeshFormat::Zip,
+    }
+}
+
 /// Samples the poses and renders them as JPEG files (blocking; parallel over views).
 fn render_views(
     mesh: &[u8],
-    format: squeezepose_store::scenes::SceneFormat,
+    format: SceneFormat,
     camera: &Camera,
     training: &[Pose],
     params: &RenderParams,
     ctx: &JobContext,
 ) -> Result<Vec<(Pose, Vec<u8>)>, JobError> {
-    let scene = scene::load(mesh, format).map_err(|e| match e {
-        scene::SceneError::Io(e) => JobError::retryable(e),
+    let scene = upload::load(mesh, mesh_format(format)).map_err(|e| match e {
+        SceneError::Io(e) => JobError::retryable(e),
         other => JobError::permanent(other),
     })?;
     let sampler = match params.sampler {

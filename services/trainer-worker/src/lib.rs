@@ -1,20 +1,21 @@
 //! `squeezepose-trainer-worker`: claims `train`, `evaluate` and `retrain` jobs from the store's
 //! queue (DESIGN §5, §7).
 //!
-//! - **train** ([`TrainParams`]): trains SqueezePoseNet on the environment's training split (real
-//!   images, plus its rendered views unless `rendered: false`; its validation split when it has
-//!   one, else a held-out share), evaluates the exported file on the test split, and stores a new
-//!   candidate model version with the metrics (the DESIGN §9 `eval --json` summary plus a training
-//!   summary; the per-image report and the plots are stored as blobs named in
-//!   `metrics.report_files`). The version is keyed by the job id, so a re-run after a crash finds it instead of
-//!   publishing a second one.
-//! - **evaluate** ([`EvaluateParams`]): evaluates a version (given, else the one its parent train
-//!   job stored, else the active one) on the current test split and, with `compare_with_active`,
-//!   the active version on the same images; the result says whether the candidate is better.
+//! - **train** ([`squeezepose_jobs::TrainParams`], resolved into a [`Recipe`] by [`recipe`]):
+//!   trains SqueezePoseNet on the environment's training split (real images, plus its rendered
+//!   views unless `rendered: false`; its validation split when it has one, else a held-out share),
+//!   evaluates the exported file on the test split, and stores a new candidate model version with
+//!   the metrics (the DESIGN §9 `eval --json` summary plus a training summary; the per-image report
+//!   and the plots are stored as blobs named in `metrics.report_files`). The version is keyed by
+//!   the job id, so a re-run after a crash finds it instead of publishing a second one.
+//! - **evaluate** ([`squeezepose_jobs::EvaluateParams`]): evaluates a version (given, else the one
+//!   its parent train job stored, else the active one) on the current test split and, with
+//!   `compare_with_active`, the active version on the same images; the result says whether the
+//!   candidate is better.
 //! - **retrain**: the last job of the pipeline render → train → evaluate → retrain that the API
-//!   enqueues (see [`retrain_chain`]); it promotes the evaluated candidate when it is better than
-//!   the active model (lower median position error, then lower median rotation error), or when
-//!   there is no active model.
+//!   enqueues (see [`squeezepose_jobs::retrain_chain`]); it promotes the evaluated candidate when
+//!   it is better than the active model (lower median position error, then lower median rotation
+//!   error), or when there is no active model.
 //!
 //! CPU work (preprocessing, training, inference) runs on blocking threads; progress goes out with
 //! the heartbeats; a cancelled job stops at the next epoch.
@@ -22,15 +23,14 @@
 use std::ops::ControlFlow;
 use std::sync::Arc;
 
-use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use squeezepose_geom::{ErrorSummary, Pose, PoseError};
+use squeezepose_jobs::{EvaluateParams, MODELS_CHANNEL, TrainMode, TrainParams};
 use squeezepose_model::{EngineOptions, ModelSpec, PoseModel, Preprocessor, ResizePolicy};
-use squeezepose_render_worker::RenderParams;
 use squeezepose_store::Store;
 use squeezepose_store::blobs::BlobStore;
 use squeezepose_store::images::{ImageFilter, Source, Split};
-use squeezepose_store::jobs::{JobKind, NewJob};
+use squeezepose_store::jobs::JobKind;
 use squeezepose_store::worker::{JobContext, JobError, Outcome, Worker, WorkerConfig};
 use squeezepose_train::{EvalReport, ImageResult, Init, Mode, Recipe, Sample, TrainConfig};
 use tokio_util::sync::CancellationToken;
@@ -38,207 +38,30 @@ use tokio_util::sync::CancellationToken;
 /// The kinds this worker claims.
 pub const KINDS: [JobKind; 3] = [JobKind::Train, JobKind::Evaluate, JobKind::Retrain];
 
-/// The PostgreSQL channel on which model activations are announced (the API's registry listens on
-/// it: `squeezepose_infer_api::registry::MODELS_CHANNEL`).
-pub const MODELS_CHANNEL: &str = "squeezepose_models";
-
-/// Training mode of a job.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum TrainMode {
-    /// Train the FC heads on cached trunk features (fast).
-    Head,
-    /// Train every layer.
-    #[default]
-    Full,
-}
-
-/// The payload of a `train` job (every field optional; a missing one takes the default recipe's
-/// value, [`squeezepose_train::Recipe::default`], the same that `squeezepose train` uses).
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct TrainParams {
-    /// `head` or `full`.
-    pub mode: TrainMode,
-    /// Number of epochs instead of the recipe's step budget (1–10000).
-    pub epochs: Option<usize>,
-    /// Budget of optimizer steps (1–1000000; default: the recipe's).
-    pub steps: Option<usize>,
-    /// Network input `WxH` (at least 32x32; default: the recipe's).
-    pub input: Option<String>,
-    /// Images per mini-batch (default: the recipe's).
-    pub batch_size: Option<usize>,
-    /// Base learning rate (default: the recipe's).
-    pub lr: Option<f64>,
-    /// The paper's fixed β of the PoseNet loss; without it the balance is learned.
-    pub beta: Option<f64>,
-    /// Seed of initialization, split and batch order.
-    pub seed: Option<u64>,
-    /// Early-stopping patience in epochs (0: none; default: the recipe's).
-    pub patience: Option<usize>,
-    /// Share of real training images held out for validation when there is no val split
-    /// (default: 0.1 from sets of at least 100 real images, else none).
-    pub val_fraction: Option<f64>,
-    /// Least share of real images in each epoch when rendered views are mixed in (0–1).
-    pub real_share: Option<f64>,
-    /// Photometric augmentation of the training batches (default: the recipe's).
-    pub photometric: Option<bool>,
-    /// Add the environment's rendered views to the training split (default true).
-    pub rendered: Option<bool>,
-    /// Continue from this model version of the environment instead of from scratch.
-    pub init_version: Option<i64>,
-}
-
-impl TrainParams {
-    /// The input size (the recipe's when unset), or a message naming the field.
-    pub fn input_size(&self) -> Result<(usize, usize), String> {
-        let Some(input) = &self.input else {
-            return Ok(Recipe::default().input);
-        };
-        let bad = || format!("input must be WxH, e.g. 160x120 (got {input:?})");
-        let (w, h) = input.split_once(['x', 'X']).ok_or_else(bad)?;
-        let w: usize = w.trim().parse().map_err(|_| bad())?;
-        let h: usize = h.trim().parse().map_err(|_| bad())?;
-        ModelSpec::squeezenet11(w, h)
-            .validate()
-            .map_err(|e| format!("input: {e}"))?;
-        Ok((w, h))
-    }
-
-    /// Whether the environment's rendered views join training.
-    pub fn with_rendered(&self) -> bool {
-        self.rendered.unwrap_or(true)
-    }
-
-    /// Checks the ranges; the message names the field.
-    pub fn validate(&self) -> Result<(), String> {
-        self.input_size()?;
-        if self.epochs.is_some_and(|e| !(1..=10_000).contains(&e)) {
-            return Err(format!("epochs must be 1–10000 (got {:?})", self.epochs));
-        }
-        if self.steps.is_some_and(|e| !(1..=1_000_000).contains(&e)) {
-            return Err(format!("steps must be 1–1000000 (got {:?})", self.steps));
-        }
-        if self.epochs.is_some() && self.steps.is_some() {
-            return Err("give epochs or steps, not both".into());
-        }
-        if self.batch_size.is_some_and(|b| !(1..=4096).contains(&b)) {
-            return Err(format!(
-                "batch_size must be 1–4096 (got {:?})",
-                self.batch_size
-            ));
-        }
-        if self.lr.is_some_and(|lr| !(lr.is_finite() && lr > 0.0)) {
-            return Err("lr must be a positive number".into());
-        }
-        if self.beta.is_some_and(|b| !(b.is_finite() && b > 0.0)) {
-            return Err("beta must be a positive number".into());
-        }
-        if self.val_fraction.is_some_and(|v| !(0.0..0.9).contains(&v)) {
-            return Err("val_fraction must be in [0, 0.9)".into());
-        }
-        if self.real_share.is_some_and(|v| !(0.0..=1.0).contains(&v)) {
-            return Err("real_share must be in [0, 1]".into());
-        }
-        Ok(())
-    }
-
-    /// The recipe of this job: [`Recipe::default`] with every given field applied.
-    pub fn recipe(&self) -> Result<Recipe, String> {
-        let mut r = Recipe::default();
-        r.input = self.input_size()?;
-        r.photometric = self.photometric.unwrap_or(r.photometric) && self.mode == TrainMode::Full;
-        let t = &mut r.train;
-        t.mode = match self.mode {
-            TrainMode::Head => Mode::Head,
-            TrainMode::Full => Mode::Full,
-        };
-        if let Some(e) = self.epochs {
-            t.epochs = e;
-            t.steps = None;
-        }
-        t.steps = self.steps.or(t.steps);
-        t.batch_size = self.batch_size.unwrap_or(t.batch_size);
-        t.lr = self.lr.unwrap_or(t.lr);
-        t.beta = self.beta;
-        t.seed = self.seed.unwrap_or(t.seed);
-        if let Some(p) = self.patience {
-            t.patience = (p > 0).then_some(p);
-        }
-        t.real_share = self.real_share.unwrap_or(t.real_share);
-        Ok(r)
-    }
-}
-
-/// The payload of an `evaluate` job.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct EvaluateParams {
-    /// The version to evaluate (default: the one the parent train job stored, else the active).
-    pub version: Option<i64>,
-    /// Also evaluate the active version on the same test images and say which is better.
-    pub compare_with_active: bool,
-}
-
-/// The payload of a `retrain` job: the parameters of its render and train steps.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct RetrainParams {
-    /// The render step.
-    pub render: RenderParams,
-    /// The train step.
-    pub train: TrainParams,
-}
-
-impl RetrainParams {
-    /// Checks both steps' parameters.
-    pub fn validate(&self) -> Result<(), String> {
-        self.render.validate().map_err(|e| format!("render.{e}"))?;
-        self.train.validate().map_err(|e| format!("train.{e}"))
-    }
-}
-
-/// The pipeline of a retrain: render → train → evaluate (against the active model) → retrain
-/// (promote), each the child of the one before. Enqueue it with
-/// [`squeezepose_store::jobs::Jobs::enqueue_chain`]; the last job is the one to follow. An
-/// idempotency key is suffixed per step.
-pub fn retrain_chain(
-    environment_id: i64,
-    params: &RetrainParams,
-    priority: i64,
-    idempotency_key: Option<&str>,
-) -> Vec<NewJob> {
-    let step = |kind: JobKind, payload: Value, suffix: &str| {
-        let mut job = NewJob::new(kind, payload)
-            .environment(environment_id)
-            .priority(priority);
-        if let Some(k) = idempotency_key {
-            job = job.idempotency_key(format!("{k}{suffix}"));
-        }
-        job
+/// The recipe of a train job: [`Recipe::default`] with every field the job gives applied.
+pub fn recipe(params: &TrainParams) -> Result<Recipe, String> {
+    let mut r = Recipe::default();
+    r.input = params.input_size()?.unwrap_or(r.input);
+    r.photometric = params.photometric.unwrap_or(r.photometric) && params.mode == TrainMode::Full;
+    let t = &mut r.train;
+    t.mode = match params.mode {
+        TrainMode::Head => Mode::Head,
+        TrainMode::Full => Mode::Full,
     };
-    vec![
-        step(
-            JobKind::Render,
-            serde_json::to_value(&params.render).unwrap_or_default(),
-            ":render",
-        ),
-        step(
-            JobKind::Train,
-            serde_json::to_value(&params.train).unwrap_or_default(),
-            ":train",
-        ),
-        step(
-            JobKind::Evaluate,
-            json!({"compare_with_active": true}),
-            ":evaluate",
-        ),
-        step(
-            JobKind::Retrain,
-            serde_json::to_value(params).unwrap_or_default(),
-            "",
-        ),
-    ]
+    if let Some(e) = params.epochs {
+        t.epochs = e;
+        t.steps = None;
+    }
+    t.steps = params.steps.or(t.steps);
+    t.batch_size = params.batch_size.unwrap_or(t.batch_size);
+    t.lr = params.lr.unwrap_or(t.lr);
+    t.beta = params.beta;
+    t.seed = params.seed.unwrap_or(t.seed);
+    if let Some(p) = params.patience {
+        t.patience = (p > 0).then_some(p);
+    }
+    t.real_share = params.real_share.unwrap_or(t.real_share);
+    Ok(r)
 }
 
 /// One stored image, fetched: name, pose, encoded bytes, rendered or not.
@@ -387,8 +210,8 @@ impl TrainerWorker {
             Some(v) => Some(self.model_bytes(env_id, v).await?),
             None => None,
         };
-        let (w, h) = params.input_size().map_err(JobError::Permanent)?;
-        let recipe = params.recipe().map_err(JobError::Permanent)?;
+        let recipe = recipe(&params).map_err(JobError::Permanent)?;
+        let (w, h) = recipe.input;
         let env_name = env.name.clone();
         let ctx2 = ctx.clone();
         let params2 = params.clone();

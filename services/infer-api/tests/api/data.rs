@@ -45,7 +45,7 @@ fn tar(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
         .iter()
         .map(|(n, b)| (n.as_str(), b.as_slice()))
         .collect();
-    squeezepose_render_worker::archive::tar_of(&refs)
+    squeezepose_dataset::archive::tar_of(&refs)
 }
 
 async fn a_dataset_archive_imports_every_image_or_none(db: Db) {
@@ -98,7 +98,7 @@ async fn a_dataset_archive_imports_every_image_or_none(db: Db) {
         .iter()
         .map(|(n, b)| (n.as_str(), b.as_slice()))
         .collect();
-    let zip = squeezepose_render_worker::archive::zip_of(&refs);
+    let zip = squeezepose_dataset::archive::zip_of(&refs);
     let r = post_dataset(&app, &key, "?split=test", zip).await;
     assert_eq!(r.status(), 201);
     let summary: serde_json::Value = r.json().await.unwrap();
@@ -282,7 +282,7 @@ async fn a_scene_is_stored_only_when_its_mesh_loads(db: Db) {
         (scene["format"].as_str(), scene["triangles"].as_i64()),
         (Some("zip"), Some(2))
     );
-    let zip = squeezepose_render_worker::archive::zip_of;
+    let zip = squeezepose_dataset::archive::zip_of;
     for (body, status) in [
         (zip(&[("a.obj", b"# nothing here\n")]), 400),
         (zip(&[("a.obj", b"v 0 0 0\nf 1 2 3\n")]), 400),

@@ -496,7 +496,7 @@ pub(crate) fn colmap_archive(prefix: &str, n: usize) -> Vec<u8> {
         .iter()
         .map(|(n, b)| (n.as_str(), b.as_slice()))
         .collect();
-    squeezepose_render_worker::archive::tar_of(&refs)
+    squeezepose_dataset::archive::tar_of(&refs)
 }
 
 /// `cameras.txt`, `images.txt` and the image files of [`colmap_archive`].
@@ -536,5 +536,5 @@ pub(crate) fn image_form(name: &str, image: &[u8]) -> (String, Vec<u8>) {
 /// A zip holding a unit square as an OBJ (no material).
 pub(crate) fn plane_scene_zip() -> Vec<u8> {
     let obj = b"v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3\nf 1 3 4\n";
-    squeezepose_render_worker::archive::zip_of(&[("plane/plane.obj", obj)])
+    squeezepose_dataset::archive::zip_of(&[("plane/plane.obj", obj)])
 }

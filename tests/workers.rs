@@ -1,10 +1,12 @@
 //! The render and trainer workers stepped with `run_once` over a real store and blob folder, each
 //! test on SQLite and on PostgreSQL (`SQUEEZEPOSE_TEST_POSTGRES`; skipped loudly when unset), on a
 //! fresh database: effects keyed by the job id (a re-run publishes nothing twice), permanent
-//! failures for jobs that can never succeed, and promotion only of a better model.
+//! failures for jobs that can never succeed, and promotion only of a better model. (Here, beside
+//! the CLI, because it needs both workers and no service depends on another.)
 
 use bytes::Bytes;
 use serde_json::json;
+use squeezepose_jobs::{RetrainParams, retrain_chain};
 use squeezepose_model::{ModelMeta, ModelSpec, Weights, write_onnx};
 use squeezepose_render_worker::RenderWorker;
 use squeezepose_store::Store;
@@ -14,7 +16,7 @@ use squeezepose_store::images::{NewImage, Source, Split};
 use squeezepose_store::jobs::{JobKind, JobStatus, NewJob};
 use squeezepose_store::scenes::SceneFormat;
 use squeezepose_store::worker::{Outcome, Worker, WorkerConfig};
-use squeezepose_trainer_worker::{RetrainParams, TrainerWorker, retrain_chain};
+use squeezepose_trainer_worker::TrainerWorker;
 
 // The store's test harness: a fresh database per test on either backend and `both_backends!`.
 use squeezepose_store::both_backends;
@@ -87,7 +89,7 @@ async fn fixture(db: &TestDb) -> Fixture {
             .unwrap();
     }
     let obj = b"v -5 0 -5\nv 5 0 -5\nv 5 0 5\nv -5 0 5\nf 1 2 3\nf 1 3 4\n";
-    let zip = squeezepose_render_worker::archive::zip_of(&[("plane.obj", obj)]);
+    let zip = squeezepose_dataset::archive::zip_of(&[("plane.obj", obj)]);
     let blob = blobs.put_bytes(Bytes::from(zip)).await.unwrap();
     store
         .scenes()

@@ -1,13 +1,41 @@
-//! An environment's scene mesh from its stored bytes: a `.glb` file, or a zip of `.obj` + `.mtl` +
-//! textures (also a `.gltf` with its buffers). Loading is what validates an upload: the API loads
-//! the mesh before storing it, the render worker loads it again to render. Blocking.
+//! A scene mesh from uploaded (or stored) bytes rather than a path: a `.glb` file, or a zip of
+//! `.obj` + `.mtl` + textures (also a `.gltf` with its buffers). Loading is what validates an
+//! upload: the API loads the mesh before storing it, the render worker loads it again to render.
+//! Blocking.
 
 use std::path::{Path, PathBuf};
 
-use squeezepose_render::{LoadOptions, Scene};
-use squeezepose_store::scenes::SceneFormat;
+use squeezepose_dataset::archive::{self, ArchiveError, Limits};
 
-use crate::archive::{self, ArchiveError, Limits};
+use crate::{LoadOptions, Scene};
+
+/// The format of a mesh's bytes (the store's scene formats, one to one).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MeshFormat {
+    /// Wavefront OBJ (without its MTL and textures).
+    Obj,
+    /// glTF (without external buffers).
+    Gltf,
+    /// Binary glTF.
+    Glb,
+    /// Stanford PLY.
+    Ply,
+    /// A zip of the mesh file with its materials and textures.
+    Zip,
+}
+
+impl MeshFormat {
+    /// The file extension the loader recognizes the format by.
+    pub fn extension(self) -> &'static str {
+        match self {
+            Self::Obj => "obj",
+            Self::Gltf => "gltf",
+            Self::Glb => "glb",
+            Self::Ply => "ply",
+            Self::Zip => "zip",
+        }
+    }
+}
 
 /// Why a mesh upload is unusable (all client errors except [`SceneError::Io`]).
 #[derive(Debug, thiserror::Error)]
@@ -30,11 +58,11 @@ pub enum SceneError {
 }
 
 /// The format of uploaded scene bytes, from their content.
-pub fn sniff(bytes: &[u8]) -> Result<SceneFormat, SceneError> {
+pub fn sniff(bytes: &[u8]) -> Result<MeshFormat, SceneError> {
     if bytes.starts_with(b"glTF") {
-        Ok(SceneFormat::Glb)
+        Ok(MeshFormat::Glb)
     } else if archive::ArchiveKind::sniff(bytes) == Some(archive::ArchiveKind::Zip) {
-        Ok(SceneFormat::Zip)
+        Ok(MeshFormat::Zip)
     } else {
         Err(SceneError::UnknownFormat)
     }
@@ -77,10 +105,10 @@ fn find_mesh(root: &Path, files: &[PathBuf]) -> Result<PathBuf, SceneError> {
 }
 
 /// Loads a mesh from its stored bytes. Paths in error messages are relative to the upload.
-pub fn load(bytes: &[u8], format: SceneFormat) -> Result<Scene, SceneError> {
+pub fn load(bytes: &[u8], format: MeshFormat) -> Result<Scene, SceneError> {
     let dir = tempfile::tempdir()?;
     let path = match format {
-        SceneFormat::Zip => {
+        MeshFormat::Zip => {
             let archive_path = dir.path().join("upload.zip");
             std::fs::write(&archive_path, bytes)?;
             let root = dir.path().join("scene");
@@ -88,15 +116,14 @@ pub fn load(bytes: &[u8], format: SceneFormat) -> Result<Scene, SceneError> {
             find_mesh(&root, &x.files)?
         }
         other => {
-            let path = dir.path().join(format!("scene.{}", other.as_str()));
+            let path = dir.path().join(format!("scene.{}", other.extension()));
             std::fs::write(&path, bytes)?;
             path
         }
     };
     let prefix = format!("{}/", dir.path().display());
     // A malformed mesh must never take the process down: a panic in a loader is a bad upload.
-    let loaded =
-        std::panic::catch_unwind(|| squeezepose_render::load_scene(&path, &LoadOptions::default()));
+    let loaded = std::panic::catch_unwind(|| crate::load_scene(&path, &LoadOptions::default()));
     match loaded {
         Ok(Ok(scene)) => Ok(scene),
         Ok(Err(e)) => Err(SceneError::Load(e.to_string().replace(&prefix, ""))),
