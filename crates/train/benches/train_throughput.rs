@@ -7,12 +7,12 @@
 //! (`../shared/bench/README.md`: ~180 GFLOP/s on 2 cores).
 
 use squeezepose_train::bench::{TrainBench, measure_engine};
-use squeezepose_train::{Engine, Mode};
+use squeezepose_train::{Mode, TrainEngine};
 
 /// Input size, engine, full-mode and head-mode results, the limit estimate (images/s).
 type Row = (
     (usize, usize),
-    Engine,
+    TrainEngine,
     Option<TrainBench>,
     Option<TrainBench>,
     f64,
@@ -30,12 +30,12 @@ fn main() {
     if sizes.is_empty() {
         sizes = vec![(112, 112), (160, 120), (224, 224)];
     }
-    let engines: Vec<Engine> = args
+    let engines: Vec<TrainEngine> = args
         .iter()
         .position(|a| a == "--engines")
         .and_then(|i| args.get(i + 1))
-        .map(|list| list.split(',').filter_map(Engine::parse).collect())
-        .unwrap_or_else(|| vec![Engine::Native, Engine::Candle]);
+        .map(|list| list.split(',').filter_map(TrainEngine::parse).collect())
+        .unwrap_or_else(|| vec![TrainEngine::Native, TrainEngine::Candle]);
     let mut rows: Vec<Row> = Vec::new();
     for &(w, h) in &sizes {
         for &engine in &engines {

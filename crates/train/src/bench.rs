@@ -13,7 +13,7 @@ use crate::TrainError;
 use crate::data::{Sample, TrainData};
 use crate::native;
 use crate::net::{BnMode, Net};
-use crate::train::{Engine, Init, Mode, TrainConfig, train};
+use crate::train::{Init, Mode, TrainConfig, TrainEngine, train};
 
 /// What one measurement gave.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -76,7 +76,7 @@ pub fn measure(
     epochs: usize,
 ) -> Result<TrainBench, TrainError> {
     measure_engine(
-        Engine::Native,
+        TrainEngine::Native,
         mode,
         width,
         height,
@@ -90,7 +90,7 @@ pub fn measure(
 /// `width`×`height` in `mode` with `engine`, and measures that engine's inference speed at the same
 /// batch size.
 pub fn measure_engine(
-    engine: Engine,
+    engine: TrainEngine,
     mode: Mode,
     width: usize,
     height: usize,
@@ -130,10 +130,10 @@ pub fn measure_engine(
     let ws = std::cell::RefCell::new(native::Workspace::new());
     let run = |buf: &[f32]| -> Result<(), TrainError> {
         match engine {
-            Engine::Native => {
+            TrainEngine::Native => {
                 native::forward_with(&mut ws.borrow_mut(), &net, buf, b, BnMode::Inference)?;
             }
-            Engine::Candle => {
+            TrainEngine::Candle => {
                 let x = Tensor::from_slice(buf, (b, 3, height, width), &Device::Cpu)?;
                 net.forward(&x, BnMode::Inference)?;
             }

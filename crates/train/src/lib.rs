@@ -49,8 +49,8 @@ pub use net::{BnMode, Net};
 pub use optim::{AdamConfig, LrSchedule};
 pub use pipeline::{Photometric, Recipe, render_camera, render_samples};
 pub use train::{
-    Engine, EpochRecord, Init, Mode, StopReason, TrainConfig, TrainOutcome, ValMetrics, load_init,
-    train, train_observed,
+    EpochRecord, Init, Mode, StopReason, TrainConfig, TrainEngine, TrainOutcome, ValMetrics,
+    load_init, train, train_observed,
 };
 
 use std::path::PathBuf;
@@ -124,7 +124,7 @@ pub enum TrainError {
     Model(#[from] squeezepose_model::ModelError),
     /// The inference engine failed (evaluation).
     #[error(transparent)]
-    Engine(#[from] squeezepose_model::EngineError),
+    TrainEngine(#[from] squeezepose_model::EngineError),
     /// Writing a report or plot failed.
     #[error("{path}: {message}")]
     Output {

@@ -1,5 +1,5 @@
 //! A native CPU forward and backward pass of the [`ModelSpec`](squeezepose_model::ModelSpec)
-//! network, for full-mode training (the default [`crate::train::Engine::Native`]) and for
+//! network, for full-mode training (the default [`crate::TrainEngine::Native`]) and for
 //! inference-mode feature caching and validation.
 //!
 //! The candle [`Net`] composes every layer from generic tensor ops and lets candle's autograd

@@ -67,7 +67,7 @@ impl Mode {
 /// Which implementation computes the forward and backward passes.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum Engine {
+pub enum TrainEngine {
     /// The native CPU engine ([`crate::native`]): hand-written kernels and one matrix product per
     /// convolution and direction. Runs on the CPU only (a GPU run uses candle).
     #[default]
@@ -76,7 +76,7 @@ pub enum Engine {
     Candle,
 }
 
-impl Engine {
+impl TrainEngine {
     /// `native` or `candle`.
     pub fn as_str(self) -> &'static str {
         match self {
@@ -85,7 +85,7 @@ impl Engine {
         }
     }
 
-    /// Parses [`Engine::as_str`]'s names.
+    /// Parses [`TrainEngine::as_str`]'s names.
     pub fn parse(s: &str) -> Option<Self> {
         match s {
             "native" => Some(Self::Native),
@@ -143,7 +143,7 @@ pub struct TrainConfig {
     /// Forward/backward implementation (the native engine on the CPU; candle on a GPU whatever
     /// this says).
     #[serde(default)]
-    pub engine: Engine,
+    pub engine: TrainEngine,
     /// Least share of real images among each epoch's samples when rendered views are mixed in:
     /// real images are drawn repeatedly (and rendered ones left out) until they make up this
     /// share; `0` mixes them as they come. An epoch keeps its length.
@@ -172,7 +172,7 @@ impl Default for TrainConfig {
             environment: String::new(),
             version: "1".into(),
             gpu: None,
-            engine: Engine::Native,
+            engine: TrainEngine::Native,
             real_share: 0.0,
         }
     }
@@ -388,7 +388,7 @@ pub fn train_observed(
         )));
     }
     let dev = device(config)?;
-    let native = config.engine == Engine::Native && dev.is_cpu();
+    let native = config.engine == TrainEngine::Native && dev.is_cpu();
 
     // Initial weights and the position normalization.
     let (weights, (centre, scale)) = match init {
@@ -702,7 +702,7 @@ pub fn train_observed(
         "seed": config.seed,
         "final_loss": last.map(|r| r.loss),
         "val": kept.and_then(|r| r.val),
-        "engine": if native { Engine::Native } else { Engine::Candle }.as_str(),
+        "engine": if native { TrainEngine::Native } else { TrainEngine::Candle }.as_str(),
         "init": match init { Init::Scratch => "scratch", Init::Model(_) => "model", Init::Trunk(_) => "squeezenet" },
     });
     let meta = ModelMeta {

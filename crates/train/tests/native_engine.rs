@@ -9,7 +9,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use squeezepose_model::{ConvLayer, FcLayer, FireLayer, Layer, MaxPoolLayer, ModelSpec, Weights};
 use squeezepose_train::native::{self, Real};
-use squeezepose_train::{BnMode, Engine, Init, Mode, Net, TrainConfig, TrainData, posenet_loss};
+use squeezepose_train::{
+    BnMode, Init, Mode, Net, TrainConfig, TrainData, TrainEngine, posenet_loss,
+};
 
 /// Kaiming weights with every BatchNorm parameter, statistic and bias moved off its initial value.
 fn perturbed_weights(spec: &ModelSpec, seed: u64) -> Weights {
@@ -423,14 +425,14 @@ fn both_engines_train_and_the_native_engine_is_reproducible() {
         seed: 21,
         ..TrainConfig::default()
     };
-    assert_eq!(config.engine, Engine::Native, "native is the default");
+    assert_eq!(config.engine, TrainEngine::Native, "native is the default");
     let a = squeezepose_train::train(&spec, &config, &data, &Init::Scratch).unwrap();
     let b = squeezepose_train::train(&spec, &config, &data, &Init::Scratch).unwrap();
     assert_eq!(a.weights, b.weights, "same seed, same weights");
     let c = squeezepose_train::train(
         &spec,
         &TrainConfig {
-            engine: Engine::Candle,
+            engine: TrainEngine::Candle,
             ..config.clone()
         },
         &data,
