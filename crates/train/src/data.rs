@@ -204,7 +204,7 @@ impl TrainData {
             Some(v) => (train, v),
             None if fraction <= 0.0 => (train, Vec::new()),
             None => {
-                if !(fraction < 1.0) {
+                if fraction.is_nan() || fraction >= 1.0 {
                     return Err(TrainError::Config(format!(
                         "validation fraction {fraction} must be below 1"
                     )));

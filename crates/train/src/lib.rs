@@ -21,15 +21,6 @@
 //! do not split reductions across threads; the test suite checks it). Threads: candle follows
 //! `RAYON_NUM_THREADS` (default: all cores).
 
-// These style lints were found when the crate first met the workspace clippy run, minutes before the
-// session ended; they are allowed here until the code is tidied (none is a correctness lint).
-#![allow(
-    clippy::neg_cmp_op_on_partial_ord,
-    clippy::needless_range_loop,
-    clippy::collapsible_if,
-    clippy::type_complexity
-)]
-
 pub mod bench;
 pub mod checkpoint;
 pub mod data;

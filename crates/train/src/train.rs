@@ -425,8 +425,8 @@ pub fn train_observed(
         let mut p = Vec::with_capacity(samples.len() * 3);
         let mut q = Vec::with_capacity(samples.len() * 4);
         for s in samples {
-            for i in 0..3 {
-                p.push(((s.pose.position[i] - centre[i] as f64) / scale as f64) as f32);
+            for (x, c) in s.pose.position.iter().zip(centre) {
+                p.push(((x - c as f64) / scale as f64) as f32);
             }
             let o = squeezepose_geom::pose::canonical(s.pose.orientation);
             q.extend([o.w as f32, o.i as f32, o.j as f32, o.k as f32]);
@@ -482,30 +482,30 @@ pub fn train_observed(
     let mut history: Vec<EpochRecord> = Vec::new();
     let mut best: Option<(usize, f64, Weights)> = None;
     let mut start_epoch = 1;
-    if let (Some(path), true) = (&config.checkpoint, config.resume) {
-        if path.exists() {
-            let ck = checkpoint::load(path, &dev)?;
-            if ck.fingerprint != fingerprint {
-                return Err(TrainError::Checkpoint {
-                    path: path.clone(),
-                    message: format!(
-                        "was written by a different run ({:?}), this run is {:?}; delete it or pass another path",
-                        ck.fingerprint, fingerprint
-                    ),
-                });
-            }
-            net.load_weights(&ck.weights)?;
-            adam.t = ck.adam_t;
-            adam.m = ck.adam_m;
-            adam.v = ck.adam_v;
-            history = ck.history;
-            best = ck.best;
-            if learned.is_some() {
-                learned = ck.weighting.or(learned);
-            }
-            start_epoch = ck.epoch + 1;
-            tracing::info!(path = %path.display(), epoch = ck.epoch, "resumed from checkpoint");
+    if let (Some(path), true) = (&config.checkpoint, config.resume)
+        && path.exists()
+    {
+        let ck = checkpoint::load(path, &dev)?;
+        if ck.fingerprint != fingerprint {
+            return Err(TrainError::Checkpoint {
+                path: path.clone(),
+                message: format!(
+                    "was written by a different run ({:?}), this run is {:?}; delete it or pass another path",
+                    ck.fingerprint, fingerprint
+                ),
+            });
         }
+        net.load_weights(&ck.weights)?;
+        adam.t = ck.adam_t;
+        adam.m = ck.adam_m;
+        adam.v = ck.adam_v;
+        history = ck.history;
+        best = ck.best;
+        if learned.is_some() {
+            learned = ck.weighting.or(learned);
+        }
+        start_epoch = ck.epoch + 1;
+        tracing::info!(path = %path.display(), epoch = ck.epoch, "resumed from checkpoint");
     }
 
     let epochs = config.planned_epochs(n);
@@ -519,11 +519,11 @@ pub fn train_observed(
     // The native engine's buffers, reused by every step.
     let mut workspace = native::Workspace::<f32>::new();
     for epoch in start_epoch..=epochs {
-        if let Some((best_epoch, _, _)) = &best {
-            if config.patience.is_some_and(|p| epoch - 1 - best_epoch >= p) {
-                stop = StopReason::EarlyStopped;
-                break;
-            }
+        if let Some((best_epoch, _, _)) = &best
+            && config.patience.is_some_and(|p| epoch - 1 - best_epoch >= p)
+        {
+            stop = StopReason::EarlyStopped;
+            break;
         }
         let t0 = Instant::now();
         let order = epoch_order(
@@ -639,10 +639,10 @@ pub fn train_observed(
             images_per_s: (batches_per_epoch * batch_size).min(n) as f64 / train_seconds.max(1e-9),
         };
         bar.set_message(describe(&record, epochs));
-        if let Some(v) = &record.val {
-            if best.as_ref().is_none_or(|(_, s, _)| v.score < *s) {
-                best = Some((epoch, v.score, net.to_weights()?));
-            }
+        if let Some(v) = &record.val
+            && best.as_ref().is_none_or(|(_, s, _)| v.score < *s)
+        {
+            best = Some((epoch, v.score, net.to_weights()?));
         }
         history.push(record.clone());
         if let Some(path) = &config.checkpoint {
@@ -873,6 +873,9 @@ fn features(
     Ok(Tensor::cat(&parts, 0)?)
 }
 
+/// One network output in world units: a position and a unit quaternion (w, x, y, z).
+pub(crate) type WorldPose = ([f64; 3], [f64; 4]);
+
 /// Network outputs in world units for `samples` (inference mode): positions and unit quaternions.
 pub(crate) fn predict_world(
     net: &Net,
@@ -882,7 +885,7 @@ pub(crate) fn predict_world(
     scale: f32,
     chunk: usize,
     native: bool,
-) -> Result<Vec<([f64; 3], [f64; 4])>, TrainError> {
+) -> Result<Vec<WorldPose>, TrainError> {
     let (w, h) = (net.spec().input_width, net.spec().input_height);
     let mut out = Vec::with_capacity(samples.len());
     let mut ws = native::Workspace::new();
