@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use axum::Json;
 use axum::body::Body;
 use axum::extract::rejection::QueryRejection;
-use axum::extract::{Extension, Path as UrlPath, Query, State};
+use axum::extract::{Path as UrlPath, Query, Request, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use bytes::Bytes;
@@ -29,12 +29,15 @@ use squeezepose_store::images::{Image, ImageFilter, NewImage, Source, Split};
 use squeezepose_store::keys::Role;
 use squeezepose_store::scenes::SceneFormat;
 use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use crate::auth::Principal;
 use crate::error::{ApiError, ErrorBody, ErrorCode};
-use crate::http::{AppState, read_body};
+use crate::extract::{Binary, read_body};
 use crate::manage::Manager;
 use crate::multipart;
+use crate::state::AppState;
 
 fn invalid(message: impl Into<String>) -> ApiError {
     ApiError::new(ErrorCode::InvalidArgument, message)
@@ -704,6 +707,14 @@ impl Manager {
     }
 }
 
+/// The dataset, image and scene routes, each declared once with its documentation.
+pub(crate) fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::default()
+        .routes(routes!(import_dataset))
+        .routes(routes!(add_image, list_images))
+        .routes(routes!(put_scene))
+}
+
 /// Imports a dataset archive (tar, tar.gz or zip) into a split, all or nothing.
 #[utoipa::path(
     post,
@@ -714,7 +725,7 @@ impl Manager {
         ("format" = Option<String>, Query, description = "colmap, cambridge or 7scenes (default: detected)"),
         ("split" = Option<String>, Query, description = "train (default), val or test"),
     ),
-    request_body(description = "A tar, tar.gz or zip archive of the images and poses", content((Vec<u8> = "application/x-tar"), (Vec<u8> = "application/zip"))),
+    request_body(description = "A tar, tar.gz or zip archive of the images and poses", content((Binary = "application/x-tar"), (Binary = "application/zip"))),
     responses(
         (status = 201, description = "Imported", body = ImportSummary),
         (status = 400, description = "Bad archive, unsafe path, bad rows (file and line) or images", body = ErrorBody),
@@ -728,7 +739,7 @@ impl Manager {
 )]
 pub(crate) async fn import_dataset(
     State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    caller: Principal,
     UrlPath(env): UrlPath<String>,
     q: Result<Query<HashMap<String, String>>, QueryRejection>,
     headers: HeaderMap,
@@ -766,7 +777,7 @@ pub(crate) async fn import_dataset(
     path = "/v1/environments/{env}/images",
     tag = "data",
     params(("env" = String, Path, description = "Environment name")),
-    request_body(description = "multipart/form-data: image (file), pose (JSON), split, name, camera (JSON)", content((Vec<u8> = "multipart/form-data"))),
+    request_body(description = "multipart/form-data: image (file), pose (JSON), split, name, camera (JSON)", content((Binary = "multipart/form-data"))),
     responses(
         (status = 201, description = "Stored", body = ImageBody),
         (status = 400, description = "Bad form, pose or image", body = ErrorBody),
@@ -781,24 +792,14 @@ pub(crate) async fn import_dataset(
 )]
 pub(crate) async fn add_image(
     State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    caller: Principal,
     UrlPath(env): UrlPath<String>,
-    headers: HeaderMap,
-    body: Body,
+    request: Request,
 ) -> Result<Response, ApiError> {
-    let ct = headers
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("");
-    let boundary = multipart::boundary(ct)?;
-    let bytes = read_body(
-        &headers,
-        body,
-        state.max_body_bytes,
-        crate::manage::deadline(&state),
-    )
-    .await?;
-    let parts = multipart::parse(&bytes, &boundary)?;
+    let (head, body) = request.into_parts();
+    multipart::require_form(&head.headers)?;
+    let bytes = read_body(&head.headers, body, state.max_body_bytes, state.deadline()).await?;
+    let parts = multipart::parse(head, bytes).await?;
     let image = state
         .manager
         .add_image(&caller, &env, parts, state.max_pixels)
@@ -830,7 +831,7 @@ pub(crate) async fn add_image(
 )]
 pub(crate) async fn list_images(
     State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    caller: Principal,
     UrlPath(env): UrlPath<String>,
     q: Result<Query<HashMap<String, String>>, QueryRejection>,
 ) -> Result<Json<Vec<ImageBody>>, ApiError> {
@@ -845,7 +846,7 @@ pub(crate) async fn list_images(
     path = "/v1/environments/{env}/scene",
     tag = "data",
     params(("env" = String, Path, description = "Environment name")),
-    request_body(description = "GLB file or zip archive", content((Vec<u8> = "model/gltf-binary"), (Vec<u8> = "application/zip"))),
+    request_body(description = "GLB file or zip archive", content((Binary = "model/gltf-binary"), (Binary = "application/zip"))),
     responses(
         (status = 201, description = "Stored; it is now the environment's scene", body = SceneBody),
         (status = 400, description = "The mesh does not load, or the zip is unsafe", body = ErrorBody),
@@ -859,7 +860,7 @@ pub(crate) async fn list_images(
 )]
 pub(crate) async fn put_scene(
     State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    caller: Principal,
     UrlPath(env): UrlPath<String>,
     headers: HeaderMap,
     body: Body,

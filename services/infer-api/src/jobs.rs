@@ -8,12 +8,12 @@
 //! whether it was promoted. Cancelling that job cancels the steps still running or queued.
 
 use std::collections::HashMap;
+use std::sync::Arc;
 
 use axum::Json;
-use axum::body::Body;
 use axum::extract::rejection::QueryRejection;
-use axum::extract::{Extension, Path, Query, State};
-use axum::http::{HeaderMap, StatusCode};
+use axum::extract::{Path, Query, State};
+use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -21,12 +21,15 @@ use squeezepose_jobs::{EvaluateParams, RenderParams, RetrainParams, TrainParams}
 use squeezepose_store::jobs::{Job, JobFilter, JobKind, JobStatus, NewJob};
 use squeezepose_store::keys::Role;
 use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use crate::auth::Principal;
 use crate::data::query;
 use crate::error::{ApiError, ErrorBody, ErrorCode};
-use crate::http::AppState;
-use crate::manage::{Manager, deadline, json_body};
+use crate::extract::JsonBody;
+use crate::manage::Manager;
+use crate::state::AppState;
 
 fn invalid(message: impl Into<String>) -> ApiError {
     ApiError::new(ErrorCode::InvalidArgument, message)
@@ -355,6 +358,15 @@ impl Manager {
     }
 }
 
+/// The job routes, each declared once with its documentation.
+pub(crate) fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::default()
+        .routes(routes!(start_job))
+        .routes(routes!(list_jobs))
+        .routes(routes!(get_job))
+        .routes(routes!(cancel_job))
+}
+
 /// Starts a render, train, evaluate or retrain job.
 #[utoipa::path(
     post,
@@ -375,14 +387,12 @@ impl Manager {
     security(("bearer" = []))
 )]
 pub(crate) async fn start_job(
-    State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    State(manager): State<Arc<Manager>>,
+    caller: Principal,
     Path(env): Path<String>,
-    headers: HeaderMap,
-    body: Body,
+    JsonBody(new): JsonBody<NewJobBody>,
 ) -> Result<Response, ApiError> {
-    let new: NewJobBody = json_body(&headers, body, deadline(&state)).await?;
-    let (job, created) = state.manager.start_job(&caller, &env, new).await?;
+    let (job, created) = manager.start_job(&caller, &env, new).await?;
     let status = if created {
         StatusCode::CREATED
     } else {
@@ -407,11 +417,11 @@ pub(crate) async fn start_job(
     security(("bearer" = []))
 )]
 pub(crate) async fn get_job(
-    State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    State(manager): State<Arc<Manager>>,
+    caller: Principal,
     Path(id): Path<String>,
 ) -> Result<Json<JobBody>, ApiError> {
-    Ok(Json(state.manager.get_job(&caller, &id).await?))
+    Ok(Json(manager.get_job(&caller, &id).await?))
 }
 
 /// Cancels a job: a queued one at once, a running one at its worker's next heartbeat; a
@@ -431,11 +441,11 @@ pub(crate) async fn get_job(
     security(("bearer" = []))
 )]
 pub(crate) async fn cancel_job(
-    State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    State(manager): State<Arc<Manager>>,
+    caller: Principal,
     Path(id): Path<String>,
 ) -> Result<Json<JobBody>, ApiError> {
-    Ok(Json(state.manager.cancel_job(&caller, &id).await?))
+    Ok(Json(manager.cancel_job(&caller, &id).await?))
 }
 
 /// Jobs, newest first.
@@ -460,10 +470,10 @@ pub(crate) async fn cancel_job(
     security(("bearer" = []))
 )]
 pub(crate) async fn list_jobs(
-    State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    State(manager): State<Arc<Manager>>,
+    caller: Principal,
     q: Result<Query<HashMap<String, String>>, QueryRejection>,
 ) -> Result<Json<Vec<JobBody>>, ApiError> {
     let q = query(q)?;
-    Ok(Json(state.manager.list_jobs(&caller, &q).await?))
+    Ok(Json(manager.list_jobs(&caller, &q).await?))
 }

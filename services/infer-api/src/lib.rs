@@ -3,9 +3,13 @@
 //! - HTTP on axum ([`http::router`]): `POST /v1/environments/{env}/localize` (body `image/jpeg`
 //!   or `image/png`, `Authorization: Bearer <key>`), `/healthz`, `/readyz`, Prometheus `/metrics`,
 //!   OpenAPI 3 at `/openapi.json` and a self-contained docs page at `/docs`.
-//! - Operator endpoints: environments and model versions ([`manage`]); dataset archives, posed
-//!   images and the scene mesh ([`data`]); render, train, evaluate and retrain jobs ([`jobs`], run by
-//!   `services/render-worker` and `services/trainer-worker`).
+//! - Operator endpoints: environments ([`manage`]) and model versions ([`models`]); dataset
+//!   archives, posed images and the scene mesh ([`data`]); render, train, evaluate and retrain jobs
+//!   ([`jobs`], run by `services/render-worker` and `services/trainer-worker`); localization
+//!   ([`localize`]) and operations ([`ops`]). Each feature module declares its routes once, with
+//!   their documentation, in one `OpenApiRouter`; [`openapi::routes`] merges them and
+//!   [`http::router`] adds the layers. Handlers share [`state::AppState`] (and its `FromRef`
+//!   parts) and the extractors of [`extract`]; none imports the router.
 //! - gRPC on tonic ([`grpc::GrpcLocalizer`]): `squeezepose.v1.Localizer` (`Localize`,
 //!   `LocalizeStream`), `grpc.health.v1.Health` and reflection.
 //! - Both are thin adapters over one trait, [`service::PoseService`], implemented by
@@ -23,15 +27,20 @@ pub mod auth;
 pub mod config;
 pub mod data;
 pub mod error;
+pub mod extract;
 pub mod grpc;
 pub mod http;
 pub mod jobs;
+pub mod localize;
 pub mod manage;
 pub mod metrics;
+pub mod models;
 pub mod multipart;
 pub mod openapi;
+pub mod ops;
 pub mod registry;
 pub mod service;
+pub mod state;
 
 use std::future::Future;
 use std::sync::Arc;
@@ -131,7 +140,7 @@ impl App {
 
     /// The HTTP router of this service.
     pub fn router(&self) -> axum::Router {
-        http::router(http::AppState {
+        http::router(state::AppState {
             service: self.service.clone(),
             manager: self.manager.clone(),
             metrics: self.metrics.clone(),
@@ -140,6 +149,7 @@ impl App {
             max_upload_bytes: self.config.max_upload_bytes,
             upload_timeout: self.config.upload_timeout,
             max_pixels: self.config.max_pixels,
+            openapi_json: openapi::spec_json().into(),
         })
     }
 

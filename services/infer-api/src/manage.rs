@@ -6,9 +6,8 @@
 use std::sync::Arc;
 
 use axum::Json;
-use axum::body::Body;
-use axum::extract::{Extension, Path, State};
-use axum::http::{HeaderMap, StatusCode, header};
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use bytes::Bytes;
 use serde::{Deserialize, Serialize};
@@ -19,15 +18,15 @@ use squeezepose_store::blobs::BlobStore;
 use squeezepose_store::environments::{Environment, EnvironmentFields};
 use squeezepose_store::keys::Role;
 use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use crate::auth::{Authenticator, Principal};
 use crate::error::{ApiError, ErrorBody, ErrorCode};
-use crate::http::AppState;
+use crate::extract::JsonBody;
 use crate::registry::{ModelRegistry, announce_activation};
 use crate::service::{GeodeticBody, ModelSummary};
-
-/// Largest JSON request body, bytes.
-pub const MAX_JSON_BYTES: usize = 1024 * 1024;
+use crate::state::AppState;
 
 /// An environment as the API shows it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -360,45 +359,15 @@ impl Manager {
     }
 }
 
-/// Parses a JSON request body (`Content-Type: application/json`, at most [`MAX_JSON_BYTES`]) with
-/// a 4xx JSON error for every way it can be wrong.
-pub(crate) async fn json_body<T: serde::de::DeserializeOwned>(
-    headers: &HeaderMap,
-    body: Body,
-    deadline: tokio::time::Instant,
-) -> Result<T, ApiError> {
-    let ct = headers
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("");
-    let essence = ct.split(';').next().unwrap_or("").trim();
-    if !essence.eq_ignore_ascii_case("application/json") {
-        return Err(ApiError::new(
-            ErrorCode::UnsupportedMediaType,
-            format!("send Content-Type: application/json (got {ct:?})"),
-        ));
-    }
-    let bytes = crate::http::read_body(headers, body, MAX_JSON_BYTES, deadline).await?;
-    serde_json::from_slice(&bytes).map_err(|e| {
-        ApiError::new(
-            ErrorCode::InvalidArgument,
-            format!("invalid JSON body: {e}"),
-        )
-    })
-}
-
-/// A model version from the path.
-pub(crate) fn parse_version(version: &str) -> Result<i64, ApiError> {
-    version.parse().map_err(|_| {
-        ApiError::new(
-            ErrorCode::InvalidArgument,
-            format!("model version {version:?} is not a number"),
-        )
-    })
-}
-
-pub(crate) fn deadline(state: &AppState) -> tokio::time::Instant {
-    tokio::time::Instant::now() + state.request_timeout
+/// The environment routes, each declared once with its documentation.
+pub(crate) fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::default()
+        .routes(routes!(create_environment, list_environments))
+        .routes(routes!(
+            get_environment,
+            update_environment,
+            delete_environment
+        ))
 }
 
 /// Registers an environment (unscoped operators).
@@ -418,13 +387,11 @@ pub(crate) fn deadline(state: &AppState) -> tokio::time::Instant {
     security(("bearer" = []))
 )]
 pub(crate) async fn create_environment(
-    State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
-    headers: HeaderMap,
-    body: Body,
+    State(manager): State<Arc<Manager>>,
+    caller: Principal,
+    JsonBody(new): JsonBody<NewEnvironment>,
 ) -> Result<Response, ApiError> {
-    let new: NewEnvironment = json_body(&headers, body, deadline(&state)).await?;
-    let env = state.manager.create_environment(&caller, new).await?;
+    let env = manager.create_environment(&caller, new).await?;
     Ok((StatusCode::CREATED, Json(env)).into_response())
 }
 
@@ -440,10 +407,10 @@ pub(crate) async fn create_environment(
     security(("bearer" = []))
 )]
 pub(crate) async fn list_environments(
-    State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    State(manager): State<Arc<Manager>>,
+    caller: Principal,
 ) -> Result<Json<Vec<EnvironmentBody>>, ApiError> {
-    Ok(Json(state.manager.list_environments(&caller).await?))
+    Ok(Json(manager.list_environments(&caller).await?))
 }
 
 /// One environment.
@@ -461,11 +428,11 @@ pub(crate) async fn list_environments(
     security(("bearer" = []))
 )]
 pub(crate) async fn get_environment(
-    State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    State(manager): State<Arc<Manager>>,
+    caller: Principal,
     Path(env): Path<String>,
 ) -> Result<Json<EnvironmentBody>, ApiError> {
-    Ok(Json(state.manager.get_environment(&caller, &env).await?))
+    Ok(Json(manager.get_environment(&caller, &env).await?))
 }
 
 /// Changes an environment's description, camera, geodetic origin or extent.
@@ -486,18 +453,13 @@ pub(crate) async fn get_environment(
     security(("bearer" = []))
 )]
 pub(crate) async fn update_environment(
-    State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    State(manager): State<Arc<Manager>>,
+    caller: Principal,
     Path(env): Path<String>,
-    headers: HeaderMap,
-    body: Body,
+    JsonBody(patch): JsonBody<EnvironmentPatch>,
 ) -> Result<Json<EnvironmentBody>, ApiError> {
-    let patch: EnvironmentPatch = json_body(&headers, body, deadline(&state)).await?;
     Ok(Json(
-        state
-            .manager
-            .update_environment(&caller, &env, patch)
-            .await?,
+        manager.update_environment(&caller, &env, patch).await?,
     ))
 }
 
@@ -516,73 +478,10 @@ pub(crate) async fn update_environment(
     security(("bearer" = []))
 )]
 pub(crate) async fn delete_environment(
-    State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    State(manager): State<Arc<Manager>>,
+    caller: Principal,
     Path(env): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    state.manager.delete_environment(&caller, &env).await?;
+    manager.delete_environment(&caller, &env).await?;
     Ok(StatusCode::NO_CONTENT)
-}
-
-/// One model version with its metrics.
-#[utoipa::path(
-    get,
-    path = "/v1/environments/{env}/models/{version}",
-    tag = "models",
-    params(
-        ("env" = String, Path, description = "Environment name"),
-        ("version" = i64, Path, description = "Model version"),
-    ),
-    responses(
-        (status = 200, description = "The version", body = ModelSummary),
-        (status = 400, description = "Version is not a number", body = ErrorBody),
-        (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown environment or version", body = ErrorBody),
-    ),
-    security(("bearer" = []))
-)]
-pub(crate) async fn get_model(
-    State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
-    Path((env, version)): Path<(String, String)>,
-) -> Result<Json<ModelSummary>, ApiError> {
-    let version = parse_version(&version)?;
-    Ok(Json(state.manager.get_model(&caller, &env, version).await?))
-}
-
-/// Downloads the ONNX file of a model version (what `squeezepose predict --model` reads).
-#[utoipa::path(
-    get,
-    path = "/v1/environments/{env}/models/{version}/onnx",
-    tag = "models",
-    params(
-        ("env" = String, Path, description = "Environment name"),
-        ("version" = i64, Path, description = "Model version"),
-    ),
-    responses(
-        (status = 200, description = "The ONNX file", content_type = "application/octet-stream", body = Vec<u8>),
-        (status = 400, description = "Version is not a number", body = ErrorBody),
-        (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown environment or version", body = ErrorBody),
-    ),
-    security(("bearer" = []))
-)]
-pub(crate) async fn model_onnx(
-    State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
-    Path((env, version)): Path<(String, String)>,
-) -> Result<Response, ApiError> {
-    let version = parse_version(&version)?;
-    let bytes = state.manager.model_onnx(&caller, &env, version).await?;
-    let disposition = format!("attachment; filename=\"{env}-v{version}.onnx\"");
-    Ok((
-        [
-            (header::CONTENT_TYPE, "application/octet-stream".to_owned()),
-            (header::CONTENT_DISPOSITION, disposition),
-        ],
-        bytes,
-    )
-        .into_response())
 }

@@ -1,7 +1,11 @@
-//! A small `multipart/form-data` reader (RFC 7578) over a body already read under the size limit:
-//! enough for the API's uploads (named fields, optional file names), with a 4xx error for every
-//! malformed input.
+//! `multipart/form-data` (RFC 7578) for the API's uploads, read with axum's own [`Multipart`]
+//! (multer) from a body already read under the request's size limit and deadline, with a 4xx
+//! error for every malformed input; and [`build`], the form a client sends.
 
+use axum::body::Body;
+use axum::extract::{FromRequest, Multipart, Request};
+use axum::http::request::Parts;
+use axum::http::{HeaderMap, header};
 use bytes::Bytes;
 
 use crate::error::{ApiError, ErrorCode};
@@ -23,92 +27,64 @@ fn bad(message: impl Into<String>) -> ApiError {
     ApiError::new(ErrorCode::InvalidArgument, message)
 }
 
-/// The boundary of a `multipart/form-data` content type, or 415 when it is another type.
-pub fn boundary(content_type: &str) -> Result<String, ApiError> {
-    let mut params = content_type.split(';');
-    let essence = params.next().unwrap_or("").trim();
-    if !essence.eq_ignore_ascii_case("multipart/form-data") {
-        return Err(ApiError::new(
-            ErrorCode::UnsupportedMediaType,
-            format!("send Content-Type: multipart/form-data (got {content_type:?})"),
-        ));
-    }
-    for p in params {
-        if let Some((k, v)) = p.split_once('=')
-            && k.trim().eq_ignore_ascii_case("boundary")
-        {
-            let v = v.trim().trim_matches('"');
-            if !v.is_empty() && v.len() <= 200 {
-                return Ok(v.to_owned());
-            }
-        }
-    }
-    Err(bad("multipart/form-data without a boundary parameter"))
+/// Whether the request's media type is `multipart/form-data` (whatever its parameters).
+pub fn is_form(headers: &HeaderMap) -> bool {
+    headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.split(';').next())
+        .is_some_and(|essence| essence.trim().eq_ignore_ascii_case("multipart/form-data"))
 }
 
-fn find(haystack: &[u8], needle: &[u8], from: usize) -> Option<usize> {
-    if needle.is_empty() || haystack.len() < needle.len() {
-        return None;
+/// 415 unless the request is `multipart/form-data`.
+pub fn require_form(headers: &HeaderMap) -> Result<(), ApiError> {
+    if is_form(headers) {
+        return Ok(());
     }
-    (from..=haystack.len() - needle.len()).find(|&i| &haystack[i..i + needle.len()] == needle)
+    let ct = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    Err(ApiError::new(
+        ErrorCode::UnsupportedMediaType,
+        format!("send Content-Type: multipart/form-data (got {ct:?})"),
+    ))
 }
 
-/// A quoted or bare parameter of a `Content-Disposition` value.
-fn disposition_param(value: &str, key: &str) -> Option<String> {
-    for p in value.split(';').skip(1) {
-        let (k, v) = p.split_once('=')?;
-        if k.trim().eq_ignore_ascii_case(key) {
-            return Some(v.trim().trim_matches('"').to_owned());
-        }
-    }
-    None
-}
-
-/// Splits `body` into its parts.
-pub fn parse(body: &Bytes, boundary: &str) -> Result<Vec<Part>, ApiError> {
-    let delimiter = format!("--{boundary}");
-    let d = delimiter.as_bytes();
-    let mut pos = find(body, d, 0).ok_or_else(|| bad("multipart body without its boundary"))?;
+/// Splits a form into its parts. `head` is the request's head: its `Content-Type` carries the
+/// boundary, and its extensions carry the router's lifted default body limit (the body was read
+/// under the API's own limit already).
+pub async fn parse(head: Parts, body: Bytes) -> Result<Vec<Part>, ApiError> {
+    let request = Request::from_parts(head, Body::from(body));
+    let mut form = Multipart::from_request(request, &())
+        .await
+        .map_err(|e| bad(format!("not a multipart/form-data body: {}", e.body_text())))?;
     let mut parts = Vec::new();
-    loop {
-        pos += d.len();
-        if body[pos..].starts_with(b"--") {
-            return Ok(parts);
-        }
-        if !body[pos..].starts_with(b"\r\n") {
-            return Err(bad("malformed multipart body (no CRLF after a boundary)"));
-        }
-        pos += 2;
-        let head_end = find(body, b"\r\n\r\n", pos)
-            .ok_or_else(|| bad("malformed multipart body (part headers never end)"))?;
-        let head = std::str::from_utf8(&body[pos..head_end])
-            .map_err(|_| bad("multipart part headers are not UTF-8"))?;
-        let mut name = None;
-        let mut filename = None;
-        let mut content_type = None;
-        for line in head.split("\r\n") {
-            let Some((k, v)) = line.split_once(':') else {
-                continue;
-            };
-            if k.trim().eq_ignore_ascii_case("content-disposition") {
-                name = disposition_param(v, "name");
-                filename = disposition_param(v, "filename");
-            } else if k.trim().eq_ignore_ascii_case("content-type") {
-                content_type = Some(v.trim().to_owned());
-            }
-        }
-        let data_start = head_end + 4;
-        let closing = format!("\r\n{delimiter}");
-        let data_end = find(body, closing.as_bytes(), data_start)
-            .ok_or_else(|| bad("malformed multipart body (a part never ends)"))?;
+    while let Some(field) = form
+        .next_field()
+        .await
+        .map_err(|e| bad(format!("malformed multipart body: {}", e.body_text())))?
+    {
+        let name = field
+            .name()
+            .map(str::to_owned)
+            .ok_or_else(|| bad("a multipart part has no name"))?;
+        let filename = field.file_name().map(str::to_owned);
+        let content_type = field.content_type().map(str::to_owned);
+        let data = field.bytes().await.map_err(|e| {
+            bad(format!(
+                "malformed multipart body (part {name:?}): {}",
+                e.body_text()
+            ))
+        })?;
         parts.push(Part {
-            name: name.ok_or_else(|| bad("a multipart part has no name"))?,
+            name,
             filename,
             content_type,
-            data: body.slice(data_start..data_end),
+            data,
         });
-        pos = data_end + 2;
     }
+    Ok(parts)
 }
 
 /// Builds a `multipart/form-data` body (for clients and tests): `(name, filename, bytes)`.
@@ -135,8 +111,21 @@ pub fn build(boundary: &str, parts: &[(&str, Option<&str>, &[u8])]) -> Vec<u8> {
 mod tests {
     use super::*;
 
-    #[test]
-    fn a_built_form_parses_back() {
+    fn head(content_type: &str) -> Parts {
+        let (parts, ()) = Request::builder()
+            .header(header::CONTENT_TYPE, content_type)
+            .body(())
+            .unwrap()
+            .into_parts();
+        parts
+    }
+
+    async fn parse_form(content_type: &str, body: &[u8]) -> Result<Vec<Part>, ApiError> {
+        parse(head(content_type), Bytes::copy_from_slice(body)).await
+    }
+
+    #[tokio::test]
+    async fn a_built_form_parses_back() {
         let body = build(
             "xyz",
             &[
@@ -144,7 +133,9 @@ mod tests {
                 ("image", Some("a.jpg"), b"\xff\xd8\r\n--xy\r\nbytes"),
             ],
         );
-        let parts = parse(&Bytes::from(body), "xyz").unwrap();
+        let parts = parse_form("multipart/form-data; boundary=xyz", &body)
+            .await
+            .unwrap();
         assert_eq!(parts.len(), 2);
         assert_eq!(parts[0].name, "pose");
         assert_eq!(&parts[0].data[..], br#"{"a":1}"#);
@@ -152,19 +143,39 @@ mod tests {
         assert_eq!(&parts[1].data[..], b"\xff\xd8\r\n--xy\r\nbytes");
     }
 
-    #[test]
-    fn malformed_forms_are_client_errors() {
-        for body in [&b""[..], b"--xyz", b"--xyz\r\nno end", b"garbage"] {
-            let e = parse(&Bytes::copy_from_slice(body), "xyz").unwrap_err();
+    #[tokio::test]
+    async fn a_semicolon_inside_a_quoted_file_name_is_part_of_the_name() {
+        let body = build("xyz", &[("image", Some("a;b=c.jpg"), b"bytes")]);
+        let parts = parse_form("multipart/form-data; boundary=\"xyz\"", &body)
+            .await
+            .unwrap();
+        assert_eq!(parts[0].name, "image");
+        assert_eq!(parts[0].filename.as_deref(), Some("a;b=c.jpg"));
+        assert_eq!(&parts[0].data[..], b"bytes");
+    }
+
+    #[tokio::test]
+    async fn malformed_forms_are_client_errors() {
+        for body in [&b"--xyz"[..], b"--xyz\r\nno end", b"garbage"] {
+            let e = parse_form("multipart/form-data; boundary=xyz", body)
+                .await
+                .unwrap_err();
             assert_eq!(e.code, ErrorCode::InvalidArgument, "{body:?}");
         }
+        let e = parse_form("multipart/form-data", b"--xyz--\r\n")
+            .await
+            .unwrap_err();
+        assert_eq!(e.code, ErrorCode::InvalidArgument);
+        let mut headers = HeaderMap::new();
+        headers.insert(header::CONTENT_TYPE, "application/json".parse().unwrap());
         assert_eq!(
-            boundary("application/json").unwrap_err().code,
+            require_form(&headers).unwrap_err().code,
             ErrorCode::UnsupportedMediaType
         );
-        assert_eq!(
-            boundary("multipart/form-data; boundary=\"ab\"").unwrap(),
-            "ab"
+        headers.insert(
+            header::CONTENT_TYPE,
+            "Multipart/Form-Data; boundary=ab".parse().unwrap(),
         );
+        assert!(require_form(&headers).is_ok());
     }
 }

@@ -32,6 +32,35 @@ fn the_committed_openapi_document_is_up_to_date() {
     );
     assert!(localize["responses"]["409"].is_object());
     assert!(doc["components"]["securitySchemes"]["bearer"].is_object());
+    // Byte bodies are binary strings (files to generated clients), not arrays of integers.
+    let binary = |schema: &serde_json::Value| {
+        let schema = match schema["$ref"].as_str() {
+            Some(r) => &doc["components"]["schemas"][r.trim_start_matches("#/components/schemas/")],
+            None => schema,
+        };
+        schema["type"] == "string" && schema["format"] == "binary"
+    };
+    for (path, method, media) in [
+        ("/v1/environments/{env}/localize", "post", "image/jpeg"),
+        (
+            "/v1/environments/{env}/localize",
+            "post",
+            "multipart/form-data",
+        ),
+        ("/v1/environments/{env}/datasets", "post", "application/zip"),
+        (
+            "/v1/environments/{env}/images",
+            "post",
+            "multipart/form-data",
+        ),
+        ("/v1/environments/{env}/scene", "put", "model/gltf-binary"),
+    ] {
+        let schema = &doc["paths"][path][method]["requestBody"]["content"][media]["schema"];
+        assert!(binary(schema), "{method} {path} {media}: {schema}");
+    }
+    let onnx = &doc["paths"]["/v1/environments/{env}/models/{version}/onnx"]["get"]["responses"]["200"]
+        ["content"]["application/octet-stream"]["schema"];
+    assert!(binary(onnx), "{onnx}");
 }
 
 #[tokio::test]
