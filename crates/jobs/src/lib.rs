@@ -8,16 +8,11 @@
 //! - `render` ([`RenderParams`], [`SamplerKind`]) — the render worker.
 //! - `train` ([`TrainParams`], [`TrainMode`]), `evaluate` ([`EvaluateParams`]) and `retrain`
 //!   ([`RetrainParams`], enqueued as the pipeline [`retrain_chain`]) — the trainer worker.
-//! - [`MODELS_CHANNEL`]: the PostgreSQL channel on which model activations are announced.
 
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use squeezepose_model::ModelSpec;
 use squeezepose_store::jobs::{JobKind, NewJob};
-
-/// The PostgreSQL channel on which model activations are announced (the payload is the
-/// environment's name); every API replica's model registry listens on it.
-pub const MODELS_CHANNEL: &str = "squeezepose_models";
 
 /// How render poses are drawn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]

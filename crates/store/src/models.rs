@@ -5,7 +5,7 @@ use serde_json::Value;
 use sqlx::Row;
 use sqlx::any::AnyRow;
 
-use crate::db::Store;
+use crate::db::{Backend, Store};
 use crate::error::{Error, Result};
 use crate::images::text_enum;
 use crate::util::{is_unique_violation, json};
@@ -62,6 +62,11 @@ fn from_row(row: &AnyRow) -> Result<Model> {
         activated_at: row.try_get("activated_at")?,
     })
 }
+
+/// The PostgreSQL `NOTIFY` channel of model changes; the payload is the environment's name.
+/// [`Models::activate`] announces on it (and [`Models::announce`] for other changes); every API
+/// replica's model registry listens on it. SQLite replicas poll.
+pub const MODELS_CHANNEL: &str = "squeezepose_models";
 
 /// The models repository; get it with [`Store::models`].
 #[derive(Debug, Clone, Copy)]
@@ -187,7 +192,10 @@ impl Models<'_> {
     }
 
     /// Makes `version` the active one (promote or roll back); the previous active version is
-    /// retired in the same transaction.
+    /// retired in the same transaction. On PostgreSQL the activation is announced on
+    /// [`MODELS_CHANNEL`] by that transaction (delivered when it commits, never for a rollback),
+    /// so whoever activates (the API, a worker, `squeezepose serve --publish`) reaches every
+    /// replica.
     pub async fn activate(&self, environment_id: i64, version: i64) -> Result<Model> {
         let now = self.store.now_ms();
         let mut tx = self.store.pool().begin().await?;
@@ -216,8 +224,28 @@ impl Models<'_> {
             });
         };
         let model = from_row(&row)?;
+        if self.store.backend() == Backend::Postgres {
+            sqlx::query("SELECT pg_notify($1, name) FROM environments WHERE id = $2")
+                .bind(MODELS_CHANNEL)
+                .bind(environment_id)
+                .execute(&mut *tx)
+                .await?;
+        }
         tx.commit().await?;
         Ok(model)
+    }
+
+    /// Tells every replica listening on PostgreSQL that `environment`'s models changed in another
+    /// way than [`Models::activate`] (which announces itself); a no-op on SQLite.
+    pub async fn announce(&self, environment: &str) -> Result<()> {
+        if self.store.backend() == Backend::Postgres {
+            sqlx::query("SELECT pg_notify($1, $2)")
+                .bind(MODELS_CHANNEL)
+                .bind(environment)
+                .execute(self.store.pool())
+                .await?;
+        }
+        Ok(())
     }
 
     /// Replaces a version's metrics (after evaluation).

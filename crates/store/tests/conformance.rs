@@ -25,6 +25,7 @@ both_backends! {
     migrations_run_once_even_when_many_processes_start_together => migrations_run_once_even_when_many_processes_start_together_sqlite, migrations_run_once_even_when_many_processes_start_together_postgres;
     environments_are_created_found_updated_and_deleted => environments_are_created_found_updated_and_deleted_sqlite, environments_are_created_found_updated_and_deleted_postgres;
     images_scenes_and_models_round_trip => images_scenes_and_models_round_trip_sqlite, images_scenes_and_models_round_trip_postgres;
+    an_activation_is_announced_by_the_store_once_it_commits => an_activation_is_announced_sqlite, an_activation_is_announced_postgres;
     api_keys_verify_only_their_own_unrevoked_secret => api_keys_verify_only_their_own_unrevoked_secret_sqlite, api_keys_verify_only_their_own_unrevoked_secret_postgres;
     audit_log_appends_and_pages_newest_first => audit_log_appends_and_pages_newest_first_sqlite, audit_log_appends_and_pages_newest_first_postgres;
     the_same_idempotency_key_gives_the_same_job => the_same_idempotency_key_gives_the_same_job_sqlite, the_same_idempotency_key_gives_the_same_job_postgres;
@@ -44,6 +45,52 @@ both_backends! {
     a_database_down_at_start_is_retried_until_it_comes_up => a_database_down_at_start_is_retried_until_it_comes_up_sqlite, a_database_down_at_start_is_retried_until_it_comes_up_postgres;
     an_enqueue_wakes_an_idle_worker => an_enqueue_wakes_an_idle_worker_sqlite, an_enqueue_wakes_an_idle_worker_postgres;
     a_database_outage_mid_run_loses_no_job => a_database_outage_mid_run_loses_no_job_sqlite, a_database_outage_mid_run_loses_no_job_postgres;
+}
+
+async fn an_activation_is_announced_by_the_store_once_it_commits(db: &TestDb) {
+    let store = db.store().await;
+    let env = store
+        .environments()
+        .create("hall", EnvironmentFields::default())
+        .await
+        .unwrap();
+    let v1 = store
+        .models()
+        .create_for_job(env.id, "sha256/aa", &json!({}), None)
+        .await
+        .unwrap();
+    if db.kind == Kind::Sqlite {
+        // Nothing to announce to (SQLite replicas poll); activation works the same.
+        store.models().activate(env.id, v1.version).await.unwrap();
+        store.models().announce("hall").await.unwrap();
+        return;
+    }
+    let mut listener = sqlx::postgres::PgListener::connect(&db.url).await.unwrap();
+    listener
+        .listen(squeezepose_store::models::MODELS_CHANNEL)
+        .await
+        .unwrap();
+    // A refused activation (no such version) rolls back and announces nothing; the good one
+    // announces the environment's name.
+    assert!(store.models().activate(env.id, 99).await.is_err());
+    store.models().activate(env.id, v1.version).await.unwrap();
+    let n = tokio::time::timeout(Duration::from_secs(10), listener.recv())
+        .await
+        .expect("the activation is announced")
+        .unwrap();
+    assert_eq!(n.payload(), "hall");
+    store.models().announce("hall").await.unwrap();
+    let n = tokio::time::timeout(Duration::from_secs(10), listener.recv())
+        .await
+        .expect("the announcement arrives")
+        .unwrap();
+    assert_eq!(n.payload(), "hall");
+    assert!(
+        tokio::time::timeout(Duration::from_millis(300), listener.recv())
+            .await
+            .is_err(),
+        "one notification per change"
+    );
 }
 
 fn clocked(store: &Store) -> (Store, ManualClock) {

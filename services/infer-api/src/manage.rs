@@ -1,7 +1,7 @@
 //! Operator endpoints (DESIGN §8): environments (create, list, get, patch, delete) and model
 //! versions (get one, download its ONNX file). Every mutation is checked against the key's role
 //! and environment scope, written to the audit log, and reaches the model registry (this replica
-//! at once, the others through [`crate::registry::announce_activation`] or polling).
+//! at once, the others through the store's `NOTIFY` (`Models::announce`) or polling).
 
 use std::sync::Arc;
 
@@ -24,7 +24,7 @@ use utoipa_axum::routes;
 use crate::auth::{Authenticator, Principal};
 use crate::error::{ApiError, ErrorBody, ErrorCode};
 use crate::extract::JsonBody;
-use crate::registry::{ModelRegistry, announce_activation};
+use crate::registry::ModelRegistry;
 use crate::service::{GeodeticBody, ModelSummary};
 use crate::state::AppState;
 
@@ -315,7 +315,9 @@ impl Manager {
             Err(e) if e.code == ErrorCode::NotFound => {}
             Err(e) => tracing::warn!(environment = name, error = %e, "registry refresh failed"),
         }
-        announce_activation(&self.store, name).await;
+        if let Err(e) = self.store.models().announce(name).await {
+            tracing::warn!(environment = name, error = %e, "could not announce the change; replicas will poll");
+        }
     }
 
     async fn model_row(

@@ -4,8 +4,9 @@
 //! Each environment's entry is an `Arc` swapped under a short write lock (never held across an
 //! `.await`): a request clones the `Arc` of the model it starts with and finishes on it, so an
 //! activation never fails or mixes requests in flight. Activations made through this process call
-//! [`ModelRegistry::refresh`] directly; on PostgreSQL they are announced with `NOTIFY` on
-//! [`MODELS_CHANNEL`] ([`announce_activation`]) and every replica's [`ModelRegistry::listen`]
+//! [`ModelRegistry::refresh`] directly; on PostgreSQL the store announces every activation with
+//! `NOTIFY` on [`MODELS_CHANNEL`] (`Models::activate`, whoever calls it) and every replica's
+//! [`ModelRegistry::listen`]
 //! refreshes at once; [`ModelRegistry::poll`] (every [`crate::Config::model_poll_interval`]) finds
 //! everything else (SQLite replicas, activations made without an announcement, lost
 //! notifications).
@@ -14,34 +15,16 @@ use std::collections::HashMap;
 use std::sync::{Arc, RwLock};
 
 use squeezepose_geom::{EnuFrame, Geodetic};
-use squeezepose_jobs::MODELS_CHANNEL;
 use squeezepose_model::{EngineOptions, PoseModel};
 use squeezepose_store::blobs::BlobStore;
 use squeezepose_store::environments::Environment;
+use squeezepose_store::models::MODELS_CHANNEL;
 use squeezepose_store::models::Model;
 use squeezepose_store::{Backend, Store};
 use tokio_util::sync::CancellationToken;
 
 use crate::error::{ApiError, ErrorCode};
 use crate::metrics::Metrics;
-
-/// Tells every replica listening on PostgreSQL that `environment`'s active model changed (a no-op
-/// on SQLite, whose replicas poll). Call it after [`squeezepose_store::models::Models::activate`]
-/// wherever that runs (this API, a worker promoting a model). A lost notification only delays
-/// the swap until the next poll.
-pub async fn announce_activation(store: &Store, environment: &str) {
-    if store.backend() != Backend::Postgres {
-        return;
-    }
-    let r = sqlx::query("SELECT pg_notify($1, $2)")
-        .bind(MODELS_CHANNEL)
-        .bind(environment)
-        .execute(store.pool())
-        .await;
-    if let Err(e) = r {
-        tracing::warn!(error = %e, environment, "could not announce the activation; replicas will poll");
-    }
-}
 
 /// What the service needs of an environment.
 #[derive(Debug, Clone)]

@@ -423,8 +423,8 @@ impl PoseService for InferService {
                 )
                 .await?;
             tracing::info!(environment = %env.name, version, actor = %caller.prefix, "model activated");
+            // The store announced the activation to the other replicas.
             self.registry.refresh(&env.name).await?;
-            crate::registry::announce_activation(&self.store, &env.name).await;
             Ok(model.into())
         })
     }

@@ -25,7 +25,7 @@ use std::sync::Arc;
 
 use serde_json::{Value, json};
 use squeezepose_geom::{ErrorSummary, Pose, PoseError};
-use squeezepose_jobs::{EvaluateParams, MODELS_CHANNEL, TrainMode, TrainParams};
+use squeezepose_jobs::{EvaluateParams, TrainMode, TrainParams};
 use squeezepose_model::{EngineOptions, ModelSpec, PoseModel, Preprocessor, ResizePolicy};
 use squeezepose_store::Store;
 use squeezepose_store::blobs::BlobStore;
@@ -408,12 +408,12 @@ impl TrainerWorker {
             .map_err(retryable)?
             .map(|m| m.version);
         if better && previous != Some(version) {
+            // The store announces the activation to the API replicas.
             self.store
                 .models()
                 .activate(env_id, version)
                 .await
                 .map_err(retryable)?;
-            self.announce(env_id).await;
             tracing::info!(
                 job_id = ctx.job().id,
                 version,
@@ -428,25 +428,6 @@ impl TrainerWorker {
             "metrics": evaluation["metrics"],
             "active_metrics": evaluation["active"],
         }))
-    }
-
-    /// Tells the API replicas listening on PostgreSQL that the environment's model changed (the
-    /// others poll).
-    async fn announce(&self, env_id: i64) {
-        if self.store.backend() != squeezepose_store::Backend::Postgres {
-            return;
-        }
-        let Ok(Some(env)) = self.store.environments().get(env_id).await else {
-            return;
-        };
-        let r = sqlx::query("SELECT pg_notify($1, $2)")
-            .bind(MODELS_CHANNEL)
-            .bind(&env.name)
-            .execute(self.store.pool())
-            .await;
-        if let Err(e) = r {
-            tracing::warn!(error = %e, "could not announce the activation; replicas will poll");
-        }
     }
 }
 
