@@ -29,6 +29,8 @@ both_backends! {
         => a_worse_candidate_is_not_promoted_on_sqlite, a_worse_candidate_is_not_promoted_on_postgres;
     jobs_that_can_never_succeed_fail_at_once_without_retries
         => hopeless_jobs_fail_at_once_on_sqlite, hopeless_jobs_fail_at_once_on_postgres;
+    a_stored_pose_that_does_not_parse_fails_the_render_job_instead_of_being_dropped
+        => a_bad_stored_pose_fails_the_render_job_on_sqlite, a_bad_stored_pose_fails_the_render_job_on_postgres;
 }
 
 struct Fixture {
@@ -294,4 +296,46 @@ async fn jobs_that_can_never_succeed_fail_at_once_without_retries(db: &TestDb) {
         assert_eq!(job.attempts, 1);
         assert!(job.error.unwrap()["message"].is_string());
     }
+}
+
+async fn a_stored_pose_that_does_not_parse_fails_the_render_job_instead_of_being_dropped(
+    db: &TestDb,
+) {
+    let f = fixture(db).await;
+    let blob = f
+        .blobs
+        .put_bytes(Bytes::from(jpeg(48, 36, 99)))
+        .await
+        .unwrap();
+    f.store
+        .images()
+        .create(&NewImage {
+            environment_id: f.env.id,
+            name: "bad-pose.jpg".into(),
+            split: Split::Train,
+            source: Source::Real,
+            pose: json!({"position": "nowhere"}),
+            camera: None,
+            blob_key: blob.key,
+            produced_by_job: None,
+        })
+        .await
+        .unwrap();
+    let id = f
+        .store
+        .jobs()
+        .enqueue(NewJob::new(JobKind::Render, json!({"count": 2})).environment(f.env.id))
+        .await
+        .unwrap()
+        .job
+        .id;
+    drain(&f).await;
+    let job = f.store.jobs().require(id).await.unwrap();
+    assert_eq!(job.status, JobStatus::Failed, "{job:?}");
+    assert_eq!(job.attempts, 1);
+    let message = job.error.unwrap()["message"].as_str().unwrap().to_owned();
+    assert!(
+        message.contains("bad-pose.jpg") && message.contains("stored pose"),
+        "{message}"
+    );
 }

@@ -50,24 +50,35 @@ pub struct EnvironmentBody {
     pub updated_at: i64,
 }
 
-impl From<Environment> for EnvironmentBody {
-    fn from(e: Environment) -> Self {
-        Self {
-            geodetic_origin: e
-                .geodetic_origin
-                .and_then(|v| serde_json::from_value::<Geodetic>(v).ok())
-                .map(|g| GeodeticBody {
-                    lat: g.lat,
-                    lon: g.lon,
-                    height: g.height,
-                }),
+/// A stored geodetic origin that does not parse is an internal error (the API stores only valid
+/// ones), never silently left out of the answer.
+impl TryFrom<Environment> for EnvironmentBody {
+    type Error = ApiError;
+
+    fn try_from(e: Environment) -> Result<Self, ApiError> {
+        let geodetic_origin = e
+            .geodetic_origin
+            .map(serde_json::from_value::<Geodetic>)
+            .transpose()
+            .map_err(|err| {
+                ApiError::internal(anyhow::anyhow!(
+                    "environment {:?}: stored geodetic origin: {err}",
+                    e.name
+                ))
+            })?;
+        Ok(Self {
+            geodetic_origin: geodetic_origin.map(|g| GeodeticBody {
+                lat: g.lat,
+                lon: g.lon,
+                height: g.height,
+            }),
             name: e.name,
             description: e.description,
             camera: e.camera,
             extent: e.extent,
             created_at: e.created_at,
             updated_at: e.updated_at,
-        }
+        })
     }
 }
 
@@ -227,7 +238,7 @@ impl Manager {
             serde_json::json!({"name": env.name}),
         )
         .await?;
-        Ok(env.into())
+        env.try_into()
     }
 
     /// The environments `caller` may see, by name (a scoped key sees its own only).
@@ -237,11 +248,10 @@ impl Manager {
     ) -> Result<Vec<EnvironmentBody>, ApiError> {
         caller.require_role(Role::Reader)?;
         let all = self.store.environments().list().await?;
-        Ok(all
-            .into_iter()
+        all.into_iter()
             .filter(|e| caller.environment_id.is_none_or(|id| id == e.id))
-            .map(EnvironmentBody::from)
-            .collect())
+            .map(EnvironmentBody::try_from)
+            .collect()
     }
 
     /// One environment.
@@ -250,7 +260,9 @@ impl Manager {
         caller: &Principal,
         name: &str,
     ) -> Result<EnvironmentBody, ApiError> {
-        Ok(self.environment(caller, name, Role::Reader).await?.into())
+        self.environment(caller, name, Role::Reader)
+            .await?
+            .try_into()
     }
 
     /// Changes an environment's fields; the registry picks up a new geodetic origin at once.
@@ -276,7 +288,7 @@ impl Manager {
         )
         .await?;
         self.reload(name).await;
-        Ok(updated.into())
+        updated.try_into()
     }
 
     /// Deletes an environment with its images, scenes, models, jobs and scoped keys.

@@ -56,10 +56,18 @@ pub async fn environment_camera(
         )
         .await
         .map_err(JobError::retryable)?;
-    Ok(first
-        .first()
-        .and_then(|i| i.camera.clone())
-        .and_then(|c| serde_json::from_value(c).ok()))
+    // A stored camera that does not parse fails the job: it is never silently skipped.
+    match first.first() {
+        Some(image) => image
+            .camera
+            .clone()
+            .map(serde_json::from_value)
+            .transpose()
+            .map_err(|e| {
+                JobError::permanent(format!("image {:?}: stored camera: {e}", image.name))
+            }),
+        None => Ok(None),
+    }
 }
 
 /// Shared state of a render worker.
@@ -107,6 +115,8 @@ impl RenderWorker {
                     env.name
                 ))
             })?;
+        // A stored pose that does not parse fails the job: dropping it would sample around a
+        // different trajectory than the one stored.
         let training: Vec<Pose> = self
             .store
             .images()
@@ -122,8 +132,12 @@ impl RenderWorker {
             .await
             .map_err(JobError::retryable)?
             .into_iter()
-            .filter_map(|i| serde_json::from_value(i.pose).ok())
-            .collect();
+            .map(|i| {
+                serde_json::from_value(i.pose).map_err(|e| {
+                    JobError::permanent(format!("image {:?}: stored pose: {e}", i.name))
+                })
+            })
+            .collect::<Result<_, _>>()?;
         if training.is_empty() && params.sampler != SamplerKind::Volume {
             return Err(JobError::permanent(
                 "the environment has no real training images to sample poses around (use sampler volume)",
