@@ -16,8 +16,7 @@ use squeezepose_proto::v1::{LocalizeRequest, localize_stream_response};
 mod common;
 // The store's test harness: a fresh database per test on either backend (dropped afterwards), and
 // the loud skip when PostgreSQL is not configured.
-#[path = "../crates/store/tests/common/mod.rs"]
-mod store_harness;
+use squeezepose_store::testsuite as store_harness;
 
 use common::{ok, p};
 
@@ -48,7 +47,7 @@ fn tar_dir(dir: &Path) -> Vec<u8> {
         .iter()
         .map(|(n, b)| (n.as_str(), b.as_slice()))
         .collect();
-    squeezepose_render_worker::archive::tar_of(&refs)
+    squeezepose_dataset::archive::tar_of(&refs)
 }
 
 /// `squeezepose serve` in a child process; stopped with SIGTERM on drop.
@@ -212,7 +211,7 @@ fn acceptance(root: &Path, database_url: &str) {
             .iter()
             .map(|(n, b)| (n.as_str(), b.as_slice()))
             .collect();
-        squeezepose_render_worker::archive::zip_of(&refs)
+        squeezepose_dataset::archive::zip_of(&refs)
     };
     let archives = root.join("archives");
     std::fs::create_dir_all(&archives).unwrap();

@@ -21,15 +21,6 @@
 //! do not split reductions across threads; the test suite checks it). Threads: candle follows
 //! `RAYON_NUM_THREADS` (default: all cores).
 
-// These style lints were found when the crate first met the workspace clippy run, minutes before the
-// session ended; they are allowed here until the code is tidied (none is a correctness lint).
-#![allow(
-    clippy::neg_cmp_op_on_partial_ord,
-    clippy::needless_range_loop,
-    clippy::collapsible_if,
-    clippy::type_complexity
-)]
-
 pub mod bench;
 pub mod checkpoint;
 pub mod data;
@@ -49,8 +40,8 @@ pub use net::{BnMode, Net};
 pub use optim::{AdamConfig, LrSchedule};
 pub use pipeline::{Photometric, Recipe, render_camera, render_samples};
 pub use train::{
-    Engine, EpochRecord, Init, Mode, StopReason, TrainConfig, TrainOutcome, ValMetrics, load_init,
-    train, train_observed,
+    EpochRecord, Init, Mode, StopReason, TrainConfig, TrainEngine, TrainOutcome, ValMetrics,
+    load_init, train, train_observed,
 };
 
 use std::path::PathBuf;
@@ -124,7 +115,7 @@ pub enum TrainError {
     Model(#[from] squeezepose_model::ModelError),
     /// The inference engine failed (evaluation).
     #[error(transparent)]
-    Engine(#[from] squeezepose_model::EngineError),
+    TrainEngine(#[from] squeezepose_model::EngineError),
     /// Writing a report or plot failed.
     #[error("{path}: {message}")]
     Output {

@@ -2,7 +2,7 @@
 //! or 7-Scenes layout), single posed images, and the scene mesh.
 //!
 //! Uploads are untrusted: archives are unpacked into a temporary folder with
-//! [`squeezepose_render_worker::archive`] (no entry may leave it, sizes are bounded), read with
+//! [`squeezepose_dataset::archive`] (no entry may leave it, sizes are bounded), read with
 //! `crates/dataset`'s readers (bad rows fail the whole import, each named by file and line inside
 //! the archive), and every image's header is checked before anything is stored. An import is
 //! all-or-nothing: names are checked for conflicts first and, should a later insert fail, the
@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use axum::Json;
 use axum::body::Body;
 use axum::extract::rejection::QueryRejection;
-use axum::extract::{Extension, Path as UrlPath, Query, State};
+use axum::extract::{Path as UrlPath, Query, Request, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use bytes::Bytes;
@@ -23,16 +23,21 @@ use serde::Serialize;
 use serde_json::Value;
 use squeezepose_dataset::{DatasetError, Format, LoadOptions};
 use squeezepose_geom::{Camera, Pose};
+use squeezepose_render::upload::{self, MeshFormat};
 use squeezepose_store::environments::EnvironmentFields;
 use squeezepose_store::images::{Image, ImageFilter, NewImage, Source, Split};
 use squeezepose_store::keys::Role;
+use squeezepose_store::scenes::SceneFormat;
 use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use crate::auth::Principal;
 use crate::error::{ApiError, ErrorBody, ErrorCode};
-use crate::http::{AppState, read_body};
+use crate::extract::{Binary, read_body};
 use crate::manage::Manager;
 use crate::multipart;
+use crate::state::AppState;
 
 fn invalid(message: impl Into<String>) -> ApiError {
     ApiError::new(ErrorCode::InvalidArgument, message)
@@ -231,6 +236,17 @@ struct ReadArchive {
     warnings: Vec<String>,
 }
 
+/// The store's name for a mesh format.
+fn scene_format(format: MeshFormat) -> SceneFormat {
+    match format {
+        MeshFormat::Obj => SceneFormat::Obj,
+        MeshFormat::Gltf => SceneFormat::Gltf,
+        MeshFormat::Glb => SceneFormat::Glb,
+        MeshFormat::Ply => SceneFormat::Ply,
+        MeshFormat::Zip => SceneFormat::Zip,
+    }
+}
+
 /// Unpacks and reads a dataset archive (blocking).
 fn read_archive(
     archive: &Path,
@@ -240,13 +256,13 @@ fn read_archive(
     max_pixels: u64,
 ) -> Result<ReadArchive, ApiError> {
     let root = work.join("dataset");
-    squeezepose_render_worker::archive::extract(
+    squeezepose_dataset::archive::extract(
         archive,
         &root,
-        squeezepose_render_worker::archive::Limits::default(),
+        squeezepose_dataset::archive::Limits::default(),
     )
     .map_err(|e| match e {
-        squeezepose_render_worker::archive::ArchiveError::Io { .. } => ApiError::internal(e),
+        squeezepose_dataset::archive::ArchiveError::Io { .. } => ApiError::internal(e),
         other => invalid(other.to_string()),
     })?;
     let at = dataset_root(&root, format, split)?;
@@ -650,18 +666,17 @@ impl Manager {
         bytes: Bytes,
     ) -> Result<SceneBody, ApiError> {
         let env = self.environment(caller, env_name, Role::Operator).await?;
-        let format = squeezepose_render_worker::scene::sniff(&bytes)
+        let mesh_format = upload::sniff(&bytes)
             .map_err(|e| ApiError::new(ErrorCode::UnsupportedMediaType, e.to_string()))?;
+        let format = scene_format(mesh_format);
         let stats = {
             let bytes = bytes.clone();
             joined(
                 tokio::task::spawn_blocking(move || {
-                    squeezepose_render_worker::scene::load(&bytes, format)
+                    upload::load(&bytes, mesh_format)
                         .map(|s| *s.stats())
                         .map_err(|e| match e {
-                            squeezepose_render_worker::scene::SceneError::Io(e) => {
-                                ApiError::internal(e)
-                            }
+                            upload::SceneError::Io(e) => ApiError::internal(e),
                             other => invalid(other.to_string()),
                         })
                 })
@@ -692,6 +707,14 @@ impl Manager {
     }
 }
 
+/// The dataset, image and scene routes, each declared once with its documentation.
+pub(crate) fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::default()
+        .routes(routes!(import_dataset))
+        .routes(routes!(add_image, list_images))
+        .routes(routes!(put_scene))
+}
+
 /// Imports a dataset archive (tar, tar.gz or zip) into a split, all or nothing.
 #[utoipa::path(
     post,
@@ -702,7 +725,7 @@ impl Manager {
         ("format" = Option<String>, Query, description = "colmap, cambridge or 7scenes (default: detected)"),
         ("split" = Option<String>, Query, description = "train (default), val or test"),
     ),
-    request_body(description = "A tar, tar.gz or zip archive of the images and poses", content((Vec<u8> = "application/x-tar"), (Vec<u8> = "application/zip"))),
+    request_body(description = "A tar, tar.gz or zip archive of the images and poses", content((Binary = "application/x-tar"), (Binary = "application/zip"))),
     responses(
         (status = 201, description = "Imported", body = ImportSummary),
         (status = 400, description = "Bad archive, unsafe path, bad rows (file and line) or images", body = ErrorBody),
@@ -716,7 +739,7 @@ impl Manager {
 )]
 pub(crate) async fn import_dataset(
     State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    caller: Principal,
     UrlPath(env): UrlPath<String>,
     q: Result<Query<HashMap<String, String>>, QueryRejection>,
     headers: HeaderMap,
@@ -754,7 +777,7 @@ pub(crate) async fn import_dataset(
     path = "/v1/environments/{env}/images",
     tag = "data",
     params(("env" = String, Path, description = "Environment name")),
-    request_body(description = "multipart/form-data: image (file), pose (JSON), split, name, camera (JSON)", content((Vec<u8> = "multipart/form-data"))),
+    request_body(description = "multipart/form-data: image (file), pose (JSON), split, name, camera (JSON)", content((Binary = "multipart/form-data"))),
     responses(
         (status = 201, description = "Stored", body = ImageBody),
         (status = 400, description = "Bad form, pose or image", body = ErrorBody),
@@ -769,24 +792,14 @@ pub(crate) async fn import_dataset(
 )]
 pub(crate) async fn add_image(
     State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    caller: Principal,
     UrlPath(env): UrlPath<String>,
-    headers: HeaderMap,
-    body: Body,
+    request: Request,
 ) -> Result<Response, ApiError> {
-    let ct = headers
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("");
-    let boundary = multipart::boundary(ct)?;
-    let bytes = read_body(
-        &headers,
-        body,
-        state.max_body_bytes,
-        crate::manage::deadline(&state),
-    )
-    .await?;
-    let parts = multipart::parse(&bytes, &boundary)?;
+    let (head, body) = request.into_parts();
+    multipart::require_form(&head.headers)?;
+    let bytes = read_body(&head.headers, body, state.max_body_bytes, state.deadline()).await?;
+    let parts = multipart::parse(head, bytes).await?;
     let image = state
         .manager
         .add_image(&caller, &env, parts, state.max_pixels)
@@ -818,7 +831,7 @@ pub(crate) async fn add_image(
 )]
 pub(crate) async fn list_images(
     State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    caller: Principal,
     UrlPath(env): UrlPath<String>,
     q: Result<Query<HashMap<String, String>>, QueryRejection>,
 ) -> Result<Json<Vec<ImageBody>>, ApiError> {
@@ -833,7 +846,7 @@ pub(crate) async fn list_images(
     path = "/v1/environments/{env}/scene",
     tag = "data",
     params(("env" = String, Path, description = "Environment name")),
-    request_body(description = "GLB file or zip archive", content((Vec<u8> = "model/gltf-binary"), (Vec<u8> = "application/zip"))),
+    request_body(description = "GLB file or zip archive", content((Binary = "model/gltf-binary"), (Binary = "application/zip"))),
     responses(
         (status = 201, description = "Stored; it is now the environment's scene", body = SceneBody),
         (status = 400, description = "The mesh does not load, or the zip is unsafe", body = ErrorBody),
@@ -847,7 +860,7 @@ pub(crate) async fn list_images(
 )]
 pub(crate) async fn put_scene(
     State(state): State<AppState>,
-    Extension(caller): Extension<Principal>,
+    caller: Principal,
     UrlPath(env): UrlPath<String>,
     headers: HeaderMap,
     body: Body,

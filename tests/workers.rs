@@ -1,15 +1,12 @@
 //! The render and trainer workers stepped with `run_once` over a real store and blob folder, each
 //! test on SQLite and on PostgreSQL (`SQUEEZEPOSE_TEST_POSTGRES`; skipped loudly when unset), on a
 //! fresh database: effects keyed by the job id (a re-run publishes nothing twice), permanent
-//! failures for jobs that can never succeed, and promotion only of a better model.
-
-// The store's own test harness: a fresh database per test on either backend (`TestDb`) and
-// `both_backends!`.
-#[path = "../../../crates/store/tests/common/mod.rs"]
-mod common;
+//! failures for jobs that can never succeed, and promotion only of a better model. (Here, beside
+//! the CLI, because it needs both workers and no service depends on another.)
 
 use bytes::Bytes;
 use serde_json::json;
+use squeezepose_jobs::{RetrainParams, retrain_chain};
 use squeezepose_model::{ModelMeta, ModelSpec, Weights, write_onnx};
 use squeezepose_render_worker::RenderWorker;
 use squeezepose_store::Store;
@@ -19,9 +16,11 @@ use squeezepose_store::images::{NewImage, Source, Split};
 use squeezepose_store::jobs::{JobKind, JobStatus, NewJob};
 use squeezepose_store::scenes::SceneFormat;
 use squeezepose_store::worker::{Outcome, Worker, WorkerConfig};
-use squeezepose_trainer_worker::{RetrainParams, TrainerWorker, retrain_chain};
+use squeezepose_trainer_worker::TrainerWorker;
 
-use common::TestDb;
+// The store's test harness: a fresh database per test on either backend and `both_backends!`.
+use squeezepose_store::both_backends;
+use squeezepose_store::testsuite::TestDb;
 
 both_backends! {
     a_retrain_renders_trains_evaluates_and_promotes_and_a_rerun_publishes_nothing_twice
@@ -30,6 +29,8 @@ both_backends! {
         => a_worse_candidate_is_not_promoted_on_sqlite, a_worse_candidate_is_not_promoted_on_postgres;
     jobs_that_can_never_succeed_fail_at_once_without_retries
         => hopeless_jobs_fail_at_once_on_sqlite, hopeless_jobs_fail_at_once_on_postgres;
+    a_stored_pose_that_does_not_parse_fails_the_render_job_instead_of_being_dropped
+        => a_bad_stored_pose_fails_the_render_job_on_sqlite, a_bad_stored_pose_fails_the_render_job_on_postgres;
 }
 
 struct Fixture {
@@ -90,7 +91,7 @@ async fn fixture(db: &TestDb) -> Fixture {
             .unwrap();
     }
     let obj = b"v -5 0 -5\nv 5 0 -5\nv 5 0 5\nv -5 0 5\nf 1 2 3\nf 1 3 4\n";
-    let zip = squeezepose_render_worker::archive::zip_of(&[("plane.obj", obj)]);
+    let zip = squeezepose_dataset::archive::zip_of(&[("plane.obj", obj)]);
     let blob = blobs.put_bytes(Bytes::from(zip)).await.unwrap();
     store
         .scenes()
@@ -295,4 +296,46 @@ async fn jobs_that_can_never_succeed_fail_at_once_without_retries(db: &TestDb) {
         assert_eq!(job.attempts, 1);
         assert!(job.error.unwrap()["message"].is_string());
     }
+}
+
+async fn a_stored_pose_that_does_not_parse_fails_the_render_job_instead_of_being_dropped(
+    db: &TestDb,
+) {
+    let f = fixture(db).await;
+    let blob = f
+        .blobs
+        .put_bytes(Bytes::from(jpeg(48, 36, 99)))
+        .await
+        .unwrap();
+    f.store
+        .images()
+        .create(&NewImage {
+            environment_id: f.env.id,
+            name: "bad-pose.jpg".into(),
+            split: Split::Train,
+            source: Source::Real,
+            pose: json!({"position": "nowhere"}),
+            camera: None,
+            blob_key: blob.key,
+            produced_by_job: None,
+        })
+        .await
+        .unwrap();
+    let id = f
+        .store
+        .jobs()
+        .enqueue(NewJob::new(JobKind::Render, json!({"count": 2})).environment(f.env.id))
+        .await
+        .unwrap()
+        .job
+        .id;
+    drain(&f).await;
+    let job = f.store.jobs().require(id).await.unwrap();
+    assert_eq!(job.status, JobStatus::Failed, "{job:?}");
+    assert_eq!(job.attempts, 1);
+    let message = job.error.unwrap()["message"].as_str().unwrap().to_owned();
+    assert!(
+        message.contains("bad-pose.jpg") && message.contains("stored pose"),
+        "{message}"
+    );
 }
