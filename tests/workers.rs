@@ -106,13 +106,13 @@ async fn fixture(db: &TestDb) -> Fixture {
     }
 }
 
-/// Runs both workers until the queue has nothing runnable for them.
 /// The version of the environment's active model (there must be one).
 async fn active_version(f: &Fixture) -> i64 {
     let active = f.store.models().active(f.env.id).await.unwrap();
     active.expect("an active model").version
 }
 
+/// Runs both workers until the queue has nothing runnable for them.
 async fn drain(f: &Fixture) -> Vec<(i64, JobStatus)> {
     let render = RenderWorker::new(f.store.clone(), f.blobs.clone());
     let trainer = TrainerWorker::new(f.store.clone(), f.blobs.clone());

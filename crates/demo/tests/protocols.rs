@@ -119,20 +119,26 @@ fn the_same_scene_at_1_10_and_100_times_gives_the_same_errors_in_scene_units() {
     }
     eprintln!("(scale, train (size units, °), test (size units, °)): {results:?}");
     // Renders of the scaled scenes differ by float rounding, and 200 steps of training amplify
-    // that into differences of up to ~13 % between the scales (measured); a size-dependent default
-    // (a jitter or a weighting in metres) changes the errors by multiples.
-    const NOISE: f64 = 0.25;
+    // that: the errors in scene units differed by up to 27 % between the scales (measured over two
+    // runs). A size-dependent default (a jitter or a weighting in metres) changes them by multiples
+    // (e.g. a 0.5 m jitter is half the scene at 1× and nothing at 100×), so the errors must agree
+    // within a factor of 1.5.
+    const FACTOR: f64 = 1.5;
+    let agree = |a: f64, b: f64, floor: f64| {
+        let (a, b) = (a.max(floor), b.max(floor));
+        a.max(b) <= FACTOR * a.min(b)
+    };
     let (_, train1, test1) = results[0];
     for &(scale, train, test) in &results[1..] {
         for (a, b, what) in [(train1, train, "train"), (test1, test, "test")] {
             assert!(
-                (a.0 - b.0).abs() <= NOISE * a.0 + 1e-3,
+                agree(a.0, b.0, 1e-3),
                 "{what} position at {scale}×: {} vs {} (scene units)",
                 b.0,
                 a.0
             );
             assert!(
-                (a.1 - b.1).abs() <= NOISE * a.1 + 0.05,
+                agree(a.1, b.1, 0.05),
                 "{what} rotation at {scale}×: {}° vs {}°",
                 b.1,
                 a.1

@@ -20,10 +20,11 @@
 //! - **footprint**: the training cameras' horizontal bounding box grown by a quarter of the mesh's
 //!   extent or by how far the highest, most oblique view reaches sideways, whichever is more
 //!   (views from outside an enclosing mesh see its back faces and are rejected);
-//! - **aim**: a view tilted less than [`AIM_TILT_DEG`] is aimed at a random point of the training
-//!   cameras' bounding box grown by a quarter of the mesh's extent (its camera stands back from
-//!   that point by `altitude · tan(tilt)` along its heading), so that it looks at the part of the
-//!   scene the training flight saw instead of past it; other views stand anywhere in the footprint.
+//! - **aim**: every other candidate tilted less than [`AIM_TILT_DEG`] is aimed at a random point of
+//!   the training cameras' bounding box grown by a quarter of the mesh's extent (its camera stands
+//!   back from that point by `altitude · tan(tilt)` along its heading), so that it looks at the
+//!   ground the training flight overflew instead of past it; the others stand anywhere in the
+//!   footprint (what finds views of upright surfaces, a facade seen from the side).
 //!
 //! Every range can be set explicitly. A view is kept when its camera is above the surface under it
 //! (beyond the mesh's outline, above the mesh's lowest level) and enough of its pixels see the
@@ -417,12 +418,12 @@ impl Envelope {
     /// Draws one candidate pose (not yet checked for coverage); `None` when the drawn position has
     /// no surface below it or breaks the height cap.
     ///
-    /// A view tilted less than [`AIM_TILT_DEG`] is aimed: a point is drawn in [`Envelope::aim`]
+    /// With `aim`, a view tilted less than [`AIM_TILT_DEG`] is aimed: a point is drawn in [`Envelope::aim`]
     /// and the camera placed behind it along its heading, `altitude · tan(tilt)` away, so that its
     /// optical axis meets the ground near that point (a view at a random place and heading mostly
     /// looks past the scene). A near-horizontal view, or an aimed one that would stand outside
     /// the footprint, stands at a random place of the footprint.
-    fn candidate(&self, probe: &SurfaceProbe<'_>, rng: &mut impl Rng) -> Option<Pose> {
+    fn candidate(&self, probe: &SurfaceProbe<'_>, aim: bool, rng: &mut impl Rng) -> Option<Pose> {
         let base = self.headings[rng.random_range(0..self.headings.len())];
         let spread = self.heading_spread_deg.to_radians();
         let heading = base
@@ -436,7 +437,7 @@ impl Envelope {
         let inside = |(x, y): (f64, f64)| {
             (self.x.0..=self.x.1).contains(&x) && (self.y.0..=self.y.1).contains(&y)
         };
-        let aimed = (tilt_deg < AIM_TILT_DEG).then(|| {
+        let aimed = (aim && tilt_deg < AIM_TILT_DEG).then(|| {
             let back = altitude * tilt_deg.to_radians().tan();
             let (tx, ty) = (uniform(rng, self.aim.0), uniform(rng, self.aim.1));
             (tx - back * heading.cos(), ty - back * heading.sin())
@@ -519,8 +520,12 @@ pub fn sample_in(
         .map(|i| {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(i as u64 + 1);
-            for _ in 0..config.max_attempts.max(1) {
-                let Some(pose) = env.candidate(&probe, &mut rng) else {
+            for attempt in 0..config.max_attempts.max(1) {
+                // Aimed and freely placed candidates alternate: aiming at the ground under the
+                // training flight finds views of terrain, floors and tables quickly, free placement
+                // the views of what stands upright (a facade seen from the side).
+                let aim = attempt % 2 == 0;
+                let Some(pose) = env.candidate(&probe, aim, &mut rng) else {
                     continue;
                 };
                 if renderer.coverage(&pose).front_fraction() >= env.min_coverage {
