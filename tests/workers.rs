@@ -6,6 +6,7 @@
 
 use bytes::Bytes;
 use serde_json::json;
+use squeezepose_geom::{Camera, Pose};
 use squeezepose_jobs::{RetrainParams, retrain_chain};
 use squeezepose_model::{ModelMeta, ModelSpec, Weights, write_onnx};
 use squeezepose_render_worker::RenderWorker;
@@ -60,7 +61,7 @@ async fn fixture(db: &TestDb) -> Fixture {
     let dir = tempfile::tempdir().unwrap();
     let store = db.store().await;
     let blobs = BlobStore::open(&format!("file://{}/blobs", dir.path().display())).unwrap();
-    let camera = json!({"width": 48, "height": 36, "model": "PINHOLE", "fx": 40.0, "fy": 40.0, "cx": 24.0, "cy": 18.0});
+    let camera = Camera::pinhole(40.0, 40.0, 24.0, 18.0, 48, 36);
     let env = store
         .environments()
         .create(
@@ -82,7 +83,7 @@ async fn fixture(db: &TestDb) -> Fixture {
                 name: format!("img{i}.jpg"),
                 split,
                 source: Source::Real,
-                pose: json!({"position": {"x": f64::from(i) * 0.2, "y": -3.0, "z": 1.0}, "orientation": {"w": std::f64::consts::FRAC_1_SQRT_2, "x": -std::f64::consts::FRAC_1_SQRT_2, "y": 0.0, "z": 0.0}}),
+                pose: serde_json::from_value(json!({"position": {"x": f64::from(i) * 0.2, "y": -3.0, "z": 1.0}, "orientation": {"w": std::f64::consts::FRAC_1_SQRT_2, "x": -std::f64::consts::FRAC_1_SQRT_2, "y": 0.0, "z": 0.0}})).unwrap(),
                 camera: None,
                 blob_key: blob.key,
                 produced_by_job: None,
@@ -162,11 +163,16 @@ async fn a_retrain_renders_trains_evaluates_and_promotes_and_a_rerun_publishes_n
     let jobs = f.store.jobs().enqueue_chain(chain).await.unwrap();
     let ids: Vec<i64> = jobs.iter().map(|e| e.job.id).collect();
     let done = drain(&f).await;
+    let mut errors = Vec::new();
+    for &id in &ids {
+        errors.push(f.store.jobs().require(id).await.unwrap().error);
+    }
     assert_eq!(
         done,
         ids.iter()
             .map(|&i| (i, JobStatus::Succeeded))
-            .collect::<Vec<_>>()
+            .collect::<Vec<_>>(),
+        "{errors:?}"
     );
     let retrain = f.store.jobs().require(ids[3]).await.unwrap();
     let result = retrain.result.unwrap();
@@ -307,18 +313,25 @@ async fn a_stored_pose_that_does_not_parse_fails_the_render_job_instead_of_being
         .put_bytes(Bytes::from(jpeg(48, 36, 99)))
         .await
         .unwrap();
-    f.store
+    let image = f
+        .store
         .images()
         .create(&NewImage {
             environment_id: f.env.id,
             name: "bad-pose.jpg".into(),
             split: Split::Train,
             source: Source::Real,
-            pose: json!({"position": "nowhere"}),
+            pose: Pose::identity(),
             camera: None,
             blob_key: blob.key,
             produced_by_job: None,
         })
+        .await
+        .unwrap();
+    // Written behind the store's back: the store's typed columns cannot hold it.
+    sqlx::query(r#"UPDATE images SET pose = '{"position":"nowhere"}' WHERE id = $1"#)
+        .bind(image.id)
+        .execute(f.store.pool())
         .await
         .unwrap();
     let id = f

@@ -253,7 +253,7 @@ pub(crate) async fn publish_model(
     blobs: &BlobStore,
     name: &str,
     model: &std::path::Path,
-    camera: Option<serde_json::Value>,
+    camera: Option<squeezepose_geom::Camera>,
 ) -> anyhow::Result<i64> {
     let env = match store.environments().get_by_name(name).await? {
         Some(e) => e,

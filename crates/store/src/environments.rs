@@ -4,13 +4,15 @@ use serde::Serialize;
 use serde_json::Value;
 use sqlx::Row;
 use sqlx::any::AnyRow;
+use squeezepose_geom::{Camera, Geodetic};
 
 use crate::db::Store;
 use crate::error::{Error, Result};
-use crate::util::{is_unique_violation, json_opt, json_text};
+use crate::util::{RowRef, as_stored, is_unique_violation, json_opt, json_text, typed_text_opt};
 
-/// An environment as stored. Camera, origin and extent are JSON (their types live in
-/// `squeezepose-geom`; the store does not interpret them).
+/// An environment as stored. Camera and origin are typed (`squeezepose-geom`), parsed once as the
+/// row is read; a stored value that does not parse is [`Error::StoredValue`]. The extent is
+/// free-form JSON.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Environment {
     /// Its id.
@@ -20,9 +22,11 @@ pub struct Environment {
     /// Free text.
     pub description: String,
     /// Camera intrinsics.
-    pub camera: Option<Value>,
+    #[serde(serialize_with = "as_stored")]
+    pub camera: Option<Camera>,
     /// WGS84 origin of the local ENU frame, when geo-referenced.
-    pub geodetic_origin: Option<Value>,
+    #[serde(serialize_with = "as_stored")]
+    pub geodetic_origin: Option<Geodetic>,
     /// Bounding box of the mapped area in world metres.
     pub extent: Option<Value>,
     /// Creation time (epoch ms).
@@ -37,9 +41,9 @@ pub struct EnvironmentFields {
     /// Free text.
     pub description: Option<String>,
     /// Camera intrinsics.
-    pub camera: Option<Value>,
+    pub camera: Option<Camera>,
     /// Geodetic origin.
-    pub geodetic_origin: Option<Value>,
+    pub geodetic_origin: Option<Geodetic>,
     /// Extent.
     pub extent: Option<Value>,
 }
@@ -48,12 +52,19 @@ const COLUMNS: &str =
     "id, name, description, camera, geodetic_origin, extent, created_at, updated_at";
 
 fn from_row(row: &AnyRow) -> Result<Environment> {
+    let id: i64 = row.try_get("id")?;
+    let name: String = row.try_get("name")?;
+    let at = RowRef {
+        table: "environment",
+        id,
+        name: &name,
+    };
     Ok(Environment {
-        id: row.try_get("id")?,
-        name: row.try_get("name")?,
+        camera: at.typed_opt(row, "camera")?,
+        geodetic_origin: at.typed_opt(row, "geodetic_origin")?,
+        id,
+        name,
         description: row.try_get("description")?,
-        camera: json_opt(row, "camera")?,
-        geodetic_origin: json_opt(row, "geodetic_origin")?,
         extent: json_opt(row, "extent")?,
         created_at: row.try_get("created_at")?,
         updated_at: row.try_get("updated_at")?,
@@ -94,8 +105,11 @@ impl Environments<'_> {
         let row = sqlx::query(&sql)
             .bind(name)
             .bind(fields.description.unwrap_or_default())
-            .bind(json_text(&fields.camera))
-            .bind(json_text(&fields.geodetic_origin))
+            .bind(typed_text_opt(fields.camera.as_ref(), "camera")?)
+            .bind(typed_text_opt(
+                fields.geodetic_origin.as_ref(),
+                "geodetic_origin",
+            )?)
             .bind(json_text(&fields.extent))
             .bind(now)
             .fetch_one(self.store.pool())
@@ -158,8 +172,11 @@ impl Environments<'_> {
         );
         let row = sqlx::query(&sql)
             .bind(fields.description)
-            .bind(json_text(&fields.camera))
-            .bind(json_text(&fields.geodetic_origin))
+            .bind(typed_text_opt(fields.camera.as_ref(), "camera")?)
+            .bind(typed_text_opt(
+                fields.geodetic_origin.as_ref(),
+                "geodetic_origin",
+            )?)
             .bind(json_text(&fields.extent))
             .bind(now)
             .bind(id)

@@ -75,6 +75,20 @@ pub enum Error {
         #[source]
         source: serde_json::Error,
     },
+    /// A stored value (a pose, camera or geodetic origin column) that does not parse as its
+    /// type: the row was written by something other than this store, or damaged. Never skipped.
+    #[error("{table} {row}: stored {column} does not parse: {source}")]
+    StoredValue {
+        /// Which kind of row ("image", "environment").
+        table: &'static str,
+        /// The row: its id and name.
+        row: String,
+        /// Which column.
+        column: &'static str,
+        /// The serde error.
+        #[source]
+        source: serde_json::Error,
+    },
     /// Connecting to the database took longer than the configured timeout.
     #[error("timed out connecting to the database after {0:?}")]
     ConnectTimeout(std::time::Duration),

@@ -1,13 +1,13 @@
 //! Posed images of an environment: split, source, pose, camera and the blob holding the pixels.
 
 use serde::{Deserialize, Serialize};
-use serde_json::Value;
 use sqlx::Row;
 use sqlx::any::AnyRow;
+use squeezepose_geom::{Camera, Pose};
 
 use crate::db::Store;
 use crate::error::{Error, Result};
-use crate::util::{is_unique_violation, json, json_opt, json_text};
+use crate::util::{RowRef, as_stored, is_unique_violation, typed_text, typed_text_opt};
 
 /// Which split an image belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -71,10 +71,10 @@ pub struct NewImage {
     pub split: Split,
     /// Real or rendered.
     pub source: Source,
-    /// The camera-to-world pose (DESIGN §3 JSON).
-    pub pose: Value,
+    /// The camera-to-world pose (stored as DESIGN §3 JSON).
+    pub pose: Pose,
     /// Intrinsics, when they differ from the environment's.
-    pub camera: Option<Value>,
+    pub camera: Option<Camera>,
     /// The blob holding the encoded image.
     pub blob_key: String,
     /// The render job that produced it.
@@ -95,9 +95,11 @@ pub struct Image {
     /// Real or rendered.
     pub source: Source,
     /// Camera-to-world pose.
-    pub pose: Value,
+    #[serde(serialize_with = "as_stored")]
+    pub pose: Pose,
     /// Intrinsics override.
-    pub camera: Option<Value>,
+    #[serde(serialize_with = "as_stored")]
+    pub camera: Option<Camera>,
     /// The blob with the pixels.
     pub blob_key: String,
     /// The render job that produced it.
@@ -122,15 +124,24 @@ pub struct ImageFilter {
 const COLUMNS: &str =
     "id, environment_id, name, split, source, pose, camera, blob_key, produced_by_job, created_at";
 
+/// Pose and camera are parsed here, once; a stored value that does not parse is
+/// [`Error::StoredValue`] naming the image.
 fn from_row(row: &AnyRow) -> Result<Image> {
+    let id: i64 = row.try_get("id")?;
+    let name: String = row.try_get("name")?;
+    let at = RowRef {
+        table: "image",
+        id,
+        name: &name,
+    };
     Ok(Image {
-        id: row.try_get("id")?,
+        pose: at.typed(row, "pose")?,
+        camera: at.typed_opt(row, "camera")?,
+        id,
+        name,
         environment_id: row.try_get("environment_id")?,
-        name: row.try_get("name")?,
         split: row.try_get::<String, _>("split")?.parse()?,
         source: row.try_get::<String, _>("source")?.parse()?,
-        pose: json(row, "pose")?,
-        camera: json_opt(row, "camera")?,
         blob_key: row.try_get("blob_key")?,
         produced_by_job: row.try_get("produced_by_job")?,
         created_at: row.try_get("created_at")?,
@@ -197,8 +208,8 @@ impl Images<'_> {
             .bind(&new.name)
             .bind(new.split.as_str())
             .bind(new.source.as_str())
-            .bind(new.pose.to_string())
-            .bind(json_text(&new.camera))
+            .bind(typed_text(&new.pose, "pose")?)
+            .bind(typed_text_opt(new.camera.as_ref(), "camera")?)
             .bind(&new.blob_key)
             .bind(new.produced_by_job)
             .bind(self.store.now_ms())

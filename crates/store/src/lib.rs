@@ -13,7 +13,9 @@
 //!
 //! Conventions (DESIGN §7): times are epoch milliseconds ([`Clock`]), ids are 64-bit integers,
 //! JSON is stored as TEXT, and the SQL is portable with `$1`-style placeholders (which SQLite also
-//! accepts); per-backend strings appear only where the dialects differ (the claim query).
+//! accepts); per-backend strings appear only where the dialects differ (the claim query). Poses,
+//! cameras and geodetic origins are typed in the records (`squeezepose-geom` types, parsed once
+//! as a row is read); a stored one that does not parse is [`Error::StoredValue`], never skipped.
 //!
 //! ```no_run
 //! # async fn demo() -> squeezepose_store::Result<()> {

@@ -133,6 +133,18 @@ impl JobError {
     }
 }
 
+/// A store error while handling a job: a stored value that does not parse
+/// ([`crate::Error::StoredValue`]) is permanent (a retry reads the same row), anything else
+/// retryable.
+impl From<crate::Error> for JobError {
+    fn from(e: crate::Error) -> Self {
+        match e {
+            crate::Error::StoredValue { .. } => JobError::Permanent(e.to_string()),
+            e => JobError::Retryable(e.to_string()),
+        }
+    }
+}
+
 /// A payload that does not match the handler's type is a permanent failure.
 impl From<serde_json::Error> for JobError {
     fn from(e: serde_json::Error) -> Self {

@@ -6,6 +6,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
+use squeezepose_geom::{Camera, Geodetic, Pose};
 use squeezepose_store::environments::EnvironmentFields;
 use squeezepose_store::images::{ImageFilter, NewImage, Source, Split};
 use squeezepose_store::jobs::{Failure, Heartbeat, JobFilter, JobKind, JobStatus, NewJob};
@@ -45,6 +46,7 @@ both_backends! {
     a_database_down_at_start_is_retried_until_it_comes_up => a_database_down_at_start_is_retried_until_it_comes_up_sqlite, a_database_down_at_start_is_retried_until_it_comes_up_postgres;
     an_enqueue_wakes_an_idle_worker => an_enqueue_wakes_an_idle_worker_sqlite, an_enqueue_wakes_an_idle_worker_postgres;
     a_database_outage_mid_run_loses_no_job => a_database_outage_mid_run_loses_no_job_sqlite, a_database_outage_mid_run_loses_no_job_postgres;
+    typed_columns_keep_their_json_and_a_bad_stored_value_is_an_error => typed_columns_keep_their_json_and_a_bad_stored_value_is_an_error_sqlite, typed_columns_keep_their_json_and_a_bad_stored_value_is_an_error_postgres;
 }
 
 async fn an_activation_is_announced_by_the_store_once_it_commits(db: &TestDb) {
@@ -129,15 +131,14 @@ async fn environments_are_created_found_updated_and_deleted(db: &TestDb) {
     let envs = store.environments();
     let fields = EnvironmentFields {
         description: Some("campus".into()),
-        camera: Some(
-            json!({"fx": 500.0, "fy": 500.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480}),
-        ),
-        geodetic_origin: Some(json!({"lat": 52.2, "lon": 0.12, "height": 10.0})),
+        camera: Some(camera()),
+        geodetic_origin: Some(origin()),
         extent: None,
     };
     let e = envs.create("kings-college", fields).await.unwrap();
     assert_eq!(e.name, "kings-college");
-    assert_eq!(e.camera.as_ref().unwrap()["fx"], 500.0);
+    assert_eq!(e.camera, Some(camera()));
+    assert_eq!(e.geodetic_origin, Some(origin()));
     assert!(matches!(
         envs.create("kings-college", EnvironmentFields::default())
             .await,
@@ -200,8 +201,16 @@ async fn environments_are_created_found_updated_and_deleted(db: &TestDb) {
     ));
 }
 
-fn pose(x: f64) -> Value {
-    json!({"position": {"x": x, "y": 0.0, "z": 1.0}, "orientation": {"w": 1.0, "x": 0.0, "y": 0.0, "z": 0.0}})
+fn pose(x: f64) -> Pose {
+    serde_json::from_value(json!({"position": {"x": x, "y": 0.0, "z": 1.0}, "orientation": {"w": 1.0, "x": 0.0, "y": 0.0, "z": 0.0}})).unwrap()
+}
+
+fn camera() -> Camera {
+    serde_json::from_value(json!({"model": "PINHOLE", "fx": 500.0, "fy": 500.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480})).unwrap()
+}
+
+fn origin() -> Geodetic {
+    serde_json::from_value(json!({"lat": 52.2, "lon": 0.12, "height": 10.0})).unwrap()
 }
 
 async fn images_scenes_and_models_round_trip(db: &TestDb) {
@@ -224,7 +233,8 @@ async fn images_scenes_and_models_round_trip(db: &TestDb) {
         produced_by_job: None,
     };
     let a = images.create(&new).await.unwrap();
-    assert_eq!(a.pose["position"]["x"], 1.5);
+    assert_eq!(a.pose, pose(1.5));
+    assert_eq!(a.pose.position.x, 1.5);
     assert!(matches!(
         images.create(&new).await,
         Err(Error::AlreadyExists { .. })
@@ -1780,4 +1790,244 @@ async fn a_database_outage_mid_run_loses_no_job(db: &TestDb) {
         "[{:?}] outage: {outages} connections killed / locks held; {reruns} of {JOBS} jobs re-run (at-least-once)",
         db.kind
     );
+}
+
+/// Poses, cameras and geodetic origins are typed in the records and JSON text in the columns,
+/// encoded as before they were typed (keys sorted). A stored value that does not parse (written
+/// behind the store's back) is an error naming its row and column, on every read of that row:
+/// never a panic, never a silently skipped row or field.
+async fn typed_columns_keep_their_json_and_a_bad_stored_value_is_an_error(db: &TestDb) {
+    let store = db.store().await;
+    let env = store
+        .environments()
+        .create(
+            "site",
+            EnvironmentFields {
+                camera: Some(camera()),
+                geodetic_origin: Some(origin()),
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap();
+    let new = |name: &str| NewImage {
+        environment_id: env.id,
+        name: name.into(),
+        split: Split::Train,
+        source: Source::Real,
+        pose: pose(1.5),
+        camera: Some(camera()),
+        blob_key: "sha256/ab/abc".into(),
+        produced_by_job: None,
+    };
+    let good = store.images().create(&new("good.png")).await.unwrap();
+    let bad_pose = store.images().create(&new("bad-pose.png")).await.unwrap();
+    let bad_camera = store.images().create(&new("bad-camera.png")).await.unwrap();
+    let raw = |sql: &'static str, id: i64| {
+        let store = store.clone();
+        async move {
+            let row: (Option<String>,) = sqlx::query_as(sql)
+                .bind(id)
+                .fetch_one(store.pool())
+                .await
+                .unwrap();
+            row.0
+        }
+    };
+    // The stored encoding: a `serde_json::Value`'s, keys sorted.
+    assert_eq!(
+        raw("SELECT pose FROM images WHERE id = $1", good.id)
+            .await
+            .as_deref(),
+        Some(
+            r#"{"orientation":{"w":1.0,"x":0.0,"y":0.0,"z":0.0},"position":{"x":1.5,"y":0.0,"z":1.0}}"#
+        )
+    );
+    let camera_text = r#"{"cx":320.0,"cy":240.0,"fx":500.0,"fy":500.0,"height":480,"model":"PINHOLE","width":640}"#;
+    assert_eq!(
+        raw("SELECT camera FROM images WHERE id = $1", good.id)
+            .await
+            .as_deref(),
+        Some(camera_text)
+    );
+    assert_eq!(
+        raw("SELECT camera FROM environments WHERE id = $1", env.id)
+            .await
+            .as_deref(),
+        Some(camera_text)
+    );
+    assert_eq!(
+        raw(
+            "SELECT geodetic_origin FROM environments WHERE id = $1",
+            env.id
+        )
+        .await
+        .as_deref(),
+        Some(r#"{"height":10.0,"lat":52.2,"lon":0.12}"#)
+    );
+    // The records serialize as the columns read.
+    let as_json = serde_json::to_value(&good).unwrap();
+    assert_eq!(
+        as_json["pose"].to_string(),
+        raw("SELECT pose FROM images WHERE id = $1", good.id)
+            .await
+            .unwrap()
+    );
+    assert_eq!(as_json["camera"].to_string(), camera_text);
+
+    let corrupt = |sql: &'static str, id: i64| {
+        let store = store.clone();
+        async move {
+            sqlx::query(sql)
+                .bind(id)
+                .execute(store.pool())
+                .await
+                .unwrap();
+        }
+    };
+    // Valid JSON of the wrong shape, and a quaternion that is not a rotation.
+    corrupt(
+        r#"UPDATE images SET pose = '{"position":"nowhere"}' WHERE id = $1"#,
+        bad_pose.id,
+    )
+    .await;
+    // Not JSON at all.
+    corrupt(
+        "UPDATE images SET camera = '{not json' WHERE id = $1",
+        bad_camera.id,
+    )
+    .await;
+    expect_bad(
+        store.images().get(bad_pose.id).await.map(|_| ()),
+        "image",
+        bad_pose.id,
+        "bad-pose.png",
+        "pose",
+    );
+    expect_bad(
+        store
+            .images()
+            .get_by_name(env.id, "bad-camera.png")
+            .await
+            .map(|_| ()),
+        "image",
+        bad_camera.id,
+        "bad-camera.png",
+        "camera",
+    );
+    // A list that meets a bad row fails as a whole instead of leaving it out.
+    expect_bad(
+        store
+            .images()
+            .list(env.id, &ImageFilter::default())
+            .await
+            .map(|_| ()),
+        "image",
+        bad_pose.id,
+        "bad-pose.png",
+        "pose",
+    );
+    assert!(matches!(
+        store.images().create_or_get(&new("bad-pose.png")).await,
+        Err(Error::StoredValue { .. })
+    ));
+    // The good row still reads, alone and in a page that ends before the bad ones.
+    assert_eq!(store.images().get(good.id).await.unwrap().unwrap(), good);
+    let first = store
+        .images()
+        .list(
+            env.id,
+            &ImageFilter {
+                limit: Some(1),
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap();
+    assert_eq!(first.len(), 1);
+    assert_eq!(first[0], good);
+    // A non-unit quaternion parses as JSON but is no pose.
+    corrupt(
+        r#"UPDATE images SET pose = '{"orientation":{"w":2.0,"x":0.0,"y":0.0,"z":0.0},"position":{"x":0.0,"y":0.0,"z":0.0}}' WHERE id = $1"#,
+        good.id,
+    )
+    .await;
+    expect_bad(
+        store.images().get(good.id).await.map(|_| ()),
+        "image",
+        good.id,
+        "good.png",
+        "pose",
+    );
+
+    corrupt(
+        r#"UPDATE environments SET geodetic_origin = '{"lat":"north"}' WHERE id = $1"#,
+        env.id,
+    )
+    .await;
+    expect_bad(
+        store.environments().get(env.id).await.map(|_| ()),
+        "environment",
+        env.id,
+        "site",
+        "geodetic_origin",
+    );
+    expect_bad(
+        store.environments().list().await.map(|_| ()),
+        "environment",
+        env.id,
+        "site",
+        "geodetic_origin",
+    );
+    corrupt(
+        r#"UPDATE environments SET geodetic_origin = NULL, camera = '[640, 480]' WHERE id = $1"#,
+        env.id,
+    )
+    .await;
+    expect_bad(
+        store.environments().get_by_name("site").await.map(|_| ()),
+        "environment",
+        env.id,
+        "site",
+        "camera",
+    );
+    // Writing a good value through the store mends the row.
+    let mended = store
+        .environments()
+        .update(
+            env.id,
+            EnvironmentFields {
+                camera: Some(camera()),
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap();
+    assert_eq!(mended.camera, Some(camera()));
+    assert_eq!(mended.geodetic_origin, None);
+}
+
+/// Asserts a [`Error::StoredValue`] for that row and column, named in its message.
+fn expect_bad(r: Result<(), Error>, table: &str, id: i64, name: &str, column: &str) {
+    match r {
+        Err(e @ Error::StoredValue { .. }) => {
+            let Error::StoredValue {
+                table: t,
+                row,
+                column: c,
+                ..
+            } = &e
+            else {
+                unreachable!()
+            };
+            assert_eq!((*t, *c), (table, column), "{e}");
+            assert!(row.contains(&id.to_string()) && row.contains(name), "{e}");
+            let message = e.to_string();
+            assert!(
+                message.contains(name) && message.contains(&format!("stored {column}")),
+                "{message}"
+            );
+        }
+        other => panic!("expected a stored-value error for {table} {name}, got {other:?}"),
+    }
 }

@@ -96,18 +96,25 @@ pub struct ImageBody {
     pub created_at: i64,
 }
 
-impl From<Image> for ImageBody {
-    fn from(i: Image) -> Self {
-        Self {
+/// Pose and camera as the store encodes them (the store parsed them as it read the row).
+impl TryFrom<Image> for ImageBody {
+    type Error = ApiError;
+
+    fn try_from(i: Image) -> Result<Self, ApiError> {
+        Ok(Self {
             id: i.id,
             name: i.name,
             split: i.split.as_str().to_owned(),
             source: i.source.as_str().to_owned(),
-            pose: i.pose,
-            camera: i.camera,
+            pose: serde_json::to_value(i.pose).map_err(ApiError::internal)?,
+            camera: i
+                .camera
+                .map(serde_json::to_value)
+                .transpose()
+                .map_err(ApiError::internal)?,
             produced_by_job: i.produced_by_job,
             created_at: i.created_at,
-        }
+        })
     }
 }
 
@@ -462,11 +469,8 @@ impl Manager {
                         name: p.name.clone(),
                         split,
                         source: Source::Real,
-                        pose: serde_json::to_value(p.pose).map_err(ApiError::internal)?,
-                        camera: p
-                            .camera
-                            .map(|c| serde_json::to_value(c).map_err(ApiError::internal))
-                            .transpose()?,
+                        pose: p.pose,
+                        camera: p.camera,
                         blob_key: blob.key,
                         produced_by_job: None,
                     })
@@ -491,7 +495,7 @@ impl Manager {
                     .update(
                         env.id,
                         EnvironmentFields {
-                            camera: Some(serde_json::to_value(c).map_err(ApiError::internal)?),
+                            camera: Some(c),
                             ..Default::default()
                         },
                     )
@@ -595,10 +599,8 @@ impl Manager {
                 name,
                 split,
                 source: Source::Real,
-                pose: serde_json::to_value(pose).map_err(ApiError::internal)?,
-                camera: camera
-                    .map(|c| serde_json::to_value(c).map_err(ApiError::internal))
-                    .transpose()?,
+                pose,
+                camera,
                 blob_key: blob.key,
                 produced_by_job: None,
             })
@@ -610,7 +612,7 @@ impl Manager {
             serde_json::json!({"image": created.id, "name": created.name}),
         )
         .await?;
-        Ok(created.into())
+        created.try_into()
     }
 
     /// An environment's images, filtered.
@@ -648,14 +650,13 @@ impl Manager {
                 other => return Err(invalid(format!("unknown query parameter {other:?}"))),
             }
         }
-        Ok(self
-            .store
+        self.store
             .images()
             .list(env.id, &filter)
             .await?
             .into_iter()
-            .map(ImageBody::from)
-            .collect())
+            .map(ImageBody::try_from)
+            .collect()
     }
 
     /// Stores a scene mesh after loading it.

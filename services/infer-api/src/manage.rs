@@ -50,31 +50,26 @@ pub struct EnvironmentBody {
     pub updated_at: i64,
 }
 
-/// A stored geodetic origin that does not parse is an internal error (the API stores only valid
-/// ones), never silently left out of the answer.
+/// The store parses the camera and geodetic origin as it reads the row (one that does not parse
+/// is the store's error, an internal error here, never silently left out of the answer); the
+/// camera is shown as the store encodes it.
 impl TryFrom<Environment> for EnvironmentBody {
     type Error = ApiError;
 
     fn try_from(e: Environment) -> Result<Self, ApiError> {
-        let geodetic_origin = e
-            .geodetic_origin
-            .map(serde_json::from_value::<Geodetic>)
-            .transpose()
-            .map_err(|err| {
-                ApiError::internal(anyhow::anyhow!(
-                    "environment {:?}: stored geodetic origin: {err}",
-                    e.name
-                ))
-            })?;
         Ok(Self {
-            geodetic_origin: geodetic_origin.map(|g| GeodeticBody {
+            camera: e
+                .camera
+                .map(serde_json::to_value)
+                .transpose()
+                .map_err(ApiError::internal)?,
+            geodetic_origin: e.geodetic_origin.map(|g| GeodeticBody {
                 lat: g.lat,
                 lon: g.lon,
                 height: g.height,
             }),
             name: e.name,
             description: e.description,
-            camera: e.camera,
             extent: e.extent,
             created_at: e.created_at,
             updated_at: e.updated_at,
@@ -132,14 +127,15 @@ fn fields(
     geodetic_origin: Option<GeodeticBody>,
     extent: Option<Value>,
 ) -> Result<EnvironmentFields, ApiError> {
-    if let Some(c) = &camera {
-        serde_json::from_value::<Camera>(c.clone()).map_err(|e| {
+    let camera = camera
+        .map(serde_json::from_value::<Camera>)
+        .transpose()
+        .map_err(|e| {
             ApiError::new(
                 ErrorCode::InvalidArgument,
                 format!("camera: {e} (expected {{\"width\",\"height\",\"model\":\"PINHOLE\",\"fx\",\"fy\",\"cx\",\"cy\"}})"),
             )
         })?;
-    }
     let geodetic_origin = match geodetic_origin {
         None => None,
         Some(g) => {
@@ -154,7 +150,7 @@ fn fields(
                     "geodetic_origin: lat must be in [-90, 90], lon in [-180, 360], all finite",
                 ));
             }
-            Some(serde_json::to_value(g).map_err(ApiError::internal)?)
+            Some(g)
         }
     };
     Ok(EnvironmentFields {

@@ -14,7 +14,7 @@
 use std::collections::HashMap;
 use std::sync::{Arc, RwLock};
 
-use squeezepose_geom::{EnuFrame, Geodetic};
+use squeezepose_geom::EnuFrame;
 use squeezepose_model::{EngineOptions, PoseModel};
 use squeezepose_store::blobs::BlobStore;
 use squeezepose_store::environments::Environment;
@@ -41,13 +41,13 @@ pub struct EnvironmentInfo {
 
 impl EnvironmentInfo {
     fn from_row(env: &Environment) -> Self {
-        let enu = env.geodetic_origin.as_ref().and_then(|v| {
-            match serde_json::from_value::<Geodetic>(v.clone()) {
-                Ok(g) if g.is_valid() => Some(EnuFrame::new(g)),
-                _ => {
-                    tracing::warn!(environment = %env.name, "ignoring an invalid geodetic origin");
-                    None
-                }
+        // The store parsed the origin; one out of range (the API stores none) is left out loudly.
+        let enu = env.geodetic_origin.and_then(|g| {
+            if g.is_valid() {
+                Some(EnuFrame::new(g))
+            } else {
+                tracing::warn!(environment = %env.name, "ignoring an out-of-range geodetic origin");
+                None
             }
         });
         Self {

@@ -32,16 +32,15 @@ use tokio_util::sync::CancellationToken;
 pub const KINDS: [JobKind; 1] = [JobKind::Render];
 
 /// The camera of an environment's views: its own intrinsics, else those of its first real
-/// training image.
+/// training image. (The store parses stored cameras; one that does not parse is a permanent
+/// failure of the job, never skipped.)
 pub async fn environment_camera(
     store: &Store,
     environment_id: i64,
-    env_camera: Option<&Value>,
+    env_camera: Option<&Camera>,
 ) -> Result<Option<Camera>, JobError> {
     if let Some(c) = env_camera {
-        return serde_json::from_value(c.clone())
-            .map(Some)
-            .map_err(|e| JobError::permanent(format!("the environment's camera: {e}")));
+        return Ok(Some(*c));
     }
     let first = store
         .images()
@@ -55,19 +54,8 @@ pub async fn environment_camera(
             },
         )
         .await
-        .map_err(JobError::retryable)?;
-    // A stored camera that does not parse fails the job: it is never silently skipped.
-    match first.first() {
-        Some(image) => image
-            .camera
-            .clone()
-            .map(serde_json::from_value)
-            .transpose()
-            .map_err(|e| {
-                JobError::permanent(format!("image {:?}: stored camera: {e}", image.name))
-            }),
-        None => Ok(None),
-    }
+        .map_err(JobError::from)?;
+    Ok(first.first().and_then(|image| image.camera))
 }
 
 /// Shared state of a render worker.
@@ -96,7 +84,7 @@ impl RenderWorker {
             .environments()
             .get(env_id)
             .await
-            .map_err(JobError::retryable)?
+            .map_err(JobError::from)?
             .ok_or_else(|| JobError::permanent(format!("environment {env_id} is gone")))?;
         let scene_row = self
             .store
@@ -115,8 +103,8 @@ impl RenderWorker {
                     env.name
                 ))
             })?;
-        // A stored pose that does not parse fails the job: dropping it would sample around a
-        // different trajectory than the one stored.
+        // A stored pose that does not parse fails the job (the store's error is permanent):
+        // dropping it would sample around a different trajectory than the one stored.
         let training: Vec<Pose> = self
             .store
             .images()
@@ -130,14 +118,10 @@ impl RenderWorker {
                 },
             )
             .await
-            .map_err(JobError::retryable)?
+            .map_err(JobError::from)?
             .into_iter()
-            .map(|i| {
-                serde_json::from_value(i.pose).map_err(|e| {
-                    JobError::permanent(format!("image {:?}: stored pose: {e}", i.name))
-                })
-            })
-            .collect::<Result<_, _>>()?;
+            .map(|i| i.pose)
+            .collect();
         if training.is_empty() && params.sampler != SamplerKind::Volume {
             return Err(JobError::permanent(
                 "the environment has no real training images to sample poses around (use sampler volume)",
@@ -178,13 +162,13 @@ impl RenderWorker {
                     name: format!("render/{}/{i:05}.jpg", job.id),
                     split: Split::Train,
                     source: Source::Rendered,
-                    pose: serde_json::to_value(pose).map_err(JobError::permanent)?,
-                    camera: Some(camera_json.clone()),
+                    pose,
+                    camera: Some(camera),
                     blob_key: blob.key,
                     produced_by_job: Some(job.id),
                 })
                 .await
-                .map_err(JobError::retryable)?;
+                .map_err(JobError::from)?;
             ctx.set_progress(0.9 + 0.1 * (i + 1) as f64 / n as f64, "storing views");
         }
         tracing::info!(job_id = job.id, environment = %env.name, views = n, "rendered views");

@@ -136,17 +136,15 @@ impl TrainerWorker {
                     },
                 )
                 .await
-                .map_err(retryable)?;
+                .map_err(JobError::from)?;
+            // (A stored pose that does not parse is the store's permanent error, never skipped.)
             let Some(last) = page.last() else { break };
             after = Some(last.id);
             for image in page {
-                let pose: Pose = serde_json::from_value(image.pose.clone()).map_err(|e| {
-                    JobError::permanent(format!("image {:?}: stored pose: {e}", image.name))
-                })?;
                 let bytes = self.blobs.get(&image.blob_key).await.map_err(retryable)?;
                 out.push(Fetched {
                     name: image.name,
-                    pose,
+                    pose: image.pose,
                     bytes,
                     rendered: image.source == Source::Rendered,
                 });
@@ -188,7 +186,7 @@ impl TrainerWorker {
             .environments()
             .get(env_id)
             .await
-            .map_err(retryable)?
+            .map_err(JobError::from)?
             .ok_or_else(|| JobError::permanent(format!("environment {env_id} is gone")))?;
         ctx.set_progress(0.0, "fetching images");
         let mut train_images = self.fetch(env_id, Split::Train, Some(Source::Real)).await?;

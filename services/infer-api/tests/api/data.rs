@@ -74,7 +74,7 @@ async fn a_dataset_archive_imports_every_image_or_none(db: Db) {
     );
     // The environment took the dataset's camera.
     let env_now = app.store.environments().get(env.id).await.unwrap().unwrap();
-    assert_eq!(env_now.camera.unwrap()["width"], 64);
+    assert_eq!(env_now.camera.unwrap().width, 64);
     // The same archive again: one name is taken, nothing more is imported.
     let r = post_dataset(&app, &key, "?format=colmap", colmap_archive("a", 4)).await;
     assert_eq!(error_code(r).await, (409, "already_exists".to_owned()));

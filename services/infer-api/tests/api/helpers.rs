@@ -272,7 +272,7 @@ impl TestApp {
     pub(crate) async fn create_environment(
         &self,
         name: &str,
-        origin: Option<serde_json::Value>,
+        origin: Option<squeezepose_geom::Geodetic>,
     ) -> Environment {
         self.store
             .environments()

@@ -183,9 +183,7 @@ async fn a_geo_referenced_environment_answers_the_wgs84_position_of_the_camera(d
         lon: 8.5417,
         height: 408.0,
     };
-    let env = app
-        .create_environment("zurich", Some(serde_json::to_value(origin).unwrap()))
-        .await;
+    let env = app.create_environment("zurich", Some(origin)).await;
     app.register_model(&env, &model_file(2), true).await;
     let key = app.key(Role::Reader, Some(env.id)).await;
     let r = app
