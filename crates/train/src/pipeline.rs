@@ -41,7 +41,7 @@ impl Default for Recipe {
             val_fraction: 0.1,
             photometric: true,
             train: TrainConfig {
-                steps: Some(1000),
+                steps: Some(2000),
                 batch_size: 16,
                 patience: None,
                 real_share: 0.25,
