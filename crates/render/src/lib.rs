@@ -7,7 +7,11 @@
 //!   PLY (ascii, binary little/big endian; vertex colours; per-vertex `u v`/`s t` with a
 //!   `comment TextureFile` texture). Degenerate and non-finite triangles are skipped and counted in
 //!   [`LoadStats`]; an empty mesh is an error; a missing texture is an error unless
-//!   [`LoadOptions::allow_missing_textures`] (then it is grey).
+//!   [`LoadOptions::allow_missing_textures`] (then it is grey). Mesh files are untrusted input:
+//!   [`load_scene_with`] takes a [`LoadPolicy`] that confines the files a mesh names to an upload's
+//!   folder ([`LoadPolicy::confined`]: relative paths only, no `..`, no links, no URI schemes) and
+//!   bounds what it may declare ([`MeshLimits`]: file sizes, vertices, triangles, texture sizes,
+//!   node depth), checked before allocating; [`load_scene`] is the trusted default for local files.
 //! - **Rendering** ([`render`], [`Renderer`]): a CPU rasterizer with a z-buffer, near-plane clipping,
 //!   no back-face culling, perspective-correct attributes, trilinear mip-mapped texture filtering and
 //!   optional supersampling, a background colour; [`Renderer::render_all`] is parallel over views
@@ -16,7 +20,8 @@
 //! - **Augmentation** ([`augment`]): exposure, white balance, gamma, blur, noise and JPEG re-encoding
 //!   of an RGB image with a seeded RNG; never a geometric change.
 //! - **Uploads** ([`upload`]): a mesh from its bytes (a GLB file or a zip of OBJ + MTL + textures,
-//!   unpacked safely), as the API checks an upload and the render worker loads it.
+//!   unpacked safely), as the API checks an upload and the render worker loads it; always confined
+//!   to the upload.
 //!
 //! # Conventions
 //! Poses are [`squeezepose_geom::Pose`] (camera-to-world, OpenCV camera axes x right, y down,
@@ -54,7 +59,7 @@ pub mod upload;
 
 pub use augment::{PhotometricConfig, PhotometricParams, augment};
 pub use image::{Rgb, RgbImage};
-pub use load::{LoadOptions, load_scene};
+pub use load::{LoadOptions, LoadPolicy, MeshLimits, load_scene, load_scene_with};
 pub use raster::{Coverage, RenderOptions, Renderer, render};
 pub use scene::{LoadStats, Material, MeshBuilder, Scene, Texture};
 
@@ -124,6 +129,28 @@ pub enum RenderError {
         /// The texture file (or material library) it refers to.
         texture: PathBuf,
         /// Why it could not be used.
+        message: String,
+    },
+    /// A file the mesh names that the [`LoadPolicy`] does not allow it to name (outside an
+    /// upload's folder, through a link, or by a URI scheme). The reason depends on the name alone,
+    /// never on what exists outside the folder; `reference` says which reference it was (a buffer
+    /// or image number, a material), not the name, which may be a server path.
+    #[error("{mesh}: {reference} refused: {reason}")]
+    Refused {
+        /// The mesh file.
+        mesh: PathBuf,
+        /// Which reference (e.g. `buffer 0`, `image 2`, `material library 1`).
+        reference: String,
+        /// Why.
+        reason: String,
+    },
+    /// The mesh, or a file or count it declares, exceeds a [`MeshLimits`] bound (checked before
+    /// allocating).
+    #[error("{path} is too large: {message}")]
+    TooLarge {
+        /// The mesh file.
+        path: PathBuf,
+        /// Which limit, and by how much.
         message: String,
     },
     /// The mesh has no renderable triangle (none at all, or all degenerate).

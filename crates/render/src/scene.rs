@@ -382,6 +382,11 @@ impl MeshBuilder {
         self.positions.len()
     }
 
+    /// Number of triangles added so far (kept or skipped).
+    pub fn triangles_read(&self) -> usize {
+        self.stats.triangles_read
+    }
+
     /// Adds a triangle of existing vertices with material `material`; returns whether it was kept.
     /// Triangles with a non-finite corner, two equal corners or zero area are skipped and counted.
     ///

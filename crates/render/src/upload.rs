@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use squeezepose_dataset::archive::{self, ArchiveError, Limits};
 
-use crate::{LoadOptions, Scene};
+use crate::{LoadOptions, LoadPolicy, Scene};
 
 /// The format of a mesh's bytes (the store's scene formats, one to one).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -104,26 +104,37 @@ fn find_mesh(root: &Path, files: &[PathBuf]) -> Result<PathBuf, SceneError> {
     ))
 }
 
-/// Loads a mesh from its stored bytes. Paths in error messages are relative to the upload.
+/// Loads a mesh from its stored bytes, confined to the upload ([`LoadPolicy::confined`] on the
+/// folder it is unpacked into: the mesh may name only files of the upload, by relative path, and
+/// the sizes it declares are bounded by the default [`crate::MeshLimits`]). Paths in error
+/// messages are relative to the upload.
 pub fn load(bytes: &[u8], format: MeshFormat) -> Result<Scene, SceneError> {
     let dir = tempfile::tempdir()?;
-    let path = match format {
+    let (root, path) = match format {
         MeshFormat::Zip => {
             let archive_path = dir.path().join("upload.zip");
             std::fs::write(&archive_path, bytes)?;
             let root = dir.path().join("scene");
             let x = archive::extract(&archive_path, &root, Limits::default())?;
-            find_mesh(&root, &x.files)?
+            let path = find_mesh(&root, &x.files)?;
+            (root, path)
         }
         other => {
-            let path = dir.path().join(format!("scene.{}", other.extension()));
+            // Alone in its folder: a name in it can reach nothing but the file itself.
+            let root = dir.path().join("scene");
+            std::fs::create_dir(&root)?;
+            let path = root.join(format!("scene.{}", other.extension()));
             std::fs::write(&path, bytes)?;
-            path
+            (root, path)
         }
     };
     let prefix = format!("{}/", dir.path().display());
+    let policy = LoadPolicy::confined(&root);
     // A malformed mesh must never take the process down: a panic in a loader is a bad upload.
-    let loaded = std::panic::catch_unwind(|| crate::load_scene(&path, &LoadOptions::default()));
+    // (Allocation failures abort whatever catches them: the policy's limits prevent those.)
+    let loaded = std::panic::catch_unwind(|| {
+        crate::load_scene_with(&path, &LoadOptions::default(), &policy)
+    });
     match loaded {
         Ok(Ok(scene)) => Ok(scene),
         Ok(Err(e)) => Err(SceneError::Load(e.to_string().replace(&prefix, ""))),

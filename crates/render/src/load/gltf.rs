@@ -1,57 +1,54 @@
 //! glTF 2.0 / GLB through the `gltf` crate: the default scene's node hierarchy with its transforms,
 //! triangle primitives (lists, strips, fans), `baseColorFactor` × `baseColorTexture` (its
 //! `TEXCOORD_n`), `COLOR_0`. Linear factors and vertex colours are sRGB-encoded for shading.
-//! Images come from buffer views, data URIs or files beside the mesh.
+//! Images come from buffer views, data URIs or files beside the mesh; only those a material's base
+//! colour uses are decoded.
+//!
+//! The `gltf` crate trusts what it reads: its importer opens `file:` URIs and absolute paths, its
+//! accessor readers panic on a type they do not expect and allocate an accessor's declared count,
+//! and nothing stops a node from being its own child. So buffers and images are resolved here
+//! (only `data:` URIs, the GLB chunk and names the [`crate::LoadPolicy`] allows), every accessor
+//! read is checked against its type and its buffer view first, and the node walk refuses cycles
+//! and bounds its depth and the nodes it visits.
 
 use std::path::Path;
 use std::sync::Arc;
 
+use gltf::accessor::{DataType, Dimensions};
 use gltf::mesh::Mode;
+use gltf::{Accessor, Semantic};
 use nalgebra::{Matrix4, Vector3, Vector4};
 
-use super::{LoadOptions, TextureCache, decode, invalid, linear_to_srgb};
+use super::files::SCHEME;
+use super::{Context, RefError, TextureCache, invalid, linear_to_srgb};
 use crate::RenderError;
 use crate::scene::{Material, MeshBuilder, Texture};
 
-pub(super) fn load(path: &Path, options: &LoadOptions) -> Result<MeshBuilder, RenderError> {
-    let gltf = gltf::Gltf::open(path).map_err(|e| invalid(path, format!("glTF: {e}")))?;
-    let base = path.parent().unwrap_or(Path::new("."));
+pub(super) fn load(cx: &Context) -> Result<MeshBuilder, RenderError> {
+    let path = cx.mesh();
+    let limits = cx.limits();
+    let bytes = cx.read_mesh()?;
+    if json_values(&bytes) > limits.max_json_values {
+        return Err(cx.too_large(format!(
+            "more than the limit of {} JSON objects and arrays",
+            limits.max_json_values
+        )));
+    }
+    let gltf = gltf::Gltf::from_slice(&bytes).map_err(|e| invalid(path, format!("glTF: {e}")))?;
+    drop(bytes);
     let document = gltf.document;
-    let buffers = gltf::import_buffers(&document, Some(base), gltf.blob)
-        .map_err(|e| invalid(path, format!("glTF buffers: {e}")))?;
+    if document.materials().len() > limits.max_materials {
+        return Err(cx.too_large(format!(
+            "more than the limit of {} materials",
+            limits.max_materials
+        )));
+    }
+    let buffers = load_buffers(cx, &document, gltf.blob)?;
 
     let mut builder = MeshBuilder::new();
-    let mut cache = TextureCache::new(path, options);
-    // Images, each decoded once.
-    let mut images: Vec<Option<Arc<Texture>>> = Vec::new();
-    for image in document.images() {
-        let texture = match image.source() {
-            gltf::image::Source::View { view, .. } => {
-                let data = &buffers[view.buffer().index()];
-                let bytes = data.get(view.offset()..view.offset() + view.length());
-                let decoded = match bytes {
-                    Some(b) => decode(b),
-                    None => Err("buffer view out of range".into()),
-                };
-                let name = format!("<image {} in buffer view {}>", image.index(), view.index());
-                cache.outcome(Path::new(&name), decoded, &mut builder)?
-            }
-            gltf::image::Source::Uri { uri, .. } => {
-                if let Some(data) = uri.strip_prefix("data:") {
-                    let decoded = data
-                        .split_once(";base64,")
-                        .ok_or_else(|| "only base64 data URIs are supported".to_string())
-                        .and_then(|(_, b64)| base64_decode(b64))
-                        .and_then(|bytes| decode(&bytes));
-                    let name = format!("<image {} data URI>", image.index());
-                    cache.outcome(Path::new(&name), decoded, &mut builder)?
-                } else {
-                    cache.file(&base.join(percent_decode(uri)), &mut builder)?
-                }
-            }
-        };
-        images.push(texture);
-    }
+    let mut cache = TextureCache::new(cx);
+    // Images, each decoded once, when a material uses it.
+    let mut images: Vec<Option<Option<Arc<Texture>>>> = vec![None; document.images().len()];
     // Materials; index `n` is glTF's default material (white).
     let mut materials = Vec::new();
     for m in document.materials() {
@@ -60,10 +57,18 @@ pub(super) fn load(path: &Path, options: &LoadOptions) -> Result<MeshBuilder, Re
         let color = [f[0], f[1], f[2]].map(linear_to_srgb);
         let name = m.name().unwrap_or("material").to_owned();
         let (texture, set) = match pbr.base_color_texture() {
-            Some(info) => (
-                Some(images[info.texture().source().index()].clone()),
-                info.tex_coord(),
-            ),
+            Some(info) => {
+                let image = info.texture().source();
+                let texture = match &images[image.index()] {
+                    Some(t) => t.clone(),
+                    None => {
+                        let t = load_image(&mut cache, &buffers, &image, &mut builder)?;
+                        images[image.index()] = Some(t.clone());
+                        t
+                    }
+                };
+                (Some(texture), info.tex_coord())
+            }
             None => (None, 0),
         };
         let material = match texture {
@@ -83,18 +88,59 @@ pub(super) fn load(path: &Path, options: &LoadOptions) -> Result<MeshBuilder, Re
         0,
     );
 
-    let roots: Vec<(gltf::Node, Matrix4<f64>)> = match document
+    // Depth-first over the node hierarchy. `path` holds the world transforms of the nodes from a
+    // root to the current one; `on_path` refuses a node that is its own ancestor.
+    enum Step {
+        Enter(usize, usize),
+        Exit(usize),
+    }
+    let nodes: Vec<gltf::Node> = document.nodes().collect();
+    let mut on_path = vec![false; nodes.len()];
+    let mut path_worlds: Vec<Matrix4<f64>> = Vec::new();
+    let mut visited = 0usize;
+    let mut stack: Vec<Step> = match document
         .default_scene()
         .or_else(|| document.scenes().next())
     {
-        Some(scene) => scene.nodes().map(|n| (n, Matrix4::identity())).collect(),
+        Some(scene) => scene.nodes().map(|n| Step::Enter(n.index(), 1)).collect(),
         None => Vec::new(),
     };
-    let mut stack = roots;
-    while let Some((node, parent)) = stack.pop() {
+    while let Some(step) = stack.pop() {
+        let (index, depth) = match step {
+            Step::Enter(index, depth) => (index, depth),
+            Step::Exit(index) => {
+                on_path[index] = false;
+                path_worlds.pop();
+                continue;
+            }
+        };
+        if depth > limits.max_node_depth {
+            return Err(cx.too_large(format!(
+                "the node hierarchy is deeper than the limit of {} levels",
+                limits.max_node_depth
+            )));
+        }
+        visited += 1;
+        if visited > limits.max_node_instances {
+            return Err(cx.too_large(format!(
+                "the scene visits more than the limit of {} nodes",
+                limits.max_node_instances
+            )));
+        }
+        if on_path[index] {
+            return Err(invalid(
+                path,
+                format!("node {index} is its own ancestor (a cycle in the node hierarchy)"),
+            ));
+        }
+        let node = &nodes[index];
         let local = node.transform().matrix();
         let local = Matrix4::from_fn(|r, c| local[c][r] as f64);
-        let world = parent * local;
+        let world = path_worlds
+            .last()
+            .copied()
+            .unwrap_or_else(Matrix4::identity)
+            * local;
         if let Some(mesh) = node.mesh() {
             for primitive in mesh.primitives() {
                 let (material, set) = match primitive.material().index() {
@@ -102,9 +148,10 @@ pub(super) fn load(path: &Path, options: &LoadOptions) -> Result<MeshBuilder, Re
                     None => default_material,
                 };
                 add_primitive(
-                    path,
+                    cx,
                     &mut builder,
                     &buffers,
+                    &mesh,
                     &primitive,
                     &world,
                     material,
@@ -112,36 +159,366 @@ pub(super) fn load(path: &Path, options: &LoadOptions) -> Result<MeshBuilder, Re
                 )?;
             }
         }
-        for child in node.children() {
-            stack.push((child, world));
-        }
+        on_path[index] = true;
+        path_worlds.push(world);
+        stack.push(Step::Exit(index));
+        stack.extend(
+            node.children()
+                .map(|child| Step::Enter(child.index(), depth + 1)),
+        );
     }
     Ok(builder)
 }
 
-fn add_primitive(
-    path: &Path,
+/// The JSON objects and arrays of a glTF file (of its JSON chunk, for a GLB), counted before serde
+/// builds them.
+fn json_values(bytes: &[u8]) -> usize {
+    let json = match bytes {
+        [
+            b'g',
+            b'l',
+            b'T',
+            b'F',
+            _,
+            _,
+            _,
+            _,
+            _,
+            _,
+            _,
+            _,
+            l0,
+            l1,
+            l2,
+            l3,
+            _,
+            _,
+            _,
+            _,
+            rest @ ..,
+        ] => {
+            let len = u32::from_le_bytes([*l0, *l1, *l2, *l3]) as usize;
+            &rest[..rest.len().min(len)]
+        }
+        _ => bytes,
+    };
+    let (mut count, mut in_string, mut escaped) = (0usize, false, false);
+    for &b in json {
+        if in_string {
+            if escaped {
+                escaped = false;
+            } else if b == b'\\' {
+                escaped = true;
+            } else if b == b'"' {
+                in_string = false;
+            }
+        } else {
+            match b {
+                b'"' => in_string = true,
+                b'{' | b'[' => count += 1,
+                _ => {}
+            }
+        }
+    }
+    count
+}
+
+/// A URI in a glTF file.
+enum Uri<'a> {
+    /// `data:`, with what follows the colon.
+    Data(&'a str),
+    /// Any other scheme (`file:`, `http:`, a drive letter): refused.
+    Scheme,
+    /// A relative reference, percent-decoded: a path relative to the glTF file.
+    Path(String),
+}
+
+impl<'a> Uri<'a> {
+    /// Classifies `uri` by RFC 3986: a scheme is a letter followed by letters, digits, `+`, `-` or
+    /// `.`, up to the first `:` (which must come before any `/`).
+    fn parse(uri: &'a str) -> Self {
+        if let Some((scheme, rest)) = uri.split_once(':') {
+            let mut chars = scheme.chars();
+            let is_scheme = chars.next().is_some_and(|c| c.is_ascii_alphabetic())
+                && chars.all(|c| c.is_ascii_alphanumeric() || matches!(c, '+' | '-' | '.'));
+            if is_scheme {
+                return if scheme.eq_ignore_ascii_case("data") {
+                    Self::Data(rest)
+                } else {
+                    Self::Scheme
+                };
+            }
+        }
+        Self::Path(percent_decode(uri))
+    }
+}
+
+/// The bytes of a `data:` URI (what follows `data:`): base64 only.
+fn data_uri(rest: &str) -> Result<Vec<u8>, String> {
+    let (_, b64) = rest
+        .split_once(";base64,")
+        .ok_or_else(|| "only base64 data URIs are supported".to_string())?;
+    base64_decode(b64)
+}
+
+/// The data of every buffer: the GLB chunk, a data URI, or a file the policy allows, each within
+/// [`crate::MeshLimits::max_buffer_bytes`] and at least its `byteLength`.
+fn load_buffers(
+    cx: &Context,
+    document: &gltf::Document,
+    mut blob: Option<Vec<u8>>,
+) -> Result<Vec<Vec<u8>>, RenderError> {
+    let path = cx.mesh();
+    let max = cx.limits().max_buffer_bytes;
+    let mut buffers = Vec::new();
+    for buffer in document.buffers() {
+        let i = buffer.index();
+        let length = buffer.length();
+        if length as u64 > max {
+            return Err(cx.too_large(format!(
+                "buffer {i} declares {length} bytes, more than the limit of {max}"
+            )));
+        }
+        let refused = |reason: &str| RenderError::Refused {
+            mesh: path.to_owned(),
+            reference: format!("buffer {i}"),
+            reason: reason.into(),
+        };
+        let data = match buffer.source() {
+            gltf::buffer::Source::Bin => blob.take().ok_or_else(|| {
+                invalid(
+                    path,
+                    format!("buffer {i} refers to a GLB binary chunk that is missing"),
+                )
+            })?,
+            gltf::buffer::Source::Uri(uri) => match Uri::parse(uri) {
+                Uri::Data(rest) => {
+                    data_uri(rest).map_err(|e| invalid(path, format!("buffer {i}: {e}")))?
+                }
+                Uri::Scheme => return Err(refused(SCHEME)),
+                Uri::Path(name) => {
+                    let file = match cx.files.reference(&name) {
+                        Ok(file) => file,
+                        Err(RefError::Refused(reason)) => return Err(refused(reason)),
+                        Err(RefError::Unusable { path, message }) => {
+                            return Err(RenderError::Io {
+                                path,
+                                source: std::io::Error::other(message),
+                            });
+                        }
+                    };
+                    cx.files
+                        .read(&file, max, "a glTF buffer")
+                        .map_err(|e| cx.read_error(&file, e))?
+                }
+            },
+        };
+        if data.len() < length {
+            return Err(invalid(
+                path,
+                format!(
+                    "buffer {i} holds {} bytes, fewer than its byteLength {length}",
+                    data.len()
+                ),
+            ));
+        }
+        buffers.push(data);
+    }
+    Ok(buffers)
+}
+
+/// The texture of `image`: from a buffer view, a data URI, or a file the policy allows.
+fn load_image(
+    cache: &mut TextureCache,
+    buffers: &[Vec<u8>],
+    image: &gltf::Image,
     builder: &mut MeshBuilder,
-    buffers: &[gltf::buffer::Data],
+) -> Result<Option<Arc<Texture>>, RenderError> {
+    let index = image.index();
+    match image.source() {
+        gltf::image::Source::View { view, .. } => {
+            let bytes = buffers.get(view.buffer().index()).and_then(|data| {
+                let end = view.offset().checked_add(view.length())?;
+                data.get(view.offset()..end)
+            });
+            let decoded = match bytes {
+                Some(b) => cache.decode(b),
+                None => Err("buffer view out of range".into()),
+            };
+            let name = format!("<image {index} in buffer view {}>", view.index());
+            cache.outcome(Path::new(&name), decoded, builder)
+        }
+        gltf::image::Source::Uri { uri, .. } => match Uri::parse(uri) {
+            Uri::Data(rest) => {
+                let decoded = data_uri(rest).and_then(|bytes| cache.decode(&bytes));
+                let name = format!("<image {index} data URI>");
+                cache.outcome(Path::new(&name), decoded, builder)
+            }
+            Uri::Scheme => cache
+                .refused(format!("image {index}"), SCHEME, builder)
+                .map(|()| None),
+            Uri::Path(name) => cache.named(&name, || format!("image {index}"), builder),
+        },
+    }
+}
+
+/// Checks that `accessor` has one of `types` × `dims` and that its elements (and its sparse
+/// indices and values) lie inside their buffer views and buffers, so that the `gltf` readers
+/// neither panic nor read past the data. Messages name accessors and views, never data.
+fn check_accessor(
+    accessor: &Accessor,
+    buffers: &[Vec<u8>],
+    types: &[DataType],
+    dims: &[Dimensions],
+) -> Result<(), String> {
+    let i = accessor.index();
+    if !types.contains(&accessor.data_type()) || !dims.contains(&accessor.dimensions()) {
+        return Err(format!(
+            "accessor {i} has an unsupported type ({:?} {:?})",
+            accessor.data_type(),
+            accessor.dimensions()
+        ));
+    }
+    let count = accessor.count();
+    if count == 0 {
+        return Err(format!("accessor {i} is empty"));
+    }
+    let element = accessor.size();
+    if let Some(view) = accessor.view() {
+        check_view(&view, accessor.offset(), count, element, buffers)
+            .map_err(|m| format!("accessor {i}: {m}"))?;
+    }
+    if let Some(sparse) = accessor.sparse() {
+        let k = sparse.count();
+        if k == 0 || k > count {
+            return Err(format!(
+                "accessor {i}: {k} sparse values for {count} elements"
+            ));
+        }
+        let indices = sparse.indices();
+        check_view(
+            &indices.view(),
+            indices.offset(),
+            k,
+            indices.index_type().size(),
+            buffers,
+        )
+        .map_err(|m| format!("accessor {i} sparse indices: {m}"))?;
+        let values = sparse.values();
+        check_view(&values.view(), values.offset(), k, element, buffers)
+            .map_err(|m| format!("accessor {i} sparse values: {m}"))?;
+    }
+    Ok(())
+}
+
+/// `count` elements of `element` bytes from `offset` in `view` (with its stride) lie inside the
+/// view, and the view inside its buffer.
+fn check_view(
+    view: &gltf::buffer::View,
+    offset: usize,
+    count: usize,
+    element: usize,
+    buffers: &[Vec<u8>],
+) -> Result<(), String> {
+    let v = view.index();
+    let stride = view.stride().unwrap_or(element);
+    if stride < element {
+        return Err(format!(
+            "buffer view {v} has a byteStride of {stride}, less than an element's {element} bytes"
+        ));
+    }
+    let end = (count - 1)
+        .checked_mul(stride)
+        .and_then(|b| b.checked_add(element))
+        .and_then(|b| b.checked_add(offset));
+    if end.is_none_or(|end| end > view.length()) {
+        return Err(format!(
+            "{count} elements from byte {offset} do not fit in buffer view {v} ({} bytes)",
+            view.length()
+        ));
+    }
+    let b = view.buffer().index();
+    let inside = buffers.get(b).is_some_and(|data| {
+        view.offset()
+            .checked_add(view.length())
+            .is_some_and(|end| end <= data.len())
+    });
+    if !inside {
+        return Err(format!("buffer view {v} lies outside buffer {b}"));
+    }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn add_primitive(
+    cx: &Context,
+    builder: &mut MeshBuilder,
+    buffers: &[Vec<u8>],
+    mesh: &gltf::Mesh,
     primitive: &gltf::Primitive,
     world: &Matrix4<f64>,
     material: u32,
     set: u32,
 ) -> Result<(), RenderError> {
+    let path = cx.mesh();
     let mode = primitive.mode();
     if !matches!(
         mode,
         Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan
     ) {
-        tracing::warn!(mesh = %path.display(), ?mode, "skipping a non-triangle glTF primitive");
+        tracing::warn!(mesh = %cx.files.shown(path).display(), ?mode, "skipping a non-triangle glTF primitive");
         return Ok(());
     }
+    let what = format!("mesh {} primitive {}", mesh.index(), primitive.index());
+    let bad = |m: String| invalid(path, format!("{what}: {m}"));
+    let Some(positions) = primitive.get(&Semantic::Positions) else {
+        return Err(bad("no POSITION attribute".into()));
+    };
+    check_accessor(&positions, buffers, &[DataType::F32], &[Dimensions::Vec3]).map_err(bad)?;
+    let n = positions.count();
+    let index_accessor = primitive.indices();
+    if let Some(a) = &index_accessor {
+        check_accessor(
+            a,
+            buffers,
+            &[DataType::U8, DataType::U16, DataType::U32],
+            &[Dimensions::Scalar],
+        )
+        .map_err(bad)?;
+    }
+    let index_count = index_accessor.as_ref().map_or(n, |a| a.count());
+    let triangles = match mode {
+        Mode::Triangles => index_count / 3,
+        _ => index_count.saturating_sub(2),
+    };
+    // Before anything is read: the readers allocate what the accessors declare.
+    cx.reserve(builder, n, triangles)?;
+    let tex_coords = primitive.get(&Semantic::TexCoords(set));
+    if let Some(a) = &tex_coords {
+        check_accessor(
+            a,
+            buffers,
+            &[DataType::F32, DataType::U8, DataType::U16],
+            &[Dimensions::Vec2],
+        )
+        .map_err(bad)?;
+    }
+    let colors = primitive.get(&Semantic::Colors(0));
+    if let Some(a) = &colors {
+        check_accessor(
+            a,
+            buffers,
+            &[DataType::F32, DataType::U8, DataType::U16],
+            &[Dimensions::Vec3, Dimensions::Vec4],
+        )
+        .map_err(bad)?;
+    }
+
     let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| &d[..]));
     let Some(positions) = reader.read_positions() else {
-        return Err(invalid(path, "a primitive has no POSITION attribute"));
+        return Err(bad("the POSITION attribute cannot be read".into()));
     };
     let positions: Vec<[f32; 3]> = positions.collect();
-    let n = positions.len();
     let uvs: Option<Vec<[f32; 2]>> = reader
         .read_tex_coords(set)
         .map(|t| t.into_f32().collect())
@@ -163,6 +540,15 @@ fn add_primitive(
             colors.as_ref().map(|c| c[i].map(linear_to_srgb)),
         );
     }
+    // Indices are checked before any triangle is built, and the message does not repeat the value:
+    // in a trusted file a buffer may be any file, and its bytes have no place in an error.
+    if indices.iter().any(|&i| i as usize >= n) {
+        let accessor =
+            index_accessor.map_or(String::new(), |a| format!(" (accessor {})", a.index()));
+        return Err(bad(format!(
+            "an index{accessor} is out of range ({n} vertices)"
+        )));
+    }
     // A mirroring transform flips the winding; flip it back so front faces stay front faces.
     let mirrored = world.fixed_view::<3, 3>(0, 0).determinant() < 0.0;
     let mut triangles: Vec<[u32; 3]> = Vec::new();
@@ -181,12 +567,6 @@ fn add_primitive(
         }
     }
     for t in triangles {
-        if let Some(&bad) = t.iter().find(|&&i| i as usize >= n) {
-            return Err(invalid(
-                path,
-                format!("vertex index {bad} out of range ({n} vertices)"),
-            ));
-        }
         let t = if mirrored { [t[0], t[2], t[1]] } else { t };
         builder.add_triangle(t.map(|i| base + i), material);
     }
@@ -243,6 +623,35 @@ fn percent_decode(uri: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn json_values_are_counted_outside_strings() {
+        assert_eq!(json_values(br#"{"a":[1,{"b":"{[\"{"}],"c":{}}"#), 4);
+        let mut glb = b"glTF\x02\0\0\0\0\0\0\0\x04\0\0\0JSON[{}]".to_vec();
+        glb.extend_from_slice(b"\0\0\0\0BIN\0{{{{");
+        assert_eq!(json_values(&glb), 2);
+    }
+
+    #[test]
+    fn uris_are_classified_by_scheme() {
+        assert!(matches!(
+            Uri::parse("data:x;base64,AA"),
+            Uri::Data("x;base64,AA")
+        ));
+        for scheme in [
+            "file:///etc/passwd",
+            "file:x",
+            "http://x",
+            "C:/x",
+            "a+b.c-d:x",
+        ] {
+            assert!(matches!(Uri::parse(scheme), Uri::Scheme), "{scheme}");
+        }
+        for path in ["a.bin", "dir/a:b.bin", "../a.bin", "/abs", "1a:b"] {
+            assert!(matches!(Uri::parse(path), Uri::Path(_)), "{path}");
+        }
+        assert!(matches!(Uri::parse("my%20file.bin"), Uri::Path(p) if p == "my file.bin"));
+    }
 
     #[test]
     fn base64_and_percent_decoding() {
