@@ -624,6 +624,17 @@ pub fn decode(bytes: &[u8]) -> Result<RgbImage, DcError> {
 /// component needs only the DC terms. A component whose block would become more than 8 pixels on
 /// an axis (4:1:1 chroma at 1/2 scale) is [`DcError::Unsupported`].
 pub fn decode_scaled(bytes: &[u8], denominator: u32) -> Result<RgbImage, DcError> {
+    decode_scaled_frame(bytes, denominator, None)
+}
+
+/// [`decode_scaled`], refusing ([`DcError::Corrupt`], before anything is allocated for it) a frame
+/// header other than `expect` (width, height): the preprocessing checked the size of the frame it
+/// found, and the frame decoded must be that one.
+pub(crate) fn decode_scaled_frame(
+    bytes: &[u8],
+    denominator: u32,
+    expect: Option<(u32, u32)>,
+) -> Result<RgbImage, DcError> {
     if !matches!(denominator, 2 | 4 | 8) {
         return Err(DcError::Unsupported("scale other than 1/2, 1/4 or 1/8"));
     }
@@ -674,7 +685,7 @@ pub fn decode_scaled(bytes: &[u8], denominator: u32) -> Result<RgbImage, DcError
                 if frame.is_some() {
                     return Err(DcError::Unsupported("several frames"));
                 }
-                frame = Some(parse_sof(seg, per_block)?);
+                frame = Some(parse_sof(seg, per_block, expect)?);
             }
             0xC2 | 0xC3 | 0xC5..=0xC7 | 0xC9..=0xCB | 0xCD..=0xCF => {
                 return Err(DcError::Unsupported("not a sequential Huffman frame"));
@@ -712,7 +723,7 @@ pub fn decode_scaled(bytes: &[u8], denominator: u32) -> Result<RgbImage, DcError
     Ok(assemble(&frame, colour, denominator))
 }
 
-fn parse_sof(seg: &[u8], per_block: u32) -> Result<Frame, DcError> {
+fn parse_sof(seg: &[u8], per_block: u32, expect: Option<(u32, u32)>) -> Result<Frame, DcError> {
     if seg.len() < 6 {
         return corrupt("short frame header");
     }
@@ -727,6 +738,13 @@ fn parse_sof(seg: &[u8], per_block: u32) -> Result<Frame, DcError> {
     }
     if width as u64 * height as u64 > crate::preprocess::MAX_PIXELS {
         return corrupt(format!("{width}x{height} is over the pixel limit"));
+    }
+    if let Some((w, h)) = expect
+        && (w, h) != (width, height)
+    {
+        return corrupt(format!(
+            "the frame header says {width}x{height}, the file's header {w}x{h}"
+        ));
     }
     if n != 1 && n != 3 {
         return Err(DcError::Unsupported("component count other than 1 or 3"));

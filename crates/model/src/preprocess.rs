@@ -2,7 +2,12 @@
 //! same bytes in → same tensor out, everywhere.
 //!
 //! 1. Sniff the format (JPEG or PNG) and read the size from the header; refuse images over
-//!    [`MAX_PIXELS`] before any pixel is decoded.
+//!    [`MAX_PIXELS`] before any pixel is decoded, and (for localization and training) images under
+//!    [`MIN_SIDE`] pixels on a side. The header reader finds the frame the decoder will decode (it
+//!    walks the JPEG markers as `jpeg-decoder` does), the decoder gets a memory limit derived from
+//!    that header, and the decoder's own reading of the header must agree with ours before any
+//!    pixel is decoded: a file that shows one size to the check and another to the decoder is
+//!    refused.
 //! 2. Decode. A JPEG at least twice the needed size is decoded at 1/2, 1/4 or 1/8 scale in the DCT
 //!    domain (the largest reduction that still leaves at least the needed pixels). A baseline JPEG
 //!    goes through [`crate::jpeg_dc`] (at 1/8 luma from the DC terms; otherwise each output pixel
@@ -20,8 +25,30 @@ use fast_image_resize as fir;
 use crate::spec::{IMAGENET_MEAN, IMAGENET_STD, ModelSpec};
 use crate::weights::{ModelMeta, ResizePolicy};
 
-/// Largest image accepted, in pixels (100 megapixels), checked from the header before decoding.
-pub const MAX_PIXELS: u64 = 100_000_000;
+/// Largest image accepted, in pixels: 2²⁶ = 67,108,864 (8192×8192; a 64-megapixel phone's
+/// 9248×6936 fits), checked from the header before decoding.
+///
+/// Why this value: one decode must stay near 1 GB of memory along the whole path. Peak memory
+/// measured per pixel of the image (jpeg-decoder 0.3, png 0.18, 4096×2048 images):
+///
+/// | image                        | [`Preprocessor::run`] (224², reduced scale) | [`decode_rgb`] (full) |
+/// |------------------------------|---------------------------|------------------------|
+/// | baseline JPEG, 4:2:0 / 4:4:4 | 0.4 ([`crate::jpeg_dc`])  | 4.7 / 8.8              |
+/// | progressive JPEG, 4:2:0 / 4:4:4 | 4.0 / 7.0              | 8.1 / 14.1             |
+/// | progressive CMYK JPEG        | 9.5                       | 18.1                   |
+/// | PNG, RGB                     | 3.4                       | 3.1                    |
+///
+/// (jpeg-decoder keeps a progressive frame's coefficients, 2 bytes per sample, at full size
+/// whatever the scale.) At 2²⁶ pixels the preprocessing peaks at 0.64 GB and a full decode at
+/// 1.2 GB in the worst case; at the former 100 megapixels they came to 0.95 and 1.8 GB.
+pub const MAX_PIXELS: u64 = 1 << 26;
+
+/// Smallest width and height, in pixels, of an image to localize or train on
+/// ([`Preprocessor::run`], [`Preprocessor::run_into`]; see [`check_min_size`]): an image under
+/// 16×16 carries too little of the scene to estimate a pose from (upscaling it to the model's
+/// input invents the rest), so the answer would be noise presented as a pose; a 1×1 image is a
+/// probe, not a photo.
+pub const MIN_SIDE: u32 = 16;
 
 /// Why an image could not be preprocessed.
 #[derive(Debug, thiserror::Error)]
@@ -43,6 +70,16 @@ pub enum ImageError {
     /// The header announces a zero-sized image.
     #[error("image has zero width or height")]
     ZeroSize,
+    /// The image is under [`MIN_SIDE`] pixels on a side: too small to localize.
+    #[error(
+        "image is {width}x{height}, smaller than the {MIN_SIDE}x{MIN_SIDE} pixels needed to localize it"
+    )]
+    TooSmall {
+        /// Width from the header.
+        width: u32,
+        /// Height from the header.
+        height: u32,
+    },
     /// The decoder rejected the data (corrupt or truncated file, unsupported variant).
     #[error("cannot decode {format} image: {message}")]
     Decode {
@@ -159,10 +196,12 @@ impl Preprocessor {
             self.tensor_len(),
             "output slot has the wrong length"
         );
-        let (format, width, height) = read_header(bytes)?;
+        let header = read_frame(bytes)?;
+        let (format, width, height) = (header.format, header.width, header.height);
+        check_min_size(width, height)?;
         let (image, fast_jpeg) = match format {
-            ImageFormat::Jpeg => self.decode_jpeg(bytes, width, height)?,
-            ImageFormat::Png => (decode_png(bytes)?, false),
+            ImageFormat::Jpeg => self.decode_jpeg(bytes, &header)?,
+            ImageFormat::Png => (decode_png(bytes, &header)?, false),
         };
         let resampled = self.rgb_into(&image, out)?;
         Ok(PreprocessInfo {
@@ -214,16 +253,13 @@ impl Preprocessor {
     }
 
     /// Decodes a JPEG at the reduction [`Preprocessor::jpeg_reduction`] picks; the flag tells
-    /// whether the fast reduced-scale decoder did it.
-    fn decode_jpeg(
-        &self,
-        bytes: &[u8],
-        width: u32,
-        height: u32,
-    ) -> Result<(RgbImage, bool), ImageError> {
+    /// whether the fast reduced-scale decoder did it. Both decoders are held to the frame of
+    /// `header`.
+    fn decode_jpeg(&self, bytes: &[u8], header: &Header) -> Result<(RgbImage, bool), ImageError> {
+        let (width, height) = (header.width, header.height);
         let d = self.jpeg_reduction(width, height);
         if d > 1 {
-            match crate::jpeg_dc::decode_scaled(bytes, d) {
+            match crate::jpeg_dc::decode_scaled_frame(bytes, d, Some((width, height))) {
                 Ok(image)
                     if (image.width, image.height) == (width.div_ceil(d), height.div_ceil(d)) =>
                 {
@@ -237,7 +273,7 @@ impl Preprocessor {
                 Err(e) => tracing::debug!("{e}; using jpeg-decoder"),
             }
         }
-        decode_jpeg_scaled(bytes, width, height, d).map(|image| (image, false))
+        decode_jpeg_scaled(bytes, header, d).map(|image| (image, false))
     }
 
     /// Resizes/crops `image` into `out`; returns whether a resample happened.
@@ -274,19 +310,38 @@ impl Preprocessor {
     }
 }
 
-/// Decodes a JPEG with `jpeg-decoder` at 1/`d` scale (`d` in 1, 2, 4, 8).
-fn decode_jpeg_scaled(
-    bytes: &[u8],
-    width: u32,
-    height: u32,
-    d: u32,
-) -> Result<RgbImage, ImageError> {
+/// Decodes a JPEG with `jpeg-decoder` at 1/`d` scale (`d` in 1, 2, 4, 8), refusing a frame other
+/// than the one `header` describes.
+///
+/// The decoder's own buffer limit is what a frame of the header's size needs (it counts
+/// components × width × height of its output, which scaling only makes smaller); but it checks that
+/// limit only after decoding every scan, so the real guard is [`jpeg_decoder::Decoder::read_info`],
+/// which stops at the frame header: the decoder's width, height and component count must be the
+/// header's before any scan is decoded.
+fn decode_jpeg_scaled(bytes: &[u8], header: &Header, d: u32) -> Result<RgbImage, ImageError> {
     let err = |e: jpeg_decoder::Error| ImageError::Decode {
         format: "JPEG",
         message: e.to_string(),
     };
+    let (width, height) = (header.width, header.height);
     let mut dec = jpeg_decoder::Decoder::new(Cursor::new(bytes));
-    dec.set_max_decoding_buffer_size(4 * MAX_PIXELS as usize);
+    dec.set_max_decoding_buffer_size(header.samples());
+    dec.read_info().map_err(err)?;
+    let info = dec.info().ok_or_else(|| ImageError::Decode {
+        format: "JPEG",
+        message: "no frame header".into(),
+    })?;
+    use jpeg_decoder::PixelFormat as P;
+    let components = match info.pixel_format {
+        P::L8 | P::L16 => 1,
+        P::RGB24 => 3,
+        P::CMYK32 => 4,
+    };
+    if (info.width as u32, info.height as u32, components)
+        != (width, height, header.components as u32)
+    {
+        return Err(header.mismatch(info.width as u32, info.height as u32, components));
+    }
     if d > 1 {
         // Requesting exactly the 1/d size makes the decoder pick that factor.
         let rw = width.div_ceil(d) as u16;
@@ -299,8 +354,9 @@ fn decode_jpeg_scaled(
         message: "no frame header".into(),
     })?;
     let (w, h) = (info.width as u32, info.height as u32);
+    // The coefficients of a progressive frame go with the decoder, before the RGB copy is made.
+    drop(dec);
     let n = w as usize * h as usize;
-    use jpeg_decoder::PixelFormat as P;
     let data = match info.pixel_format {
         P::RGB24 => pixels,
         P::L8 => pixels.iter().flat_map(|&v| [v, v, v]).collect(),
@@ -346,7 +402,62 @@ pub fn preprocess(
 
 /// Sniffs the format and reads the size from the header only; refuses zero-sized images and images
 /// over [`MAX_PIXELS`].
+///
+/// The size is that of the frame the decoder will decode: JPEG markers are walked as
+/// `jpeg-decoder` walks them (see [`jpeg_frame`]), a PNG's IHDR is its first chunk, as the `png`
+/// crate requires. It does not apply [`MIN_SIDE`] (storing a small image is not an error; see
+/// [`check_min_size`]).
 pub fn read_header(bytes: &[u8]) -> Result<(ImageFormat, u32, u32), ImageError> {
+    let h = read_frame(bytes)?;
+    Ok((h.format, h.width, h.height))
+}
+
+/// Refuses an image under [`MIN_SIDE`] pixels on either side ([`ImageError::TooSmall`]), as
+/// [`Preprocessor::run`] does; for callers that check a header before queueing the work.
+pub fn check_min_size(width: u32, height: u32) -> Result<(), ImageError> {
+    if width < MIN_SIDE || height < MIN_SIDE {
+        return Err(ImageError::TooSmall { width, height });
+    }
+    Ok(())
+}
+
+/// What the header says about the frame the decoder will decode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Header {
+    format: ImageFormat,
+    width: u32,
+    height: u32,
+    /// Components (JPEG) or channels of the colour type (PNG).
+    components: u8,
+}
+
+impl Header {
+    /// Samples of a decoded frame of this size, as `jpeg-decoder` counts them against its limit.
+    fn samples(&self) -> usize {
+        (self.width as usize)
+            .saturating_mul(self.height as usize)
+            .saturating_mul(self.components as usize)
+    }
+
+    /// The error for a decoder that found another frame than this header.
+    fn mismatch(&self, width: u32, height: u32, components: u32) -> ImageError {
+        let format = match self.format {
+            ImageFormat::Jpeg => "JPEG",
+            ImageFormat::Png => "PNG",
+        };
+        ImageError::Decode {
+            format,
+            message: format!(
+                "the decoder reads a {width}x{height} frame of {components} components where the \
+                 header announces {}x{} of {} (a file that shows two sizes is refused)",
+                self.width, self.height, self.components
+            ),
+        }
+    }
+}
+
+/// [`read_header`] with the component count.
+fn read_frame(bytes: &[u8]) -> Result<Header, ImageError> {
     if bytes.is_empty() {
         return Err(ImageError::Empty);
     }
@@ -357,9 +468,9 @@ pub fn read_header(bytes: &[u8]) -> Result<(ImageFormat, u32, u32), ImageError> 
     } else {
         return Err(ImageError::UnsupportedFormat);
     };
-    let (width, height) = match format {
-        ImageFormat::Jpeg => jpeg_size(bytes)?,
-        ImageFormat::Png => png_size(bytes)?,
+    let (width, height, components) = match format {
+        ImageFormat::Jpeg => jpeg_frame(bytes)?,
+        ImageFormat::Png => png_frame(bytes)?,
     };
     if width == 0 || height == 0 {
         return Err(ImageError::ZeroSize);
@@ -367,63 +478,107 @@ pub fn read_header(bytes: &[u8]) -> Result<(ImageFormat, u32, u32), ImageError> 
     if width as u64 * height as u64 > MAX_PIXELS {
         return Err(ImageError::TooLarge { width, height });
     }
-    Ok((format, width, height))
+    Ok(Header {
+        format,
+        width,
+        height,
+        components,
+    })
 }
 
-/// Decodes a JPEG or PNG at full resolution to RGB (no resize), with the same header checks.
+/// Decodes a JPEG or PNG at full resolution to RGB (no resize), with the same header checks
+/// (not [`MIN_SIDE`]).
 pub fn decode_rgb(bytes: &[u8]) -> Result<RgbImage, ImageError> {
-    let (format, w, h) = read_header(bytes)?;
-    match format {
-        ImageFormat::Jpeg => decode_jpeg_scaled(bytes, w, h, 1),
-        ImageFormat::Png => decode_png(bytes),
+    let header = read_frame(bytes)?;
+    match header.format {
+        ImageFormat::Jpeg => decode_jpeg_scaled(bytes, &header, 1),
+        ImageFormat::Png => decode_png(bytes, &header),
     }
 }
 
-/// Walks the JPEG markers up to the first start-of-frame and returns its size (no entropy decoding).
-fn jpeg_size(bytes: &[u8]) -> Result<(u32, u32), ImageError> {
+/// Finds the frame header `jpeg-decoder` (0.3) will decode and returns its width, height and
+/// component count, without entropy decoding.
+///
+/// The walk is the decoder's own (`Decoder::read_marker` and its segment parsers), because a
+/// reader that walks differently can be shown one frame while the decoder decodes another (a
+/// 1×1 frame for the check, 400 megapixels behind it for the decoder):
+/// - between segments, any bytes up to the next `FF` are skipped (libjpeg tolerates such garbage
+///   and so does `jpeg-decoder`); `FF` fill bytes before a marker are skipped; `FF 00` is not a
+///   marker (stuffing) and the search goes on after it;
+/// - DHT, DQT, DRI, COM and APPn segments are skipped by their length (which counts itself, so
+///   at least 2; DRI's is 4), as the decoder consumes exactly that;
+/// - the first SOFn is the frame (the decoder refuses a second one);
+/// - any other marker before the frame (SOS, EOI, RSTn, DNL, DHP, EXP, DAC, TEM, JPG, JPGn,
+///   reserved, a second SOI) is an error here as it is there.
+fn jpeg_frame(bytes: &[u8]) -> Result<(u32, u32, u8), ImageError> {
     let bad = |m: &str| ImageError::Decode {
         format: "JPEG",
         message: m.to_string(),
     };
+    let truncated = || bad("truncated before the frame header");
+    // After SOI.
     let mut i = 2;
     loop {
-        // Skip fill bytes before a marker.
-        while i < bytes.len() && bytes[i] == 0xFF && bytes.get(i + 1) == Some(&0xFF) {
-            i += 1;
-        }
-        if i + 4 > bytes.len() {
-            return Err(bad("truncated before the frame header"));
-        }
-        if bytes[i] != 0xFF {
-            return Err(bad("corrupt marker structure before the frame header"));
-        }
-        let marker = bytes[i + 1];
-        let len = u16::from_be_bytes([bytes[i + 2], bytes[i + 3]]) as usize;
-        match marker {
-            // SOF0..SOF15 except DHT (C4), JPG (C8), DAC (CC).
-            0xC0..=0xCF if !matches!(marker, 0xC4 | 0xC8 | 0xCC) => {
-                if i + 9 > bytes.len() {
-                    return Err(bad("truncated frame header"));
-                }
-                let h = u16::from_be_bytes([bytes[i + 5], bytes[i + 6]]) as u32;
-                let w = u16::from_be_bytes([bytes[i + 7], bytes[i + 8]]) as u32;
-                return Ok((w, h));
+        let marker = loop {
+            while bytes.get(i).is_some_and(|&b| b != 0xFF) {
+                i += 1;
             }
-            0xD9 | 0xDA => return Err(bad("no frame header before the image data")),
-            0x01 | 0xD0..=0xD7 => i += 2,
-            _ => {
-                if len < 2 {
+            while bytes.get(i) == Some(&0xFF) {
+                i += 1;
+            }
+            match bytes.get(i) {
+                None => return Err(truncated()),
+                Some(0x00) => i += 1,
+                Some(&m) => {
+                    i += 1;
+                    break m;
+                }
+            }
+        };
+        // `i` is at the segment length (for the markers that have one).
+        let len = bytes
+            .get(i..i + 2)
+            .map(|l| u16::from_be_bytes([l[0], l[1]]) as usize);
+        match marker {
+            0xC0..=0xC3 | 0xC5..=0xC7 | 0xC9..=0xCB | 0xCD..=0xCF => {
+                // Lf P Y X Nf
+                let (Some(len), Some(sof)) = (len, bytes.get(i..i + 8)) else {
+                    return Err(bad("truncated frame header"));
+                };
+                if len < 8 {
+                    return Err(bad("frame header too short"));
+                }
+                let h = u16::from_be_bytes([sof[3], sof[4]]) as u32;
+                let w = u16::from_be_bytes([sof[5], sof[6]]) as u32;
+                return Ok((w, h, sof[7]));
+            }
+            0xC4 | 0xDB | 0xDD | 0xFE | 0xE0..=0xEF => {
+                let Some(len) = len else {
+                    return Err(truncated());
+                };
+                if len < 2 || (marker == 0xDD && len != 4) {
                     return Err(bad("corrupt segment length"));
                 }
-                i += 2 + len;
+                i += len;
+                if i > bytes.len() {
+                    return Err(truncated());
+                }
+            }
+            0xD9 | 0xDA => return Err(bad("no frame header before the image data")),
+            m => {
+                return Err(ImageError::Decode {
+                    format: "JPEG",
+                    message: format!("marker {m:#04X} before the frame header"),
+                });
             }
         }
     }
 }
 
-/// Reads the IHDR chunk of a PNG.
-fn png_size(bytes: &[u8]) -> Result<(u32, u32), ImageError> {
-    if bytes.len() < 24 || &bytes[12..16] != b"IHDR" {
+/// Reads the IHDR chunk of a PNG (width, height, channels of the colour type): the first chunk,
+/// where the `png` crate requires it.
+fn png_frame(bytes: &[u8]) -> Result<(u32, u32, u8), ImageError> {
+    if bytes.len() < 26 || &bytes[12..16] != b"IHDR" {
         return Err(ImageError::Decode {
             format: "PNG",
             message: "truncated or missing IHDR header".into(),
@@ -431,31 +586,61 @@ fn png_size(bytes: &[u8]) -> Result<(u32, u32), ImageError> {
     }
     let w = u32::from_be_bytes([bytes[16], bytes[17], bytes[18], bytes[19]]);
     let h = u32::from_be_bytes([bytes[20], bytes[21], bytes[22], bytes[23]]);
-    Ok((w, h))
+    // Colour type: 0 gray, 2 RGB, 3 indexed, 4 gray + alpha, 6 RGBA; others are refused by the
+    // decoder (counted as 4 here, the most a decoded pixel has).
+    let channels = match bytes[25] {
+        0 | 3 => 1,
+        4 => 2,
+        2 => 3,
+        _ => 4,
+    };
+    Ok((w, h, channels))
 }
 
-fn decode_png(bytes: &[u8]) -> Result<RgbImage, ImageError> {
+/// Bytes the `png` decoder may allocate for metadata (ICC profile, EXIF, text chunks) on top of
+/// its row buffers; more is refused (a compressed text or ICC chunk can inflate without bound).
+const PNG_METADATA_BYTES: usize = 16 << 20;
+
+/// Decodes a PNG whose IHDR is `header`.
+///
+/// The decoder's limit covers what it allocates itself: its row buffers (two rows of at most
+/// 8 bytes per pixel, 16-bit RGBA) and [`PNG_METADATA_BYTES`] of metadata. The output buffer is
+/// ours, sized from the decoder's header, which must be ours.
+fn decode_png(bytes: &[u8], header: &Header) -> Result<RgbImage, ImageError> {
     let err = |e: png::DecodingError| ImageError::Decode {
         format: "PNG",
         message: e.to_string(),
     };
+    let row = (header.width as usize).saturating_mul(8).saturating_add(1);
     let limits = png::Limits {
-        bytes: 8 * MAX_PIXELS as usize,
+        bytes: row.saturating_mul(2).saturating_add(PNG_METADATA_BYTES),
     };
     let mut dec = png::Decoder::new_with_limits(Cursor::new(bytes), limits);
     dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
     let mut reader = dec.read_info().map_err(err)?;
+    let (iw, ih) = reader.info().size();
+    if (iw, ih) != (header.width, header.height) {
+        let channels = reader.info().color_type.samples() as u32;
+        return Err(header.mismatch(iw, ih, channels));
+    }
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| ImageError::Decode {
             format: "PNG",
             message: "image too large for this platform".into(),
         })?;
+    // EXPAND and STRIP_16 leave at most 4 bytes per pixel (RGBA, 8 bits).
+    if size as u64 > 4 * iw as u64 * ih as u64 + ih as u64 {
+        return Err(ImageError::Decode {
+            format: "PNG",
+            message: format!("decoded size of {size} bytes is more than {iw}x{ih} pixels need"),
+        });
+    }
     let mut buf = vec![0u8; size];
     let frame = reader.next_frame(&mut buf).map_err(err)?;
     let (w, h) = (frame.width, frame.height);
     let n = w as usize * h as usize;
-    let buf = &buf[..frame.buffer_size()];
+    buf.truncate(frame.buffer_size());
     use png::ColorType as C;
     let channels = match frame.color_type {
         C::Grayscale => 1,
@@ -480,7 +665,8 @@ fn decode_png(bytes: &[u8]) -> Result<RgbImage, ImageError> {
         });
     }
     let data = match channels {
-        3 => buf.to_vec(),
+        // Already RGB: the buffer itself, not a copy.
+        3 => buf,
         4 => buf
             .chunks_exact(4)
             .flat_map(|c| [c[0], c[1], c[2]])
@@ -514,5 +700,92 @@ fn normalize_into(rgb: &[u8], out: &mut [f32]) {
         r[i] = lut[0][px[0] as usize];
         g[i] = lut[1][px[1] as usize];
         b[i] = lut[2][px[2] as usize];
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn jpeg_64x48() -> Vec<u8> {
+        let data: Vec<u8> = (0..64 * 48 * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let mut buf = Vec::new();
+        jpeg_encoder::Encoder::new(&mut buf, 90)
+            .encode(&data, 64, 48, jpeg_encoder::ColorType::Rgb)
+            .unwrap();
+        buf
+    }
+
+    fn is_mismatch(r: Result<RgbImage, ImageError>) -> bool {
+        matches!(r, Err(ImageError::Decode { message, .. }) if message.contains("two sizes"))
+    }
+
+    #[test]
+    fn a_decoder_reading_another_frame_than_the_header_is_refused_before_decoding() {
+        let bytes = jpeg_64x48();
+        let header = read_frame(&bytes).unwrap();
+        assert_eq!(
+            (header.width, header.height, header.components),
+            (64, 48, 3)
+        );
+        assert_eq!(header.samples(), 64 * 48 * 3);
+        assert!(decode_jpeg_scaled(&bytes, &header, 1).is_ok());
+        // Headers that a reader walking differently from the decoder could have found.
+        for lying in [
+            Header {
+                width: 1,
+                height: 1,
+                ..header
+            },
+            Header {
+                components: 1,
+                ..header
+            },
+        ] {
+            assert!(is_mismatch(decode_jpeg_scaled(&bytes, &lying, 1)));
+            assert!(is_mismatch(decode_jpeg_scaled(&bytes, &lying, 2)));
+        }
+        // The fast decoder refuses a frame other than the expected one, and the preprocessing then
+        // refuses through jpeg-decoder.
+        assert!(matches!(
+            crate::jpeg_dc::decode_scaled_frame(&bytes, 2, Some((128, 96))),
+            Err(crate::jpeg_dc::DcError::Corrupt(_))
+        ));
+        assert!(crate::jpeg_dc::decode_scaled_frame(&bytes, 2, Some((64, 48))).is_ok());
+        let pre = Preprocessor::new(16, 12, ResizePolicy::Stretch);
+        let bigger = Header {
+            width: 128,
+            height: 96,
+            ..header
+        };
+        assert!(matches!(
+            pre.decode_jpeg(&bytes, &bigger),
+            Err(ImageError::Decode { .. })
+        ));
+        assert!(pre.decode_jpeg(&bytes, &header).unwrap().1);
+    }
+
+    #[test]
+    fn a_png_decoder_reading_another_size_than_the_header_is_refused() {
+        let mut bytes = Vec::new();
+        {
+            let mut enc = png::Encoder::new(&mut bytes, 20, 10);
+            enc.set_color(png::ColorType::Rgb);
+            enc.set_depth(png::BitDepth::Eight);
+            let mut writer = enc.write_header().unwrap();
+            writer.write_image_data(&[9; 20 * 10 * 3]).unwrap();
+        }
+        let header = read_frame(&bytes).unwrap();
+        assert_eq!(
+            (header.width, header.height, header.components),
+            (20, 10, 3)
+        );
+        assert_eq!(decode_png(&bytes, &header).unwrap().data, vec![9; 600]);
+        let lying = Header {
+            width: 2,
+            height: 1,
+            ..header
+        };
+        assert!(is_mismatch(decode_png(&bytes, &lying)));
     }
 }

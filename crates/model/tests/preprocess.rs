@@ -172,43 +172,45 @@ fn cover_crops_the_centre_and_stretch_keeps_everything() {
 
 #[test]
 fn grayscale_alpha_and_16_bit_pngs_become_rgb() {
-    let pre = Preprocessor::new(8, 8, ResizePolicy::Stretch);
+    // 16x16: the smallest image the preprocessing accepts (MIN_SIDE).
+    let pre = Preprocessor::new(16, 16, ResizePolicy::Stretch);
+    let plane = 16 * 16;
     let gray = png(
-        8,
-        8,
+        16,
+        16,
         png::ColorType::Grayscale,
         png::BitDepth::Eight,
-        &[100; 64],
+        &[100; 16 * 16],
     );
     let out = pre.run(&gray).unwrap();
     assert_eq!(out[0], normalized(100, 0));
-    assert_eq!(out[64], normalized(100, 1));
-    let rgba: Vec<u8> = (0..64).flat_map(|_| [10, 20, 30, 0]).collect();
+    assert_eq!(out[plane], normalized(100, 1));
+    let rgba: Vec<u8> = (0..plane).flat_map(|_| [10, 20, 30, 0]).collect();
     let out = pre
         .run(&png(
-            8,
-            8,
+            16,
+            16,
             png::ColorType::Rgba,
             png::BitDepth::Eight,
             &rgba,
         ))
         .unwrap();
     assert_eq!(
-        [out[0], out[64], out[128]],
+        [out[0], out[plane], out[2 * plane]],
         [normalized(10, 0), normalized(20, 1), normalized(30, 2)]
     );
-    let rgb16: Vec<u8> = (0..64).flat_map(|_| [200, 7, 50, 7, 0, 7]).collect();
+    let rgb16: Vec<u8> = (0..plane).flat_map(|_| [200, 7, 50, 7, 0, 7]).collect();
     let out = pre
         .run(&png(
-            8,
-            8,
+            16,
+            16,
             png::ColorType::Rgb,
             png::BitDepth::Sixteen,
             &rgb16,
         ))
         .unwrap();
     assert_eq!(
-        [out[0], out[64], out[128]],
+        [out[0], out[plane], out[2 * plane]],
         [normalized(200, 0), normalized(50, 1), normalized(0, 2)]
     );
 }
@@ -291,11 +293,11 @@ fn bad_images_are_clear_errors() {
         Err(ImageError::TooLarge { .. })
     ));
     assert!(matches!(
-        read_header(&jpeg_header_only(10_000, 10_001)),
+        read_header(&jpeg_header_only(8192, 8193)),
         Err(ImageError::TooLarge { .. })
     ));
-    assert_eq!(MAX_PIXELS, 100_000_000);
-    assert!(read_header(&jpeg_header_only(10_000, 10_000)).is_ok());
+    assert_eq!(MAX_PIXELS, 8192 * 8192);
+    assert!(read_header(&jpeg_header_only(8192, 8192)).is_ok());
     assert!(matches!(
         pre.run(&jpeg_header_only(0, 100)),
         Err(ImageError::ZeroSize)
