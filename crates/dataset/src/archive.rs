@@ -1,11 +1,19 @@
 //! Safe extraction of uploaded archives (tar, gzip-compressed tar, zip) into a folder: every entry
 //! must be a plain file or folder with a relative path that stays inside the destination (no `..`,
-//! no absolute paths, no links), and the number of entries and the bytes written are bounded (an
-//! archive bomb fails instead of filling the disk). Blocking: call it from a blocking thread.
+//! no absolute paths, no links, no devices), names are bounded in length and depth, one path is
+//! written once (a file where a folder must be, as `x` then `x/y`, is the client's error, not a
+//! failed write), and the entries, the bytes of each file, all bytes and the headers between
+//! entries are bounded on what is actually read (an archive bomb or a lying header fails instead of
+//! filling the disk or the memory). The limits are [`Limits`] ([`crate::limits::ArchiveLimits`]).
+//! Blocking: call it from a blocking thread.
 
+use std::cell::Cell;
 use std::fs::File;
 use std::io::{BufReader, Read, Seek, Write};
 use std::path::{Component, Path, PathBuf};
+use std::rc::Rc;
+
+pub use crate::limits::ArchiveLimits as Limits;
 
 /// The archive formats accepted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -33,26 +41,8 @@ impl ArchiveKind {
     }
 }
 
-/// Bounds on what one archive may unpack to.
-#[derive(Debug, Clone, Copy)]
-pub struct Limits {
-    /// Entries (files and folders).
-    pub max_entries: usize,
-    /// Bytes written, all files together.
-    pub max_bytes: u64,
-}
-
-impl Default for Limits {
-    /// 100 000 entries, 4 GiB.
-    fn default() -> Self {
-        Self {
-            max_entries: 100_000,
-            max_bytes: 4 << 30,
-        }
-    }
-}
-
-/// Why an archive was refused. Every variant names the entry when there is one.
+/// Why an archive was refused. Every variant names the entry when there is one (shortened to its
+/// first 100 characters when longer). All but [`ArchiveError::Io`] are the archive's fault.
 #[derive(Debug, thiserror::Error)]
 pub enum ArchiveError {
     /// Not a tar, tar.gz or zip file.
@@ -64,6 +54,31 @@ pub enum ArchiveError {
     /// A symbolic or hard link (refused: it could point outside).
     #[error("entry {0:?}: links are not accepted")]
     Link(String),
+    /// An entry that is neither a file nor a folder (a device, a fifo, …).
+    #[error("entry {name:?}: {kind} entries are not accepted, only files and folders")]
+    Unsupported {
+        /// The entry.
+        name: String,
+        /// What it is.
+        kind: String,
+    },
+    /// A path over the length or depth limits, or with control characters in it.
+    #[error("entry {name:?}: {reason}")]
+    BadName {
+        /// The entry.
+        name: String,
+        /// What is wrong with the name.
+        reason: String,
+    },
+    /// An entry that collides with an earlier one: a file under a path that is a file (`x`, then
+    /// `x/y`), a file where a folder is, or the same file twice.
+    #[error("entry {name:?}: {reason}")]
+    Conflict {
+        /// The entry.
+        name: String,
+        /// With what it collides.
+        reason: String,
+    },
     /// More entries or bytes than the limits allow.
     #[error("the archive unpacks to more than the limit ({0})")]
     TooLarge(String),
@@ -89,10 +104,18 @@ pub struct Extracted {
     pub bytes: u64,
 }
 
+/// An entry name for an error message: at most its first 100 characters.
+fn shown(name: &str) -> String {
+    match name.char_indices().nth(100) {
+        Some((i, _)) => format!("{}…", &name[..i]),
+        None => name.to_owned(),
+    }
+}
+
 /// The relative path of entry `name`, or [`ArchiveError::UnsafePath`]. `./` components are
 /// dropped; an empty path (the archive root itself) is `None`.
 pub fn safe_path(name: &str) -> Result<Option<PathBuf>, ArchiveError> {
-    let unsafe_path = || ArchiveError::UnsafePath(name.to_owned());
+    let unsafe_path = || ArchiveError::UnsafePath(shown(name));
     if name.starts_with('/') || name.starts_with('\\') || name.contains('\0') {
         return Err(unsafe_path());
     }
@@ -116,6 +139,46 @@ pub fn safe_path(name: &str) -> Result<Option<PathBuf>, ArchiveError> {
     Ok((!out.as_os_str().is_empty()).then_some(out))
 }
 
+/// [`safe_path`], and the name limits: total length, length of each component, depth, no control
+/// characters (a newline in a name would split a line of the pose files that name it).
+fn checked_path(name: &str, limits: &Limits) -> Result<Option<PathBuf>, ArchiveError> {
+    let bad = |reason: String| ArchiveError::BadName {
+        name: shown(name),
+        reason,
+    };
+    if name.len() > limits.max_name_bytes {
+        return Err(bad(format!(
+            "the path is {} bytes long, more than the {} accepted",
+            name.len(),
+            limits.max_name_bytes
+        )));
+    }
+    if name.chars().any(char::is_control) {
+        return Err(bad("the path has control characters in it".into()));
+    }
+    let rel = safe_path(name)?;
+    if let Some(rel) = &rel {
+        if let Some(long) = rel
+            .components()
+            .find(|c| c.as_os_str().len() > limits.max_component_bytes)
+        {
+            return Err(bad(format!(
+                "a name in the path is {} bytes long, more than the {} accepted",
+                long.as_os_str().len(),
+                limits.max_component_bytes
+            )));
+        }
+        let depth = rel.components().count();
+        if depth > limits.max_depth {
+            return Err(bad(format!(
+                "the path is {depth} levels deep, more than the {} accepted",
+                limits.max_depth
+            )));
+        }
+    }
+    Ok(rel)
+}
+
 struct Sink<'a> {
     dest: &'a Path,
     limits: Limits,
@@ -135,51 +198,130 @@ impl Sink<'_> {
         Ok(())
     }
 
-    fn dir(&mut self, rel: &Path) -> Result<(), ArchiveError> {
-        let path = self.dest.join(rel);
+    /// Refuses a file whose declared size is over the limits before reading any of it (the bytes
+    /// read are counted all the same: a declared size may lie).
+    fn declared(&self, name: &str, size: u64) -> Result<(), ArchiveError> {
+        if size > self.limits.max_entry_bytes {
+            return Err(ArchiveError::TooLarge(format!(
+                "{} bytes for one file; entry {:?} declares {size}",
+                self.limits.max_entry_bytes,
+                shown(name)
+            )));
+        }
+        if size > self.limits.max_bytes - self.out.bytes {
+            return Err(ArchiveError::TooLarge(format!(
+                "{} bytes",
+                self.limits.max_bytes
+            )));
+        }
+        Ok(())
+    }
+
+    /// Checks that `rel` can be created as a folder (`dir`) or a new file: every folder above it
+    /// is a folder or not there yet, nothing on the way is a link, and a file is not there yet.
+    fn check_place(&self, name: &str, rel: &Path, dir: bool) -> Result<PathBuf, ArchiveError> {
+        let conflict = |reason: String| ArchiveError::Conflict {
+            name: shown(name),
+            reason,
+        };
+        let n = rel.components().count();
+        let mut path = self.dest.to_path_buf();
+        let mut here = PathBuf::new();
+        for (k, c) in rel.components().enumerate() {
+            path.push(c);
+            here.push(c);
+            let meta = match std::fs::symlink_metadata(&path) {
+                Ok(m) => m,
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => break,
+                Err(source) => return Err(ArchiveError::Io { path, source }),
+            };
+            let last = k + 1 == n;
+            if meta.file_type().is_symlink() {
+                return Err(conflict(format!("{} is a link", here.display())));
+            }
+            if !last && !meta.is_dir() {
+                return Err(conflict(format!(
+                    "{} is a file in the archive, not a folder",
+                    here.display()
+                )));
+            }
+            if last && dir && !meta.is_dir() {
+                return Err(conflict(
+                    "is a file in the archive, and a folder here".into(),
+                ));
+            }
+            if last && !dir {
+                return Err(conflict(if meta.is_dir() {
+                    "is a folder in the archive, and a file here".into()
+                } else {
+                    "appears twice in the archive".into()
+                }));
+            }
+        }
+        Ok(self.dest.join(rel))
+    }
+
+    fn dir(&mut self, name: &str, rel: &Path) -> Result<(), ArchiveError> {
+        let path = self.check_place(name, rel, true)?;
         std::fs::create_dir_all(&path).map_err(|source| ArchiveError::Io { path, source })
     }
 
     fn file(&mut self, name: &str, rel: &Path, reader: &mut dyn Read) -> Result<(), ArchiveError> {
-        let path = self.dest.join(rel);
+        let path = self.check_place(name, rel, false)?;
         if let Some(parent) = path.parent() {
             std::fs::create_dir_all(parent).map_err(|source| ArchiveError::Io {
                 path: parent.to_owned(),
                 source,
             })?;
         }
-        if path.is_dir() {
-            return Err(ArchiveError::Corrupt(format!(
-                "entry {name:?} is both a file and a folder"
-            )));
-        }
-        let mut file = File::create(&path).map_err(|source| ArchiveError::Io {
-            path: path.clone(),
-            source,
-        })?;
-        let room = self.limits.max_bytes - self.out.bytes;
+        // A new file, never one that is there (and never through a link).
+        let mut file = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&path)
+            .map_err(|source| ArchiveError::Io {
+                path: path.clone(),
+                source,
+            })?;
+        let total_room = self.limits.max_bytes - self.out.bytes;
+        let room = total_room.min(self.limits.max_entry_bytes);
         let mut limited = reader.take(room + 1);
         let mut buf = vec![0u8; 64 * 1024];
         let mut written = 0u64;
-        loop {
-            let n = limited
-                .read(&mut buf)
-                .map_err(|e| ArchiveError::Corrupt(format!("entry {name:?}: {e}")))?;
-            if n == 0 {
-                break;
-            }
+        let result = loop {
+            let n = match limited.read(&mut buf) {
+                Ok(0) => break Ok(()),
+                Ok(n) => n,
+                Err(e) => {
+                    break Err(ArchiveError::Corrupt(format!(
+                        "entry {:?}: {e}",
+                        shown(name)
+                    )));
+                }
+            };
             written += n as u64;
             if written > room {
-                return Err(ArchiveError::TooLarge(format!(
-                    "{} bytes",
-                    self.limits.max_bytes
-                )));
+                break Err(ArchiveError::TooLarge(if room < total_room {
+                    format!(
+                        "{} bytes for one file, entry {:?}",
+                        self.limits.max_entry_bytes,
+                        shown(name)
+                    )
+                } else {
+                    format!("{} bytes", self.limits.max_bytes)
+                }));
             }
-            file.write_all(&buf[..n])
-                .map_err(|source| ArchiveError::Io {
+            if let Err(source) = file.write_all(&buf[..n]) {
+                break Err(ArchiveError::Io {
                     path: path.clone(),
                     source,
-                })?;
+                });
+            }
+        };
+        if let Err(e) = result {
+            drop(file);
+            let _ = std::fs::remove_file(&path);
+            return Err(e);
         }
         self.out.bytes += written;
         self.out.files.push(rel.to_owned());
@@ -198,6 +340,10 @@ pub fn extract(archive: &Path, dest: &Path, limits: Limits) -> Result<Extracted,
     (&mut file).take(512).read_to_end(&mut head).map_err(io)?;
     file.rewind().map_err(io)?;
     let kind = ArchiveKind::sniff(&head).ok_or(ArchiveError::UnknownFormat)?;
+    std::fs::create_dir_all(dest).map_err(|source| ArchiveError::Io {
+        path: dest.to_owned(),
+        source,
+    })?;
     let mut sink = Sink {
         dest,
         limits,
@@ -215,45 +361,161 @@ pub fn extract(archive: &Path, dest: &Path, limits: Limits) -> Result<Extracted,
     Ok(sink.out)
 }
 
+/// What [`Metered`] counted, shared with the extraction loop.
+#[derive(Default)]
+struct Meter {
+    /// Whether the reads are an entry's data (read by us) rather than headers or skipped data
+    /// (read by the `tar` crate while it looks for the next entry).
+    in_entry: Cell<bool>,
+    /// Header bytes since the last entry was handed out.
+    gap: Cell<u64>,
+    /// Header bytes in all.
+    headers: Cell<u64>,
+    /// Set when a limit was passed (the error the `tar` crate reports is then this one).
+    tripped: Cell<Option<&'static str>>,
+}
+
+/// The tar stream, counting what the `tar` crate reads between entries: it holds GNU long names
+/// and pax records in memory whole, whatever size their header declares, so those bytes are
+/// bounded here ([`Limits::max_header_bytes`] between two entries, 4 KiB per entry on average).
+struct Metered<R> {
+    inner: R,
+    meter: Rc<Meter>,
+    max_gap: u64,
+    max_headers: u64,
+}
+
+impl<R: Read> Read for Metered<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.inner.read(buf)?;
+        if !self.meter.in_entry.get() {
+            let gap = self.meter.gap.get() + n as u64;
+            let headers = self.meter.headers.get() + n as u64;
+            self.meter.gap.set(gap);
+            self.meter.headers.set(headers);
+            let over = if gap > self.max_gap {
+                Some("bytes of headers or skipped data before one entry")
+            } else if headers > self.max_headers {
+                Some("bytes of headers in all")
+            } else {
+                None
+            };
+            if let Some(what) = over {
+                self.meter.tripped.set(Some(what));
+                return Err(std::io::Error::other(format!(
+                    "more than the limit of {what}"
+                )));
+            }
+        }
+        Ok(n)
+    }
+}
+
 fn extract_tar(reader: impl Read, sink: &mut Sink<'_>) -> Result<(), ArchiveError> {
-    let corrupt = |e: std::io::Error| ArchiveError::Corrupt(e.to_string());
-    let mut archive = tar::Archive::new(reader);
-    for entry in archive.entries().map_err(corrupt)? {
-        let mut entry = entry.map_err(corrupt)?;
+    let meter = Rc::new(Meter::default());
+    let max_gap = sink.limits.max_header_bytes;
+    let max_headers = (sink.limits.max_entries as u64)
+        .saturating_mul(4096)
+        .max(max_gap);
+    let metered = Metered {
+        inner: reader,
+        meter: Rc::clone(&meter),
+        max_gap,
+        max_headers,
+    };
+    let fail = |e: std::io::Error| match meter.tripped.get() {
+        Some(what) => ArchiveError::TooLarge(format!(
+            "{} {what}",
+            if what.ends_with("in all") {
+                max_headers
+            } else {
+                max_gap
+            }
+        )),
+        None => ArchiveError::Corrupt(e.to_string()),
+    };
+    let mut archive = tar::Archive::new(metered);
+    let mut entries = archive.entries().map_err(fail)?;
+    loop {
+        meter.in_entry.set(false);
+        meter.gap.set(0);
+        let Some(entry) = entries.next() else { break };
+        let mut entry = entry.map_err(fail)?;
+        meter.in_entry.set(true);
         let name = String::from_utf8_lossy(&entry.path_bytes()).into_owned();
         sink.entry()?;
-        let rel = safe_path(&name)?;
+        let rel = checked_path(&name, &sink.limits)?;
+        use tar::EntryType as T;
         let kind = entry.header().entry_type();
-        if kind.is_symlink() || kind.is_hard_link() {
-            return Err(ArchiveError::Link(name));
+        match kind {
+            T::Symlink | T::Link => return Err(ArchiveError::Link(shown(&name))),
+            T::Char | T::Block | T::Fifo => {
+                return Err(ArchiveError::Unsupported {
+                    name: shown(&name),
+                    kind: match kind {
+                        T::Fifo => "fifo",
+                        _ => "device",
+                    }
+                    .into(),
+                });
+            }
+            // Metadata for the reader (a pax global header: `git archive` writes one).
+            T::XGlobalHeader | T::XHeader | T::GNULongName | T::GNULongLink => continue,
+            T::Directory | T::Regular | T::Continuous | T::GNUSparse => {}
+            other => {
+                return Err(ArchiveError::Unsupported {
+                    name: shown(&name),
+                    kind: format!("{other:?}"),
+                });
+            }
         }
         let Some(rel) = rel else { continue };
-        if kind.is_dir() {
-            sink.dir(&rel)?;
-        } else if kind.is_file() || kind.is_contiguous() {
+        // Old tars mark folders with a trailing slash on a regular entry.
+        if kind.is_dir() || (name.ends_with('/') && entry.size() == 0) {
+            sink.dir(&name, &rel)?;
+        } else {
+            sink.declared(&name, entry.size())?;
             sink.file(&name, &rel, &mut entry)?;
         }
-        // Other entry types (pax and GNU extension headers are consumed by the reader; fifos and
-        // devices) are skipped.
     }
     Ok(())
 }
 
+/// Unix file types in a zip entry's mode (`S_IFMT` bits).
+const S_IFMT: u32 = 0o170_000;
+const S_IFREG: u32 = 0o100_000;
+const S_IFDIR: u32 = 0o040_000;
+const S_IFLNK: u32 = 0o120_000;
+
 fn extract_zip<R: Read + Seek>(reader: R, sink: &mut Sink<'_>) -> Result<(), ArchiveError> {
     let corrupt = |e: zip::result::ZipError| ArchiveError::Corrupt(e.to_string());
     let mut archive = zip::ZipArchive::new(reader).map_err(corrupt)?;
+    if archive.len() > sink.limits.max_entries {
+        return Err(ArchiveError::TooLarge(format!(
+            "{} entries",
+            sink.limits.max_entries
+        )));
+    }
     for i in 0..archive.len() {
         let mut entry = archive.by_index(i).map_err(corrupt)?;
         let name = String::from_utf8_lossy(entry.name_raw()).into_owned();
         sink.entry()?;
-        let rel = safe_path(&name)?;
-        if entry.is_symlink() {
-            return Err(ArchiveError::Link(name));
+        let rel = checked_path(&name, &sink.limits)?;
+        let file_type = entry.unix_mode().map_or(0, |m| m & S_IFMT);
+        if entry.is_symlink() || file_type == S_IFLNK {
+            return Err(ArchiveError::Link(shown(&name)));
+        }
+        if !matches!(file_type, 0 | S_IFREG | S_IFDIR) {
+            return Err(ArchiveError::Unsupported {
+                name: shown(&name),
+                kind: format!("unix file type {file_type:o}"),
+            });
         }
         let Some(rel) = rel else { continue };
-        if entry.is_dir() {
-            sink.dir(&rel)?;
+        if entry.is_dir() || file_type == S_IFDIR {
+            sink.dir(&name, &rel)?;
         } else {
+            sink.declared(&name, entry.size())?;
             sink.file(&name, &rel, &mut entry)?;
         }
     }
@@ -327,6 +589,7 @@ mod tests {
             let small = Limits {
                 max_entries: 10,
                 max_bytes: 100,
+                ..Limits::default()
             };
             let out2 = dir.path().join("out2");
             assert!(

@@ -10,6 +10,7 @@ use std::path::Path;
 use nalgebra::Vector3;
 use squeezepose_geom::{Pose, unit_quaternion_checked};
 
+use crate::text::Lines;
 use crate::{
     Dataset, DatasetError, LoadOptions, PosedImage, QUATERNION_TOLERANCE, RowCheck, colmap,
     parse_floats, resolve_image, write_atomic,
@@ -48,9 +49,10 @@ fn parse_row(line: &str) -> Result<(String, Pose, bool), String> {
     ))
 }
 
-/// Reads a Cambridge `dataset_*.txt` file.
+/// Reads a Cambridge `dataset_*.txt` file, line by line within [`LoadOptions::limits`].
 pub fn read(file: &Path, opts: &LoadOptions) -> Result<Dataset, DatasetError> {
-    let text = std::fs::read_to_string(file).map_err(|e| DatasetError::io(file, e))?;
+    let limits = &opts.limits;
+    let mut lines = Lines::open(file, limits)?;
     let dir = file
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -59,7 +61,7 @@ pub fn read(file: &Path, opts: &LoadOptions) -> Result<Dataset, DatasetError> {
     if let Some(camera) = opts.camera {
         dataset.cameras.insert(1, camera);
     } else if dir.join("cameras.txt").is_file() {
-        let cameras = colmap::read_cameras(&dir.join("cameras.txt"))?;
+        let cameras = colmap::read_cameras_within(&dir.join("cameras.txt"), limits)?;
         if let Some((_, &camera)) = cameras.iter().next() {
             dataset.cameras.insert(1, camera);
         }
@@ -69,9 +71,11 @@ pub fn read(file: &Path, opts: &LoadOptions) -> Result<Dataset, DatasetError> {
             file.display()
         ));
     }
-    let mut check = RowCheck::default();
-    for (i, raw) in text.lines().enumerate() {
-        let lineno = i + 1;
+    let mut check = RowCheck::new(limits);
+    let mut rows = 0usize;
+    while let Some(raw) = lines.next_text()? {
+        check.within_limit(file)?;
+        let lineno = lines.number;
         let line = raw.trim();
         if line.is_empty() {
             continue;
@@ -81,8 +85,20 @@ pub fn read(file: &Path, opts: &LoadOptions) -> Result<Dataset, DatasetError> {
         if lineno <= 3 && parsed.is_err() {
             continue;
         }
+        rows += 1;
+        if rows > limits.max_images {
+            return Err(lines.too_large(format!("more than {} images", limits.max_images)));
+        }
         match parsed {
             Ok((name, pose, renormalized)) => {
+                // The name is checked (and refused) before it is looked up or remembered.
+                let path = match resolve_image(dir, &name, opts) {
+                    Ok(path) => path,
+                    Err(message) => {
+                        check.bad(file, lineno, message);
+                        continue;
+                    }
+                };
                 if !check.unique_name(file, lineno, &name) {
                     continue;
                 }
@@ -92,7 +108,6 @@ pub fn read(file: &Path, opts: &LoadOptions) -> Result<Dataset, DatasetError> {
                         file.display()
                     ));
                 }
-                let path = resolve_image(dir, &name, opts);
                 if opts.require_images && path.is_none() {
                     check.bad(file, lineno, format!("image file {name:?} not found"));
                     continue;

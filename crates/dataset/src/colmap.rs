@@ -10,28 +10,43 @@ use std::path::Path;
 use nalgebra::Vector3;
 use squeezepose_geom::{Camera, Pose, unit_quaternion_checked};
 
+use crate::text::{Line, Lines};
 use crate::{
-    Dataset, DatasetError, LoadOptions, PosedImage, QUATERNION_TOLERANCE, RowCheck, parse_floats,
-    resolve_image, write_atomic,
+    Dataset, DatasetError, LoadOptions, PosedImage, QUATERNION_TOLERANCE, ReadLimits, RowCheck,
+    parse_floats, resolve_image, write_atomic,
 };
 
 /// Reads the cameras of a `cameras.txt` file. Every bad row is reported with its line.
 pub fn read_cameras(file: &Path) -> Result<BTreeMap<u32, Camera>, DatasetError> {
-    let text = std::fs::read_to_string(file).map_err(|e| DatasetError::io(file, e))?;
-    let mut check = RowCheck::default();
+    read_cameras_within(file, &ReadLimits::default())
+}
+
+/// [`read_cameras`] within `limits`.
+pub fn read_cameras_within(
+    file: &Path,
+    limits: &ReadLimits,
+) -> Result<BTreeMap<u32, Camera>, DatasetError> {
+    let mut lines = Lines::open(file, limits)?;
+    let mut check = RowCheck::new(limits);
     let mut cameras = BTreeMap::new();
-    for (i, raw) in text.lines().enumerate() {
+    while let Some(raw) = lines.next_text()? {
+        check.within_limit(file)?;
+        let lineno = lines.number;
         let line = raw.trim();
         if line.is_empty() || line.starts_with('#') {
             continue;
         }
-        match parse_camera_line(line) {
+        match parse_camera_line(line, limits) {
             Ok((id, camera)) => {
                 if cameras.insert(id, camera).is_some() {
-                    check.bad(file, i + 1, format!("duplicate camera id {id}"));
+                    check.bad(file, lineno, format!("duplicate camera id {id}"));
+                } else if cameras.len() > limits.max_cameras {
+                    return Err(
+                        lines.too_large(format!("more than {} cameras", limits.max_cameras))
+                    );
                 }
             }
-            Err(message) => check.bad(file, i + 1, message),
+            Err(message) => check.bad(file, lineno, message),
         }
     }
     // Cameras are never skipped: an image without its camera cannot be used.
@@ -39,12 +54,19 @@ pub fn read_cameras(file: &Path) -> Result<BTreeMap<u32, Camera>, DatasetError> 
     Ok(cameras)
 }
 
-fn parse_camera_line(line: &str) -> Result<(u32, Camera), String> {
+fn parse_camera_line(line: &str, limits: &ReadLimits) -> Result<(u32, Camera), String> {
     let t: Vec<&str> = line.split_whitespace().collect();
     if t.len() < 4 {
         return Err(format!(
             "expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS..., got {} fields",
             t.len()
+        ));
+    }
+    if t.len() - 4 > limits.max_camera_params {
+        return Err(format!(
+            "{} parameters, more than the {} any camera model takes",
+            t.len() - 4,
+            limits.max_camera_params
         ));
     }
     let id: u32 = t[0]
@@ -56,6 +78,14 @@ fn parse_camera_line(line: &str) -> Result<(u32, Camera), String> {
     let height: u32 = t[3]
         .parse()
         .map_err(|_| format!("height {:?} is not an integer", t[3]))?;
+    // Camera::from_colmap checks the rest: a known model and its parameter count, finite
+    // parameters, positive focal lengths, a non-empty size.
+    if u64::from(width) * u64::from(height) > limits.max_camera_pixels {
+        return Err(format!(
+            "image size {width}x{height} is more than the {} pixels an image may have",
+            limits.max_camera_pixels
+        ));
+    }
     let names: Vec<String> = (0..t.len() - 4)
         .map(|i| format!("parameter {}", i + 1))
         .collect();
@@ -72,10 +102,15 @@ fn is_points_line(line: &str) -> bool {
 }
 
 /// Reads the COLMAP model in `dir` (`cameras.txt` + `images.txt`).
+///
+/// `images.txt` is read line by line: an image row is at most [`ReadLimits::max_line_bytes`]
+/// long; the `POINTS2D[]` line after it is skipped without being kept, up to
+/// [`ReadLimits::max_points_line_bytes`].
 pub fn read(dir: &Path, opts: &LoadOptions) -> Result<Dataset, DatasetError> {
+    let limits = &opts.limits;
     let cameras_file = dir.join("cameras.txt");
     let mut cameras = if cameras_file.is_file() {
-        read_cameras(&cameras_file)?
+        read_cameras_within(&cameras_file, limits)?
     } else if opts.camera.is_some() {
         BTreeMap::new()
     } else {
@@ -90,17 +125,34 @@ pub fn read(dir: &Path, opts: &LoadOptions) -> Result<Dataset, DatasetError> {
         cameras.entry(1).or_insert(camera);
     }
     let images_file = dir.join("images.txt");
-    let text =
-        std::fs::read_to_string(&images_file).map_err(|e| DatasetError::io(&images_file, e))?;
-    let mut check = RowCheck::default();
+    let mut lines = Lines::open(&images_file, limits)?;
+    let mut check = RowCheck::new(limits);
     let mut dataset = Dataset {
         cameras,
         ..Dataset::default()
     };
     let single_camera = opts.camera.is_some();
     let mut expect_points = false;
-    for (i, raw) in text.lines().enumerate() {
-        let lineno = i + 1;
+    let mut rows = 0usize;
+    loop {
+        check.within_limit(&images_file)?;
+        let points_allowed = expect_points.then_some(limits.max_points_line_bytes);
+        let raw = match lines.next_line(points_allowed)? {
+            None => break,
+            Some(Line::Long { numeric }) => {
+                // Only the line after an image row may be this long, and only with numbers.
+                expect_points = false;
+                if numeric {
+                    continue;
+                }
+                return Err(lines.too_large(format!(
+                    "a line longer than {} bytes that is not a POINTS2D[] line",
+                    limits.max_line_bytes
+                )));
+            }
+            Some(Line::Text(raw)) => raw,
+        };
+        let lineno = lines.number;
         let line = raw.trim();
         if line.starts_with('#') {
             continue;
@@ -115,6 +167,10 @@ pub fn read(dir: &Path, opts: &LoadOptions) -> Result<Dataset, DatasetError> {
             continue;
         }
         expect_points = true;
+        rows += 1;
+        if rows > limits.max_images {
+            return Err(lines.too_large(format!("more than {} images", limits.max_images)));
+        }
         match parse_image_line(line) {
             Ok((camera_id, name, pose, renormalized)) => {
                 let camera_id = if single_camera { 1 } else { camera_id };
@@ -126,6 +182,14 @@ pub fn read(dir: &Path, opts: &LoadOptions) -> Result<Dataset, DatasetError> {
                     );
                     continue;
                 }
+                // The name is checked (and refused) before it is looked up or remembered.
+                let path = match resolve_image(dir, &name, opts) {
+                    Ok(path) => path,
+                    Err(message) => {
+                        check.bad(&images_file, lineno, message);
+                        continue;
+                    }
+                };
                 if !check.unique_name(&images_file, lineno, &name) {
                     continue;
                 }
@@ -135,7 +199,6 @@ pub fn read(dir: &Path, opts: &LoadOptions) -> Result<Dataset, DatasetError> {
                         images_file.display()
                     ));
                 }
-                let path = resolve_image(dir, &name, opts);
                 if opts.require_images && path.is_none() {
                     check.bad(
                         &images_file,

@@ -47,6 +47,15 @@ pub enum DatasetError {
         /// What is wrong.
         message: String,
     },
+    /// The input is over one of the [`crate::limits`] (a line, a row count, a file size): the
+    /// read stopped there.
+    #[error("{}: {message}", path.display())]
+    TooLarge {
+        /// The file.
+        path: PathBuf,
+        /// Which limit, and where.
+        message: String,
+    },
     /// One or more rows are bad; nothing was imported.
     #[error("{}", format_bad_rows(.0))]
     BadRows(Vec<BadRow>),

@@ -8,13 +8,20 @@
 //! [`Dataset::skipped`].
 //!
 //! [`archive`] unpacks an uploaded dataset archive (tar, tar.gz, zip) safely into a folder.
+//!
+//! Datasets are untrusted input: every bound on them (archive entries and bytes, line lengths, row
+//! counts, name lengths, camera sizes) is in [`limits`]. An image name from a pose file is a
+//! relative path without `..` that is looked up only inside the dataset's image folders, and no
+//! symbolic link is followed on the way (see [`LoadOptions`]).
 
 pub mod archive;
 pub mod cambridge;
 pub mod colmap;
 mod detect;
 mod error;
+pub mod limits;
 pub mod seven_scenes;
+mod text;
 
 use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -23,6 +30,7 @@ use squeezepose_geom::{Camera, Pose};
 
 pub use detect::{Format, detect};
 pub use error::{BadRow, DatasetError};
+pub use limits::ReadLimits;
 
 /// Quaternions whose norm is off by more than this are rejected; within it they are renormalized
 /// with a warning.
@@ -56,6 +64,13 @@ pub struct Dataset {
 }
 
 /// How to load a dataset.
+///
+/// Image names are resolved only inside the image folders of the dataset: [`LoadOptions::image_root`],
+/// the folder of the pose file, its `images/` folder, and for COLMAP's `project/sparse` and
+/// `project/sparse/N` layouts `project/images`. A name that is absolute, has a `..`, or is over the
+/// name limits is a bad row, and so is a name that leads through a symbolic link inside those
+/// folders (the folders themselves may be links): nothing outside the dataset is opened or even
+/// looked at.
 #[derive(Clone, Debug)]
 pub struct LoadOptions {
     /// Intrinsics to use instead of (or for lack of) the dataset's own.
@@ -66,6 +81,8 @@ pub struct LoadOptions {
     pub require_images: bool,
     /// An extra folder to look for images in (tried first).
     pub image_root: Option<PathBuf>,
+    /// Bounds on what the files may make the readers hold.
+    pub limits: ReadLimits,
 }
 
 impl Default for LoadOptions {
@@ -75,6 +92,7 @@ impl Default for LoadOptions {
             skip_bad: false,
             require_images: true,
             image_root: None,
+            limits: ReadLimits::default(),
         }
     }
 }
@@ -106,13 +124,39 @@ pub fn load(path: &Path, opts: &LoadOptions) -> Result<Dataset, DatasetError> {
 }
 
 /// Collects bad rows while parsing and applies the skip-or-fail policy at the end.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub(crate) struct RowCheck {
     bad: Vec<BadRow>,
     names: HashSet<String>,
+    max_bad: usize,
 }
 
 impl RowCheck {
+    pub(crate) fn new(limits: &ReadLimits) -> Self {
+        Self {
+            bad: Vec::new(),
+            names: HashSet::new(),
+            max_bad: limits.max_bad_rows,
+        }
+    }
+
+    /// [`DatasetError::TooLarge`] once more than [`ReadLimits::max_bad_rows`] rows are bad: the
+    /// read stops there (a file of nothing but bad rows must not be read, and listed, to its end).
+    pub(crate) fn within_limit(&self, file: &Path) -> Result<(), DatasetError> {
+        if self.bad.len() > self.max_bad {
+            let first = self
+                .bad
+                .first()
+                .map(ToString::to_string)
+                .unwrap_or_default();
+            return Err(DatasetError::TooLarge {
+                path: file.to_path_buf(),
+                message: format!("more than {} bad rows; the first: {first}", self.max_bad),
+            });
+        }
+        Ok(())
+    }
+
     pub(crate) fn bad(&mut self, file: &Path, line: usize, message: impl Into<String>) {
         self.bad.push(BadRow {
             file: file.to_path_buf(),
@@ -151,19 +195,89 @@ impl RowCheck {
     }
 }
 
-/// Where to look for an image named `name` of a dataset whose poses file is in `dir`: the extra root,
-/// beside the model, under `images/`, and, for COLMAP's `sparse/0` layout, under `../images` and
-/// `../../images`.
-pub(crate) fn resolve_image(dir: &Path, name: &str, opts: &LoadOptions) -> Option<PathBuf> {
-    let mut candidates = Vec::new();
-    if let Some(root) = &opts.image_root {
-        candidates.push(root.join(name));
+/// Checks an image name from a pose file: a safe relative path ([`is_safe_relative_name`]) within
+/// the name limits and without control characters.
+pub(crate) fn check_image_name(name: &str, limits: &ReadLimits) -> Result<(), String> {
+    if name.len() > limits.max_name_bytes {
+        return Err(format!(
+            "image name is {} bytes long, more than the {} accepted",
+            name.len(),
+            limits.max_name_bytes
+        ));
     }
-    candidates.push(dir.join(name));
-    candidates.push(dir.join("images").join(name));
-    candidates.push(dir.join("..").join("images").join(name));
-    candidates.push(dir.join("..").join("..").join("images").join(name));
-    candidates.into_iter().find(|p| p.is_file())
+    if name.chars().any(char::is_control) {
+        return Err(format!("image name {name:?} has control characters in it"));
+    }
+    if !is_safe_relative_name(name) {
+        return Err(format!(
+            "image name {name:?} is not a relative path inside the dataset (absolute, or with ..)"
+        ));
+    }
+    let depth = Path::new(name).components().count();
+    if depth > limits.max_name_depth {
+        return Err(format!(
+            "image name {name:?} is {depth} levels deep, more than the {} accepted",
+            limits.max_name_depth
+        ));
+    }
+    Ok(())
+}
+
+/// Where the image named `name` of a dataset whose pose file is in `dir` is: the first of the
+/// image folders (see [`LoadOptions`]) that holds it as a regular file. The name is checked first
+/// ([`check_image_name`]); a symbolic link on the way from the folder to the file is an error,
+/// not followed.
+pub(crate) fn resolve_image(
+    dir: &Path,
+    name: &str,
+    opts: &LoadOptions,
+) -> Result<Option<PathBuf>, String> {
+    check_image_name(name, &opts.limits)?;
+    let mut folders = Vec::new();
+    if let Some(root) = &opts.image_root {
+        folders.push(root.clone());
+    }
+    folders.push(dir.to_path_buf());
+    folders.push(dir.join("images"));
+    // COLMAP keeps `project/images` beside `project/sparse` (one model) or `project/sparse/N`.
+    let is_sparse = |p: &Path| p.file_name().is_some_and(|n| n == "sparse");
+    if is_sparse(dir)
+        && let Some(project) = dir.parent()
+    {
+        folders.push(project.join("images"));
+    }
+    if let Some(sparse) = dir.parent()
+        && is_sparse(sparse)
+        && let Some(project) = sparse.parent()
+    {
+        folders.push(project.join("images"));
+    }
+    for folder in folders {
+        if let Some(path) = file_inside(&folder, name)? {
+            return Ok(Some(path));
+        }
+    }
+    Ok(None)
+}
+
+/// `folder/name` when it is a regular file reached without a symbolic link below `folder`; `None`
+/// when it is not there. `name` is a checked relative name.
+pub(crate) fn file_inside(folder: &Path, name: &str) -> Result<Option<PathBuf>, String> {
+    let mut path = folder.to_path_buf();
+    let mut meta = None;
+    for c in Path::new(name).components() {
+        path.push(c);
+        match std::fs::symlink_metadata(&path) {
+            Ok(m) if m.file_type().is_symlink() => {
+                return Err(format!(
+                    "image {name:?} is (or is under) a symbolic link; links are not followed"
+                ));
+            }
+            Ok(m) => meta = Some(m),
+            Err(_) => return Ok(None),
+        }
+    }
+    Ok(meta.filter(|m| m.is_file()).map(|_| path))
 }
 
 /// Whether an image name is a safe relative path (no `..`, not absolute), so writing it under an

@@ -9,15 +9,27 @@ use nalgebra::Matrix4;
 use squeezepose_geom::{Camera, Pose};
 
 use crate::{
-    Dataset, DatasetError, LoadOptions, PosedImage, RowCheck, colmap, parse_floats, write_atomic,
+    Dataset, DatasetError, LoadOptions, PosedImage, RowCheck, colmap, file_inside, parse_floats,
+    text, write_atomic,
 };
+
+/// What is wrong with a file, without its path (the bad row names it).
+fn error_reason(e: &DatasetError) -> String {
+    match e {
+        DatasetError::Io { source, .. } => source.to_string(),
+        DatasetError::Invalid { message, .. } | DatasetError::TooLarge { message, .. } => {
+            message.clone()
+        }
+        other => other.to_string(),
+    }
+}
 
 /// The intrinsics published with 7-Scenes.
 pub fn default_camera() -> Camera {
     Camera::pinhole(585.0, 585.0, 320.0, 240.0, 640, 480)
 }
 
-/// The sorted `frame-*.pose.txt` files directly in `dir`.
+/// The sorted `frame-*.pose.txt` files directly in `dir` (links included: reading refuses them).
 pub(crate) fn pose_files(dir: &Path) -> Result<Vec<PathBuf>, DatasetError> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| DatasetError::io(dir, e))?
@@ -32,7 +44,8 @@ pub(crate) fn pose_files(dir: &Path) -> Result<Vec<PathBuf>, DatasetError> {
     Ok(files)
 }
 
-/// The sorted `seq-*` sub-folders of a scene folder that hold frames.
+/// The sorted `seq-*` sub-folders of a scene folder that hold frames (a link to a folder is not
+/// one: it may lead out of the dataset).
 pub(crate) fn sequences(dir: &Path) -> Result<Vec<PathBuf>, DatasetError> {
     let mut seqs = Vec::new();
     for entry in std::fs::read_dir(dir).map_err(|e| DatasetError::io(dir, e))? {
@@ -41,7 +54,8 @@ pub(crate) fn sequences(dir: &Path) -> Result<Vec<PathBuf>, DatasetError> {
             .file_name()
             .and_then(|n| n.to_str())
             .is_some_and(|n| n.starts_with("seq"));
-        if is_seq && p.is_dir() && !pose_files(&p)?.is_empty() {
+        let is_dir = std::fs::symlink_metadata(&p).is_ok_and(|m| m.is_dir());
+        if is_seq && is_dir && !pose_files(&p)?.is_empty() {
             seqs.push(p);
         }
     }
@@ -77,12 +91,16 @@ fn parse_matrix(text: &str) -> Result<Matrix4<f64>, (usize, String)> {
 }
 
 /// Reads a 7-Scenes sequence folder, or a scene folder of sequences (names then start `seq-XX/`).
+///
+/// Pose files are at most [`crate::ReadLimits::max_pose_file_bytes`] long; a pose file or a
+/// `frame-*.color.png` that is a symbolic link is a bad row, never followed.
 pub fn read(dir: &Path, opts: &LoadOptions) -> Result<Dataset, DatasetError> {
+    let limits = &opts.limits;
     let mut dataset = Dataset::default();
     let camera = if let Some(c) = opts.camera {
         c
     } else if dir.join("cameras.txt").is_file() {
-        let cams = colmap::read_cameras(&dir.join("cameras.txt"))?;
+        let cams = colmap::read_cameras_within(&dir.join("cameras.txt"), limits)?;
         *cams
             .values()
             .next()
@@ -112,19 +130,28 @@ pub fn read(dir: &Path, opts: &LoadOptions) -> Result<Dataset, DatasetError> {
     } else {
         vec![(String::new(), dir.to_path_buf())]
     };
-    let mut check = RowCheck::default();
+    let mut check = RowCheck::new(limits);
+    let mut frames = 0usize;
     for (prefix, seq) in groups {
         for pose_file in pose_files(&seq)? {
+            check.within_limit(&pose_file)?;
+            frames += 1;
+            if frames > limits.max_images {
+                return Err(DatasetError::TooLarge {
+                    path: dir.to_path_buf(),
+                    message: format!("more than {} frames", limits.max_images),
+                });
+            }
             let stem = pose_file
                 .file_name()
                 .and_then(|n| n.to_str())
                 .and_then(|n| n.strip_suffix(".pose.txt"))
                 .unwrap_or_default()
                 .to_string();
-            let text = match std::fs::read_to_string(&pose_file) {
+            let text = match text::read_small(&pose_file, limits.max_pose_file_bytes) {
                 Ok(t) => t,
                 Err(e) => {
-                    check.bad(&pose_file, 1, format!("unreadable: {e}"));
+                    check.bad(&pose_file, 1, format!("unreadable: {}", error_reason(&e)));
                     continue;
                 }
             };
@@ -141,15 +168,21 @@ pub fn read(dir: &Path, opts: &LoadOptions) -> Result<Dataset, DatasetError> {
                     continue;
                 }
             };
-            let image_file = seq.join(format!("{stem}.color.png"));
             let name = format!("{prefix}{stem}.color.png");
-            let path = if image_file.is_file() {
-                Some(image_file)
-            } else {
-                opts.image_root
-                    .as_ref()
-                    .map(|r| r.join(&name))
-                    .filter(|p| p.is_file())
+            // Beside the pose file, else under the extra root; never through a link. (The name is
+            // made of a folder's and a file's names, so it is relative and has no `..`.)
+            let found = file_inside(&seq, &format!("{stem}.color.png")).and_then(|p| {
+                match (p, &opts.image_root) {
+                    (None, Some(root)) => file_inside(root, &name),
+                    (p, _) => Ok(p),
+                }
+            });
+            let path = match found {
+                Ok(path) => path,
+                Err(message) => {
+                    check.bad(&pose_file, 1, message);
+                    continue;
+                }
             };
             if opts.require_images && path.is_none() {
                 check.bad(&pose_file, 1, format!("image file {name:?} not found"));
