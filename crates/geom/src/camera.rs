@@ -8,6 +8,14 @@ use serde::{Deserialize, Serialize};
 
 use crate::GeomError;
 
+/// Largest image side a camera may declare, pixels: renders and decodes are sized from it, so it
+/// bounds their memory (a camera is user input).
+pub const MAX_CAMERA_SIDE: u32 = 32_768;
+
+/// Largest image a camera may declare, pixels: 2^26 (8192 × 8192), the limit of the images the
+/// service decodes (`squeezepose_model::preprocess::MAX_PIXELS`).
+pub const MAX_CAMERA_PIXELS: u64 = 1 << 26;
+
 /// The intrinsic model and its parameters (COLMAP's names and parameter order).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "model", rename_all = "SCREAMING_SNAKE_CASE")]
@@ -204,12 +212,24 @@ impl Camera {
         Ok(camera)
     }
 
-    /// Checks size, focal lengths and finiteness.
+    /// Checks size (non-empty, at most [`MAX_CAMERA_SIDE`] a side and [`MAX_CAMERA_PIXELS`] in
+    /// all), focal lengths and finiteness.
     pub fn validate(&self) -> Result<(), GeomError> {
         if self.width == 0 || self.height == 0 {
             return Err(GeomError::InvalidCamera(format!(
                 "image size {}x{} is empty",
                 self.width, self.height
+            )));
+        }
+        if self.width > MAX_CAMERA_SIDE
+            || self.height > MAX_CAMERA_SIDE
+            || u64::from(self.width) * u64::from(self.height) > MAX_CAMERA_PIXELS
+        {
+            return Err(GeomError::InvalidCamera(format!(
+                "image size {}x{} is over the limit ({MAX_CAMERA_SIDE} a side, {} megapixels)",
+                self.width,
+                self.height,
+                MAX_CAMERA_PIXELS / 1_000_000
             )));
         }
         let params = self.colmap_params();
@@ -453,6 +473,20 @@ mod tests {
             )
             .unwrap(),
         ]
+    }
+
+    #[test]
+    fn validate_bounds_the_image_size() {
+        let ok = Camera::pinhole(500.0, 500.0, 320.0, 240.0, 8192, 8192);
+        assert!(ok.validate().is_ok());
+        for (w, h) in [(8192, 4_000_000_000), (8193, 8192), (32_769, 1), (0, 480)] {
+            let c = Camera::pinhole(500.0, 500.0, 320.0, 240.0, w, h);
+            assert!(c.validate().is_err(), "{w}x{h} accepted");
+        }
+        let c = Camera::pinhole(-1.0, 500.0, 320.0, 240.0, 640, 480);
+        assert!(c.validate().is_err());
+        let c = Camera::pinhole(500.0, f64::NAN, 320.0, 240.0, 640, 480);
+        assert!(c.validate().is_err());
     }
 
     #[test]

@@ -16,7 +16,7 @@ pub mod geodetic;
 pub mod metrics;
 pub mod pose;
 
-pub use camera::{Camera, CameraModel};
+pub use camera::{Camera, CameraModel, MAX_CAMERA_PIXELS, MAX_CAMERA_SIDE};
 pub use geodetic::{EnuFrame, Geodetic};
 pub use metrics::{ErrorSummary, PoseError, Stats};
 pub use nalgebra::{Matrix3, Matrix4, Point2, Quaternion, UnitQuaternion, Vector2, Vector3};

@@ -1015,8 +1015,22 @@ fn honest_uploads_load_through_the_upload_path() {
     let scene = upload::load(&zip, MeshFormat::Zip).unwrap();
     assert_eq!(centre_colour(&scene), [0, 0, 255]);
 
+    // `..` that stays inside the upload is followed (exporters write `../textures/…`).
+    let zip = squeezepose_dataset::archive::zip_of(&[
+        ("model/m.obj", obj.as_bytes()),
+        ("model/m.mtl", b"newmtl m\nmap_Kd ../textures/./blue.png\n"),
+        ("textures/blue.png", &png),
+    ]);
+    let scene = upload::load(&zip, MeshFormat::Zip).unwrap();
+    assert_eq!(centre_colour(&scene), [0, 0, 255]);
+
     // The same zip whose library names files outside the upload.
-    for mtllib in ["../../upload.zip", "/etc/passwd", "../m.mtl"] {
+    for mtllib in [
+        "../../upload.zip",
+        "/etc/passwd",
+        "../../m.mtl",
+        "a/../../../m.mtl",
+    ] {
         let obj = quad_obj(mtllib);
         let zip = squeezepose_dataset::archive::zip_of(&[("model/m.obj", obj.as_bytes())]);
         let text = upload::load(&zip, MeshFormat::Zip).unwrap_err().to_string();

@@ -11,6 +11,7 @@ use tokio::sync::Notify;
 
 use crate::clock::{Clock, SystemClock};
 use crate::error::{Error, Result};
+use crate::models::MODELS_CHANNEL;
 
 static SQLITE_MIGRATOR: Migrator = sqlx::migrate!("../../migrations/sqlite");
 static POSTGRES_MIGRATOR: Migrator = sqlx::migrate!("../../migrations/postgres");
@@ -107,8 +108,8 @@ pub(crate) struct Inner {
     pub(crate) backend: Backend,
     pub(crate) url: String,
     pub(crate) wake: Notify,
-    /// PostgreSQL: bumped on every `NOTIFY` by one shared `LISTEN` task (started on first use).
-    pub(crate) pg_wake: std::sync::OnceLock<tokio::sync::watch::Receiver<u64>>,
+    /// PostgreSQL: the feeds of the one shared `LISTEN` task (started on first use).
+    pub(crate) pg_feeds: std::sync::OnceLock<PgFeeds>,
     pub(crate) backoff_base_ms: i64,
     pub(crate) backoff_max_ms: i64,
 }
@@ -231,7 +232,7 @@ impl Store {
                 backend,
                 url,
                 wake: Notify::new(),
-                pg_wake: std::sync::OnceLock::new(),
+                pg_feeds: std::sync::OnceLock::new(),
                 backoff_base_ms: config.backoff_base.as_millis() as i64,
                 backoff_max_ms: config.backoff_max.as_millis() as i64,
             }),
@@ -297,30 +298,71 @@ impl Store {
     }
 }
 
+/// What the one `LISTEN` connection of a store hands on: job wake-ups to the workers, model
+/// activations to the registry.
+pub(crate) struct PgFeeds {
+    /// Bumped on every job notification (a burst is one bump), and once per (re)connection.
+    jobs: tokio::sync::watch::Receiver<u64>,
+    /// Every activation announced on [`MODELS_CHANNEL`], and [`ModelNotice::Resync`] once per
+    /// (re)connection.
+    models: tokio::sync::broadcast::Sender<ModelNotice>,
+}
+
+/// A model announcement from the store's `LISTEN` connection ([`Store::model_notices`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ModelNotice {
+    /// The active model of this environment (by name) changed, or its settings did.
+    Activated {
+        /// The environment's name, as announced.
+        environment: String,
+    },
+    /// The connection was (re)established: announcements made meanwhile are lost, so look at
+    /// everything once.
+    Resync,
+}
+
 impl Store {
-    /// PostgreSQL only: a receiver that changes whenever a job notification arrives. One
-    /// `LISTEN` connection per store serves all its workers; it reconnects by itself and ends
-    /// when the store and every receiver are gone.
-    pub(crate) fn pg_wakeups(&self) -> Option<tokio::sync::watch::Receiver<u64>> {
+    /// The feeds of the shared `LISTEN` task, starting it on first use (PostgreSQL only).
+    fn pg_feeds(&self) -> Option<&PgFeeds> {
         if self.inner.backend != Backend::Postgres {
             return None;
         }
-        let rx = self.inner.pg_wake.get_or_init(|| {
-            let (tx, rx) = tokio::sync::watch::channel(0u64);
-            tokio::spawn(listen_loop(self.inner.url.clone(), tx));
-            rx
-        });
-        Some(rx.clone())
+        Some(self.inner.pg_feeds.get_or_init(|| {
+            let (jobs_tx, jobs) = tokio::sync::watch::channel(0u64);
+            let (models, _) = tokio::sync::broadcast::channel(256);
+            tokio::spawn(listen_loop(self.inner.url.clone(), jobs_tx, models.clone()));
+            PgFeeds { jobs, models }
+        }))
+    }
+
+    /// PostgreSQL only: a receiver that changes whenever a job notification arrives. One
+    /// `LISTEN` connection per store serves all its workers and its model listeners
+    /// ([`Store::model_notices`]); it reconnects by itself and ends when the store and every
+    /// job receiver are gone.
+    pub(crate) fn pg_wakeups(&self) -> Option<tokio::sync::watch::Receiver<u64>> {
+        self.pg_feeds().map(|f| f.jobs.clone())
+    }
+
+    /// PostgreSQL only (`None` on SQLite, whose replicas poll): the model activations announced
+    /// on [`MODELS_CHANNEL`] by any process ([`crate::models::Models::activate`]), through the
+    /// same `LISTEN` connection the job workers use. A receiver that falls behind gets
+    /// `Lagged` and should look at everything, as for [`ModelNotice::Resync`].
+    pub fn model_notices(&self) -> Option<tokio::sync::broadcast::Receiver<ModelNotice>> {
+        self.pg_feeds().map(|f| f.models.subscribe())
     }
 }
 
-async fn listen_loop(url: String, tx: tokio::sync::watch::Sender<u64>) {
+async fn listen_loop(
+    url: String,
+    tx: tokio::sync::watch::Sender<u64>,
+    models: tokio::sync::broadcast::Sender<ModelNotice>,
+) {
     let bump = |tx: &tokio::sync::watch::Sender<u64>| tx.send_modify(|n| *n = n.wrapping_add(1));
     let mut delay = Duration::from_millis(100);
     loop {
         let connect = async {
             let mut l = sqlx::postgres::PgListener::connect(&url).await?;
-            l.listen(JOBS_CHANNEL).await?;
+            l.listen_all([JOBS_CHANNEL, MODELS_CHANNEL]).await?;
             Ok::<_, sqlx::Error>(l)
         };
         let listener = tokio::select! {
@@ -332,16 +374,33 @@ async fn listen_loop(url: String, tx: tokio::sync::watch::Sender<u64>) {
                 delay = Duration::from_millis(100);
                 // Notifications sent while we were not listening are lost: look once anyway.
                 bump(&tx);
+                // No receiver yet is fine: a registry subscribes when it starts listening.
+                let _ = models.send(ModelNotice::Resync);
                 loop {
                     tokio::select! {
                         r = l.recv() => match r {
-                            Ok(_) => {
+                            Ok(n) => {
+                                let mut jobs = false;
+                                let mut note = |n: &sqlx::postgres::PgNotification| {
+                                    if n.channel() == MODELS_CHANNEL {
+                                        let _ = models.send(ModelNotice::Activated {
+                                            environment: n.payload().to_owned(),
+                                        });
+                                    } else {
+                                        jobs = true;
+                                    }
+                                };
+                                note(&n);
                                 // A burst of enqueues is one wake-up.
-                                while l.next_buffered().is_some() {}
-                                bump(&tx);
+                                while let Some(n) = l.next_buffered() {
+                                    note(&n);
+                                }
+                                if jobs {
+                                    bump(&tx);
+                                }
                             }
                             Err(e) => {
-                                tracing::debug!(error = %e, "job listener lost its connection, reconnecting");
+                                tracing::debug!(error = %e, "store listener lost its connection, reconnecting");
                                 break;
                             }
                         },
@@ -350,7 +409,7 @@ async fn listen_loop(url: String, tx: tokio::sync::watch::Sender<u64>) {
                 }
             }
             Err(e) => {
-                tracing::debug!(error = %e, retry_in_ms = delay.as_millis() as u64, "job listener cannot connect, workers poll meanwhile");
+                tracing::debug!(error = %e, retry_in_ms = delay.as_millis() as u64, "store listener cannot connect, workers and registries poll meanwhile");
                 tokio::select! {
                     _ = tokio::time::sleep(jitter(delay)) => {}
                     _ = tx.closed() => return,

@@ -8,7 +8,9 @@ use squeezepose_geom::{Camera, Geodetic};
 
 use crate::db::Store;
 use crate::error::{Error, Result};
-use crate::util::{RowRef, as_stored, is_unique_violation, json_opt, json_text, typed_text_opt};
+use crate::util::{
+    RowRef, as_stored, camera_text, is_unique_violation, json_opt, json_text, typed_text_opt,
+};
 
 /// An environment as stored. Camera and origin are typed (`squeezepose-geom`), parsed once as the
 /// row is read; a stored value that does not parse is [`Error::StoredValue`]. The extent is
@@ -84,17 +86,23 @@ impl Store {
     }
 }
 
+/// An environment name: 1–128 characters of `[A-Za-z0-9._-]`, the first a letter or digit, so that
+/// no name reads as a path (`.`, `..`), a hidden file (`.x`) or a command-line flag (`-x`).
+pub fn valid_name(name: &str) -> bool {
+    name.len() <= 128
+        && name.starts_with(|c: char| c.is_ascii_alphanumeric())
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+}
+
 impl Environments<'_> {
     /// Creates an environment; [`Error::AlreadyExists`] when the name is taken.
     pub async fn create(&self, name: &str, fields: EnvironmentFields) -> Result<Environment> {
-        if name.is_empty()
-            || name.len() > 128
-            || !name
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
-        {
+        if !valid_name(name) {
             return Err(Error::InvalidArgument(format!(
-                "environment name {name:?} must be 1–128 characters of [A-Za-z0-9._-]"
+                "environment name {name:?} must be 1–128 characters of [A-Za-z0-9._-] starting \
+                 with a letter or digit"
             )));
         }
         let now = self.store.now_ms();
@@ -105,7 +113,7 @@ impl Environments<'_> {
         let row = sqlx::query(&sql)
             .bind(name)
             .bind(fields.description.unwrap_or_default())
-            .bind(typed_text_opt(fields.camera.as_ref(), "camera")?)
+            .bind(camera_text(fields.camera.as_ref())?)
             .bind(typed_text_opt(
                 fields.geodetic_origin.as_ref(),
                 "geodetic_origin",
@@ -172,7 +180,7 @@ impl Environments<'_> {
         );
         let row = sqlx::query(&sql)
             .bind(fields.description)
-            .bind(typed_text_opt(fields.camera.as_ref(), "camera")?)
+            .bind(camera_text(fields.camera.as_ref())?)
             .bind(typed_text_opt(
                 fields.geodetic_origin.as_ref(),
                 "geodetic_origin",

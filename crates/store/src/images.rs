@@ -7,7 +7,7 @@ use squeezepose_geom::{Camera, Pose};
 
 use crate::db::Store;
 use crate::error::{Error, Result};
-use crate::util::{RowRef, as_stored, is_unique_violation, typed_text, typed_text_opt};
+use crate::util::{RowRef, as_stored, camera_text, is_unique_violation, typed_text};
 
 /// Which split an image belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -148,6 +148,15 @@ fn from_row(row: &AnyRow) -> Result<Image> {
     })
 }
 
+/// What [`Images::import`] stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Imported {
+    /// The images, in the order given.
+    pub images: Vec<Image>,
+    /// Whether the import's camera became the environment's (it had none).
+    pub camera_set: bool,
+}
+
 /// The images repository; get it with [`Store::images`].
 #[derive(Debug, Clone, Copy)]
 pub struct Images<'a> {
@@ -188,6 +197,82 @@ impl Images<'_> {
         }
     }
 
+    /// Adds a whole dataset in one transaction, all or nothing: either every image is stored
+    /// (and, when the environment had no camera, `camera` becomes its camera) or nothing is,
+    /// whatever happens on the way, a crash of this process included (the database never
+    /// commits a transaction its client did not finish). [`Error::AlreadyExists`] names the first
+    /// taken name. Answers the images, in order, and whether the camera was set.
+    pub async fn import(
+        &self,
+        environment_id: i64,
+        images: &[NewImage],
+        camera: Option<&Camera>,
+    ) -> Result<Imported> {
+        let now = self.store.now_ms();
+        let sql = format!(
+            "INSERT INTO images (environment_id, name, split, source, pose, camera, blob_key, produced_by_job, created_at) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) RETURNING {COLUMNS}"
+        );
+        let mut tx = self.store.pool().begin().await?;
+        let mut out = Vec::with_capacity(images.len());
+        for new in images {
+            if new.environment_id != environment_id {
+                return Err(Error::InvalidArgument(format!(
+                    "image {:?} is of another environment than the import's",
+                    new.name
+                )));
+            }
+            if new.source == Source::Rendered && new.split == Split::Test {
+                return Err(Error::InvalidArgument(
+                    "rendered images never enter the test split".into(),
+                ));
+            }
+            let r = sqlx::query(&sql)
+                .bind(environment_id)
+                .bind(&new.name)
+                .bind(new.split.as_str())
+                .bind(new.source.as_str())
+                .bind(typed_text(&new.pose, "pose")?)
+                .bind(camera_text(new.camera.as_ref())?)
+                .bind(&new.blob_key)
+                .bind(new.produced_by_job)
+                .bind(now)
+                .fetch_one(&mut *tx)
+                .await;
+            match r {
+                Ok(row) => out.push(from_row(&row)?),
+                // Dropping the transaction rolls it back.
+                Err(e) if is_unique_violation(&e) => {
+                    return Err(Error::AlreadyExists {
+                        what: "image",
+                        value: new.name.clone(),
+                    });
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+        let camera_set = match camera {
+            None => false,
+            Some(c) => {
+                sqlx::query(
+                    "UPDATE environments SET camera = $1, updated_at = $2 WHERE id = $3 AND camera IS NULL",
+                )
+                .bind(camera_text(Some(c))?)
+                .bind(now)
+                .bind(environment_id)
+                .execute(&mut *tx)
+                .await?
+                .rows_affected()
+                    == 1
+            }
+        };
+        tx.commit().await?;
+        Ok(Imported {
+            images: out,
+            camera_set,
+        })
+    }
+
     async fn insert(&self, new: &NewImage, ignore_conflict: bool) -> Result<Option<Image>> {
         if new.source == Source::Rendered && new.split == Split::Test {
             return Err(Error::InvalidArgument(
@@ -209,7 +294,7 @@ impl Images<'_> {
             .bind(new.split.as_str())
             .bind(new.source.as_str())
             .bind(typed_text(&new.pose, "pose")?)
-            .bind(typed_text_opt(new.camera.as_ref(), "camera")?)
+            .bind(camera_text(new.camera.as_ref())?)
             .bind(&new.blob_key)
             .bind(new.produced_by_job)
             .bind(self.store.now_ms())

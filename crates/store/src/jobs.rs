@@ -207,6 +207,18 @@ impl NewJob {
         self.idempotency_key = Some(key.into());
         self
     }
+
+    /// The key as the `idempotency_key` column holds it: prefixed by the job's environment id
+    /// (`-` for none) and a colon, so a key is unique per environment and one environment's key
+    /// never answers another's job ([`public_key`] takes the prefix off again).
+    fn stored_key(&self) -> Option<String> {
+        self.idempotency_key.as_deref().map(|k| {
+            let scope = self
+                .environment_id
+                .map_or_else(|| "-".to_owned(), |id| id.to_string());
+            format!("{scope}:{k}")
+        })
+    }
     /// Makes this job a child of `parent`.
     pub fn parent(mut self, parent: i64) -> Self {
         self.parent_id = Some(parent);
@@ -459,7 +471,9 @@ fn decode_row(row: &AnyRow) -> Result<Decoded> {
         progress_message: row.try_get("progress_message")?,
         result: json_opt("result")?,
         error: json_opt("error")?,
-        idempotency_key: row.try_get("idempotency_key")?,
+        idempotency_key: row
+            .try_get::<Option<String>, _>("idempotency_key")?
+            .map(|k| public_key(&k).to_owned()),
         parent_id: row.try_get("parent_id")?,
         cancel_requested: row.try_get::<i64, _>("cancel_requested")? != 0,
         created_at: row.try_get("created_at")?,
@@ -467,6 +481,19 @@ fn decode_row(row: &AnyRow) -> Result<Decoded> {
         started_at: row.try_get("started_at")?,
         finished_at: row.try_get("finished_at")?,
     })))
+}
+
+/// The idempotency key a client gave, from the column's `{environment id or -}:{key}`
+/// ([`NewJob::stored_key`]).
+fn public_key(stored: &str) -> &str {
+    match stored.split_once(':') {
+        Some((scope, key))
+            if scope == "-" || (!scope.is_empty() && scope.bytes().all(|b| b.is_ascii_digit())) =>
+        {
+            key
+        }
+        _ => stored,
+    }
 }
 
 fn job_from_row(row: &AnyRow) -> Result<Job> {
@@ -553,7 +580,7 @@ impl Jobs<'_> {
             .bind(new.payload.to_string())
             .bind(new.max_attempts)
             .bind(new.run_after.unwrap_or(now))
-            .bind(new.idempotency_key.as_deref())
+            .bind(new.stored_key())
             .bind(new.parent_id)
             .bind(now)
             .fetch_optional(self.pool())
@@ -578,9 +605,12 @@ impl Jobs<'_> {
                 Ok(Enqueued { job, created: true })
             }
             None => {
-                let key = new.idempotency_key.unwrap_or_default();
                 let sql = format!("SELECT {COLUMNS} FROM jobs WHERE idempotency_key = $1");
-                let row = sqlx::query(&sql).bind(&key).fetch_one(self.pool()).await?;
+                let row = sqlx::query(&sql)
+                    .bind(new.stored_key())
+                    .fetch_one(self.pool())
+                    .await?;
+                let key = new.idempotency_key.unwrap_or_default();
                 let job = job_from_row(&row)?;
                 if job.kind != new.kind {
                     return Err(Error::IdempotencyConflict {
@@ -631,7 +661,7 @@ impl Jobs<'_> {
                 .bind(new.payload.to_string())
                 .bind(new.max_attempts)
                 .bind(new.run_after.unwrap_or(now))
-                .bind(new.idempotency_key.as_deref())
+                .bind(new.stored_key())
                 .bind(now)
                 .fetch_optional(&mut *tx)
                 .await?;
@@ -639,7 +669,7 @@ impl Jobs<'_> {
                 Some(r) => (r, true),
                 None => (
                     sqlx::query(&existing)
-                        .bind(new.idempotency_key.as_deref())
+                        .bind(new.stored_key())
                         .fetch_one(&mut *tx)
                         .await?,
                     false,

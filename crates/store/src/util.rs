@@ -87,6 +87,17 @@ pub(crate) fn typed_text_opt<T: Serialize>(
     v.map(|v| typed_text(v, column)).transpose()
 }
 
+/// The JSON text of a camera to store, after [`Camera::validate`](squeezepose_geom::Camera::validate)
+/// (positive finite intrinsics, a bounded image size): every writer of a camera column goes
+/// through here, so no route can store one a render job could not allocate.
+pub(crate) fn camera_text(v: Option<&squeezepose_geom::Camera>) -> Result<Option<String>> {
+    if let Some(c) = v {
+        c.validate()
+            .map_err(|e| Error::InvalidArgument(format!("camera: {e}")))?;
+    }
+    typed_text_opt(v, "camera")
+}
+
 /// `serialize_with` for the typed fields of a record: the same JSON as the column holds (keys
 /// sorted, as when the fields were `serde_json::Value`s).
 pub(crate) fn as_stored<T: Serialize, S: serde::Serializer>(

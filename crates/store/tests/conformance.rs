@@ -29,6 +29,7 @@ both_backends! {
     an_activation_is_announced_by_the_store_once_it_commits => an_activation_is_announced_sqlite, an_activation_is_announced_postgres;
     api_keys_verify_only_their_own_unrevoked_secret => api_keys_verify_only_their_own_unrevoked_secret_sqlite, api_keys_verify_only_their_own_unrevoked_secret_postgres;
     audit_log_appends_and_pages_newest_first => audit_log_appends_and_pages_newest_first_sqlite, audit_log_appends_and_pages_newest_first_postgres;
+    an_import_is_all_or_nothing_and_sets_a_missing_camera => an_import_is_all_or_nothing_and_sets_a_missing_camera_sqlite, an_import_is_all_or_nothing_and_sets_a_missing_camera_postgres;
     the_same_idempotency_key_gives_the_same_job => the_same_idempotency_key_gives_the_same_job_sqlite, the_same_idempotency_key_gives_the_same_job_postgres;
     claims_follow_kinds_priority_and_run_after => claims_follow_kinds_priority_and_run_after_sqlite, claims_follow_kinds_priority_and_run_after_postgres;
     heartbeats_extend_the_lease_and_record_progress => heartbeats_extend_the_lease_and_record_progress_sqlite, heartbeats_extend_the_lease_and_record_progress_postgres;
@@ -93,6 +94,30 @@ async fn an_activation_is_announced_by_the_store_once_it_commits(db: &TestDb) {
             .is_err(),
         "one notification per change"
     );
+    // The store's own listener (the one `LISTEN` connection the workers share) hands the same
+    // announcements to every subscriber, after a first resync.
+    let a = store.model_notices().expect("postgres has notices");
+    let b = store.model_notices().unwrap();
+    let next = |mut rx: tokio::sync::broadcast::Receiver<squeezepose_store::ModelNotice>| async move {
+        loop {
+            let n = tokio::time::timeout(Duration::from_secs(10), rx.recv())
+                .await
+                .expect("a notice arrives")
+                .unwrap();
+            if n != squeezepose_store::ModelNotice::Resync {
+                return n;
+            }
+        }
+    };
+    let (wait_a, wait_b) = (next(a), next(b));
+    // Give the listener time to connect (its first resync) before announcing.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    store.models().announce("hall").await.unwrap();
+    let hall = squeezepose_store::ModelNotice::Activated {
+        environment: "hall".into(),
+    };
+    assert_eq!(wait_a.await, hall);
+    assert_eq!(wait_b.await, hall);
 }
 
 fn clocked(store: &Store) -> (Store, ManualClock) {
@@ -115,7 +140,13 @@ async fn migrations_run_once_even_when_many_processes_start_together(db: &TestDb
         .fetch_one(store.pool())
         .await
         .unwrap();
-    assert_eq!(row.0, 1, "the one migration is recorded once");
+    let files = std::fs::read_dir(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../migrations/sqlite"
+    ))
+    .unwrap()
+    .count() as i64;
+    assert_eq!(row.0, files, "each migration is recorded once");
     // Opening again is a no-op.
     let again = db.store().await;
     again
@@ -147,10 +178,32 @@ async fn environments_are_created_found_updated_and_deleted(db: &TestDb) {
             ..
         })
     ));
-    assert!(matches!(
-        envs.create("bad name!", EnvironmentFields::default()).await,
-        Err(Error::InvalidArgument(_))
-    ));
+    for bad in [
+        "bad name!",
+        "",
+        ".",
+        "..",
+        "-rf",
+        ".hidden",
+        "_x",
+        &"a".repeat(129),
+    ] {
+        assert!(
+            matches!(
+                envs.create(bad, EnvironmentFields::default()).await,
+                Err(Error::InvalidArgument(_))
+            ),
+            "{bad:?} accepted as an environment name"
+        );
+    }
+    for good in ["a", "9", "a.b-c_d", &"a".repeat(128)] {
+        let e = envs
+            .create(good, EnvironmentFields::default())
+            .await
+            .unwrap();
+        assert_eq!(e.name, good);
+        assert!(envs.delete(e.id).await.unwrap());
+    }
     assert_eq!(
         envs.get_by_name("kings-college").await.unwrap().unwrap().id,
         e.id
@@ -438,6 +491,90 @@ async fn audit_log_appends_and_pages_newest_first(db: &TestDb) {
     );
 }
 
+async fn an_import_is_all_or_nothing_and_sets_a_missing_camera(db: &TestDb) {
+    let store = db.store().await;
+    let env = store
+        .environments()
+        .create("imports", EnvironmentFields::default())
+        .await
+        .unwrap();
+    let image = |name: &str| NewImage {
+        environment_id: env.id,
+        name: name.into(),
+        split: Split::Train,
+        source: Source::Real,
+        pose: Pose::identity(),
+        camera: None,
+        blob_key: format!("sha256/{name}"),
+        produced_by_job: None,
+    };
+    let count = || async {
+        store
+            .images()
+            .list(env.id, &ImageFilter::default())
+            .await
+            .unwrap()
+            .len()
+    };
+    // A name twice in one import: nothing is stored, the camera stays unset.
+    let e = store
+        .images()
+        .import(
+            env.id,
+            &[image("a"), image("b"), image("a")],
+            Some(&camera()),
+        )
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(e, Error::AlreadyExists { ref value, .. } if value == "a"),
+        "{e:?}"
+    );
+    assert_eq!(count().await, 0);
+    let env_now = store.environments().get(env.id).await.unwrap().unwrap();
+    assert_eq!(env_now.camera, None);
+    // A bad camera on one row: nothing.
+    let mut bad = image("c");
+    bad.camera = Some(Camera::pinhole(-1.0, 1.0, 1.0, 1.0, 2, 2));
+    assert!(
+        store
+            .images()
+            .import(env.id, &[image("a"), bad], None)
+            .await
+            .is_err()
+    );
+    assert_eq!(count().await, 0);
+    // A good import: every row, and the camera (the environment had none).
+    let done = store
+        .images()
+        .import(env.id, &[image("a"), image("b")], Some(&camera()))
+        .await
+        .unwrap();
+    assert!(done.camera_set);
+    assert_eq!(
+        done.images
+            .iter()
+            .map(|i| i.name.as_str())
+            .collect::<Vec<_>>(),
+        ["a", "b"]
+    );
+    assert_eq!(count().await, 2);
+    // The camera is set only when missing; a taken name fails the next import whole.
+    let e = store
+        .images()
+        .import(env.id, &[image("z"), image("b")], Some(&camera()))
+        .await
+        .unwrap_err();
+    assert!(matches!(e, Error::AlreadyExists { .. }));
+    assert_eq!(count().await, 2);
+    let again = store
+        .images()
+        .import(env.id, &[image("z")], Some(&camera()))
+        .await
+        .unwrap();
+    assert!(!again.camera_set);
+}
+
 async fn the_same_idempotency_key_gives_the_same_job(db: &TestDb) {
     let store = db.store().await;
     let jobs = store.jobs();
@@ -476,6 +613,47 @@ async fn the_same_idempotency_key_gives_the_same_job(db: &TestDb) {
     assert_eq!(results.iter().filter(|e| e.created).count(), 1);
     assert!(results.iter().all(|e| e.job.id == results[0].job.id));
     assert_eq!(jobs.counts(None).await.unwrap().total(), 2);
+    // Keys are unique per environment: another environment's same key is another job, and the
+    // client reads back the key it sent.
+    let envs = store.environments();
+    let a_env = envs
+        .create("a", EnvironmentFields::default())
+        .await
+        .unwrap();
+    let b_env = envs
+        .create("b", EnvironmentFields::default())
+        .await
+        .unwrap();
+    let in_env = |env: i64, n: i64| {
+        NewJob::new(JobKind::Render, json!({"n": n}))
+            .environment(env)
+            .idempotency_key("upload-42")
+    };
+    let ja = jobs.enqueue(in_env(a_env.id, 3)).await.unwrap();
+    let jb = jobs.enqueue(in_env(b_env.id, 4)).await.unwrap();
+    assert!(
+        ja.created && jb.created,
+        "one environment's key took another's job"
+    );
+    assert_ne!(ja.job.id, a.job.id);
+    assert_ne!(ja.job.id, jb.job.id);
+    assert_eq!(jb.job.environment_id, Some(b_env.id));
+    assert_eq!(jb.job.idempotency_key.as_deref(), Some("upload-42"));
+    let again = jobs.enqueue(in_env(b_env.id, 5)).await.unwrap();
+    assert!(!again.created);
+    assert_eq!(again.job.id, jb.job.id);
+    let batch = jobs
+        .enqueue_many(vec![in_env(a_env.id, 6), in_env(b_env.id, 7)])
+        .await
+        .unwrap();
+    assert_eq!(
+        batch
+            .iter()
+            .map(|e| (e.created, e.job.id))
+            .collect::<Vec<_>>(),
+        vec![(false, ja.job.id), (false, jb.job.id)]
+    );
+    assert_eq!(jobs.counts(None).await.unwrap().total(), 4);
 }
 
 async fn claims_follow_kinds_priority_and_run_after(db: &TestDb) {

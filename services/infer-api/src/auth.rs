@@ -42,19 +42,18 @@ impl Principal {
         }
     }
 
-    /// [`ErrorCode::PermissionDenied`] unless the key may touch environment `id`.
-    pub fn require_environment(&self, id: i64) -> Result<(), ApiError> {
+    /// [`ErrorCode::NotFound`], worded as for an environment that does not exist, unless the key
+    /// may touch environment `id` (named `name`): a scoped key learns nothing about the names of
+    /// the environments it may not touch.
+    pub fn require_environment(&self, id: i64, name: &str) -> Result<(), ApiError> {
         match self.environment_id {
-            Some(scope) if scope != id => Err(ApiError::new(
-                ErrorCode::PermissionDenied,
-                "this key is scoped to another environment",
-            )),
+            Some(scope) if scope != id => Err(environment_not_found(name)),
             _ => Ok(()),
         }
     }
 
-    /// The environment `name` when this key may touch it with `role`: 403 for a missing role or a
-    /// key of another environment, 404 when there is no such environment.
+    /// The environment `name` when this key may touch it with `role`: 403 for a missing role,
+    /// 404 when there is no such environment or it is not this key's.
     pub(crate) async fn environment(
         &self,
         store: &Store,
@@ -66,15 +65,18 @@ impl Principal {
             .environments()
             .get_by_name(name)
             .await?
-            .ok_or_else(|| {
-                ApiError::new(
-                    ErrorCode::NotFound,
-                    format!("environment {name:?} not found"),
-                )
-            })?;
-        self.require_environment(env.id)?;
+            .ok_or_else(|| environment_not_found(name))?;
+        self.require_environment(env.id, name)?;
         Ok(env)
     }
+}
+
+/// The answer for an environment that does not exist, and for one a scoped key may not touch.
+pub(crate) fn environment_not_found(name: &str) -> ApiError {
+    ApiError::new(
+        ErrorCode::NotFound,
+        format!("environment {name:?} not found"),
+    )
 }
 
 /// How long a verified key is trusted without asking the store again (a revocation takes effect
@@ -186,11 +188,15 @@ mod tests {
     #[test]
     fn a_scoped_key_touches_only_its_environment() {
         let p = principal(Role::Reader, Some(7));
-        assert!(p.require_environment(7).is_ok());
-        assert_eq!(
-            p.require_environment(8).unwrap_err().code,
-            ErrorCode::PermissionDenied
+        assert!(p.require_environment(7, "mine").is_ok());
+        // Another environment's answer is a missing environment's, word for word.
+        let other = p.require_environment(8, "theirs").unwrap_err();
+        assert_eq!(other.code, ErrorCode::NotFound);
+        assert_eq!(other.message, environment_not_found("theirs").message);
+        assert!(
+            principal(Role::Reader, None)
+                .require_environment(8, "theirs")
+                .is_ok()
         );
-        assert!(principal(Role::Reader, None).require_environment(8).is_ok());
     }
 }

@@ -81,12 +81,23 @@ pub struct Config {
     /// Time limit of an upload and its import, milliseconds.
     #[arg(long = "upload-timeout-ms", env = "SQUEEZEPOSE_UPLOAD_TIMEOUT_MS", default_value = "900000", value_parser = parse_duration_ms)]
     pub upload_timeout: Duration,
-    /// Largest image, pixels (from the header, before decoding; at most 100 megapixels).
+    /// Largest image, pixels (from the header, before decoding; at most 2^26 = 67 megapixels).
     #[arg(long, env = "SQUEEZEPOSE_MAX_PIXELS", default_value_t = squeezepose_model::preprocess::MAX_PIXELS)]
     pub max_pixels: u64,
     /// Time limit of one request, milliseconds.
     #[arg(long = "request-timeout-ms", env = "SQUEEZEPOSE_REQUEST_TIMEOUT_MS", default_value = "30000", value_parser = parse_duration_ms)]
     pub request_timeout: Duration,
+    /// Time a client has to send a request's headers (from the connection's start, or from the
+    /// end of the previous response), milliseconds; a slower client is disconnected.
+    #[arg(long = "header-read-timeout-ms", env = "SQUEEZEPOSE_HEADER_READ_TIMEOUT_MS", default_value = "10000", value_parser = parse_duration_ms)]
+    pub header_read_timeout: Duration,
+    /// A connection with no request in flight that sends and receives nothing for this long is
+    /// closed, milliseconds.
+    #[arg(long = "idle-timeout-ms", env = "SQUEEZEPOSE_IDLE_TIMEOUT_MS", default_value = "60000", value_parser = parse_duration_ms)]
+    pub idle_timeout: Duration,
+    /// HTTP connections served at once; further ones wait in the listen backlog until one closes.
+    #[arg(long, env = "SQUEEZEPOSE_MAX_CONNECTIONS", default_value_t = 4096)]
+    pub max_connections: usize,
     /// How often the registry looks for activations made by other replicas, milliseconds.
     #[arg(long = "model-poll-ms", env = "SQUEEZEPOSE_MODEL_POLL_MS", default_value = "2000", value_parser = parse_duration_ms)]
     pub model_poll_interval: Duration,
@@ -111,6 +122,9 @@ impl Config {
             upload_timeout: Duration::from_secs(900),
             max_pixels: squeezepose_model::preprocess::MAX_PIXELS,
             request_timeout: Duration::from_secs(30),
+            header_read_timeout: Duration::from_secs(10),
+            idle_timeout: Duration::from_secs(60),
+            max_connections: 4096,
             model_poll_interval: Duration::from_secs(2),
             engine: EngineKind::Tract,
             ort_library: None,

@@ -5,8 +5,8 @@
 //! [`squeezepose_dataset::archive`] (no entry may leave it, sizes are bounded), read with
 //! `crates/dataset`'s readers (bad rows fail the whole import, each named by file and line inside
 //! the archive), and every image's header is checked before anything is stored. An import is
-//! all-or-nothing: names are checked for conflicts first and, should a later insert fail, the
-//! rows already written are deleted again. Meshes are validated by loading them with
+//! all-or-nothing, even across a crash: its blobs are written first and all its rows in one
+//! transaction ([`squeezepose_store::images::Images::import`]). Meshes are validated by loading them with
 //! `crates/render`. CPU and file work runs on blocking threads.
 
 use std::collections::HashMap;
@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use axum::Json;
 use axum::body::Body;
 use axum::extract::rejection::QueryRejection;
-use axum::extract::{Path as UrlPath, Query, Request, State};
+use axum::extract::{Query, Request, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use bytes::Bytes;
@@ -24,7 +24,6 @@ use serde_json::Value;
 use squeezepose_dataset::{DatasetError, Format, LoadOptions};
 use squeezepose_geom::{Camera, Pose};
 use squeezepose_render::upload::{self, MeshFormat};
-use squeezepose_store::environments::EnvironmentFields;
 use squeezepose_store::images::{Image, ImageFilter, NewImage, Source, Split};
 use squeezepose_store::keys::Role;
 use squeezepose_store::scenes::SceneFormat;
@@ -34,7 +33,7 @@ use utoipa_axum::routes;
 
 use crate::auth::Principal;
 use crate::error::{ApiError, ErrorBody, ErrorCode};
-use crate::extract::{Binary, read_body};
+use crate::extract::{Binary, Path as UrlPath, read_body};
 use crate::manage::Manager;
 use crate::multipart;
 use crate::state::AppState;
@@ -405,6 +404,14 @@ async fn body_to_file(
     Ok(total)
 }
 
+/// The answer for an import with a name the environment already has.
+fn taken(image: &str, environment: &str) -> ApiError {
+    ApiError::new(
+        ErrorCode::AlreadyExists,
+        format!("image {image:?} already exists in environment {environment:?}; nothing imported"),
+    )
+}
+
 /// A blocking task's panic or cancellation as an internal error.
 fn joined<T>(r: Result<Result<T, ApiError>, tokio::task::JoinError>) -> Result<T, ApiError> {
     r.map_err(ApiError::internal)?
@@ -438,7 +445,8 @@ impl Manager {
                 .await,
             )?
         };
-        // Conflicts first, so a taken name fails the import before anything is written.
+        // Conflicts first, so a taken name fails the import before any blob is written (the
+        // transaction below checks again, against concurrent writers).
         for p in &prepared {
             if self
                 .store
@@ -447,63 +455,46 @@ impl Manager {
                 .await?
                 .is_some()
             {
-                return Err(ApiError::new(
-                    ErrorCode::AlreadyExists,
-                    format!(
-                        "image {:?} already exists in environment {name:?}; nothing imported",
-                        p.name
-                    ),
-                ));
+                return Err(taken(&p.name, name));
             }
         }
-        let mut created: Vec<i64> = Vec::with_capacity(prepared.len());
-        let result = async {
-            for p in &prepared {
-                let bytes = tokio::fs::read(&p.path).await.map_err(ApiError::internal)?;
-                let blob = self.blobs.put_bytes(Bytes::from(bytes)).await?;
-                let image = self
-                    .store
-                    .images()
-                    .create(&NewImage {
-                        environment_id: env.id,
-                        name: p.name.clone(),
-                        split,
-                        source: Source::Real,
-                        pose: p.pose,
-                        camera: p.camera,
-                        blob_key: blob.key,
-                        produced_by_job: None,
-                    })
-                    .await?;
-                created.push(image.id);
-            }
-            Ok::<_, ApiError>(())
+        // Blobs first (content-addressed: one a crash leaves behind is unreferenced, and a retry
+        // writes the same key), then every row in one transaction: a process killed at any
+        // point leaves no row, and the same archive posted again imports.
+        let mut rows = Vec::with_capacity(prepared.len());
+        for p in &prepared {
+            let bytes = tokio::fs::read(&p.path).await.map_err(ApiError::internal)?;
+            let blob = self.blobs.put_bytes(Bytes::from(bytes)).await?;
+            rows.push(NewImage {
+                environment_id: env.id,
+                name: p.name.clone(),
+                split,
+                source: Source::Real,
+                pose: p.pose,
+                camera: p.camera,
+                blob_key: blob.key,
+                produced_by_job: None,
+            });
         }
-        .await;
-        if let Err(e) = result {
-            for id in &created {
-                if let Err(d) = self.store.images().delete(*id).await {
-                    tracing::error!(image_id = id, error = %d, "could not undo a failed import");
-                }
-            }
-            return Err(e);
-        }
-        let camera_set = match (&env.camera, single_camera) {
-            (None, Some(c)) => {
-                self.store
-                    .environments()
-                    .update(
-                        env.id,
-                        EnvironmentFields {
-                            camera: Some(c),
-                            ..Default::default()
-                        },
-                    )
-                    .await?;
-                true
-            }
-            _ => false,
+        let camera = if env.camera.is_none() {
+            single_camera
+        } else {
+            None
         };
+        let imported = match self
+            .store
+            .images()
+            .import(env.id, &rows, camera.as_ref())
+            .await
+        {
+            Ok(i) => i,
+            Err(squeezepose_store::Error::AlreadyExists { value, .. }) => {
+                return Err(taken(&value, name));
+            }
+            Err(e) => return Err(e.into()),
+        };
+        let created = imported.images;
+        let camera_set = imported.camera_set;
         self.audit(
             caller,
             "dataset.import",
@@ -731,8 +722,8 @@ pub(crate) fn router() -> OpenApiRouter<AppState> {
         (status = 201, description = "Imported", body = ImportSummary),
         (status = 400, description = "Bad archive, unsafe path, bad rows (file and line) or images", body = ErrorBody),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Not an operator, or a key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown environment", body = ErrorBody),
+        (status = 403, description = "Not an operator", body = ErrorBody),
+        (status = 404, description = "Unknown environment (or, for a scoped key, another one)", body = ErrorBody),
         (status = 409, description = "An image name is already taken", body = ErrorBody),
         (status = 413, description = "Upload too large", body = ErrorBody),
     ),
@@ -783,8 +774,8 @@ pub(crate) async fn import_dataset(
         (status = 201, description = "Stored", body = ImageBody),
         (status = 400, description = "Bad form, pose or image", body = ErrorBody),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Not an operator, or a key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown environment", body = ErrorBody),
+        (status = 403, description = "Not an operator", body = ErrorBody),
+        (status = 404, description = "Unknown environment (or, for a scoped key, another one)", body = ErrorBody),
         (status = 409, description = "The name is taken", body = ErrorBody),
         (status = 413, description = "Body or image too large", body = ErrorBody),
         (status = 415, description = "Not multipart/form-data", body = ErrorBody),
@@ -825,8 +816,7 @@ pub(crate) async fn add_image(
         (status = 200, description = "Images", body = Vec<ImageBody>),
         (status = 400, description = "Bad filter", body = ErrorBody),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown environment", body = ErrorBody),
+        (status = 404, description = "Unknown environment (or, for a scoped key, another one)", body = ErrorBody),
     ),
     security(("bearer" = []))
 )]
@@ -852,8 +842,8 @@ pub(crate) async fn list_images(
         (status = 201, description = "Stored; it is now the environment's scene", body = SceneBody),
         (status = 400, description = "The mesh does not load, or the zip is unsafe", body = ErrorBody),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Not an operator, or a key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown environment", body = ErrorBody),
+        (status = 403, description = "Not an operator", body = ErrorBody),
+        (status = 404, description = "Unknown environment (or, for a scoped key, another one)", body = ErrorBody),
         (status = 413, description = "Upload too large", body = ErrorBody),
         (status = 415, description = "Neither GLB nor zip", body = ErrorBody),
     ),

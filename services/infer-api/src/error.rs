@@ -202,9 +202,11 @@ impl From<squeezepose_model::ImageError> for ApiError {
         match e {
             E::Empty => ApiError::new(ErrorCode::EmptyBody, e.to_string()),
             E::TooLarge { .. } => ApiError::new(ErrorCode::ImageTooLarge, e.to_string()),
-            E::UnsupportedFormat | E::ZeroSize | E::Decode { .. } | E::BadBuffer { .. } => {
-                ApiError::new(ErrorCode::InvalidImage, e.to_string())
-            }
+            E::UnsupportedFormat
+            | E::ZeroSize
+            | E::TooSmall { .. }
+            | E::Decode { .. }
+            | E::BadBuffer { .. } => ApiError::new(ErrorCode::InvalidImage, e.to_string()),
             E::Resize(_) => ApiError::internal(e),
         }
     }

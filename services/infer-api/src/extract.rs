@@ -2,7 +2,9 @@
 //! [`ApiError`] (413 too large, 408/504-style timeout, 400 unreadable, 415 wrong media type):
 //! [`JsonBody`] extracts a JSON body, [`read_body`] reads an upload under a caller's limit, and
 //! [`drain_body`] discards the body of a request that will not be served. The caller of a `/v1`
-//! route is extracted as a [`Principal`] from its `Authorization` header (401 without a valid key).
+//! route is extracted as a [`Principal`] from its `Authorization` header (401 without a valid key),
+//! and path parameters with [`Path`], which answers a bad one (not UTF-8, not the type) with the
+//! JSON error body like every other rejection.
 
 use axum::body::{Body, BodyDataStream};
 use std::sync::Arc;
@@ -34,6 +36,9 @@ pub const MAX_JSON_BYTES: usize = 1024 * 1024;
 /// that is still sending when the server answers and closes sees a reset connection instead of
 /// the answer, so the server swallows a bounded amount first.
 const DISCARD_BYTES: usize = 32 * 1024 * 1024;
+
+/// The most a declared `Content-Length` reserves up front, bytes.
+const PREALLOCATE_MAX: u64 = 1024 * 1024;
 
 /// Reads and discards up to `cap` more bytes of `stream`, until `deadline` at the latest.
 async fn discard(stream: &mut BodyDataStream, cap: usize, deadline: Instant) {
@@ -77,7 +82,11 @@ pub(crate) async fn read_body(
         discard(&mut stream, DISCARD_BYTES, deadline).await;
         return Err(too_large());
     }
-    let mut buf = bytes::BytesMut::with_capacity(declared.map_or(0, |n| n as usize));
+    // The declared length is the client's word: it may size the first reservation only up to
+    // what one chunk of a real body fills quickly (a `Content-Length: 4294967295` must not
+    // reserve 4 GB); the buffer grows with what actually arrives.
+    let mut buf =
+        bytes::BytesMut::with_capacity(declared.map_or(0, |n| n.min(PREALLOCATE_MAX) as usize));
     loop {
         let chunk = match tokio::time::timeout_at(deadline, stream.next()).await {
             Err(_) => {
@@ -156,6 +165,29 @@ where
         json_body(&parts.headers, body, deadline)
             .await
             .map(JsonBody)
+    }
+}
+
+/// A route's path parameters (axum's [`axum::extract::Path`]), with a 400 JSON [`ApiError`] as
+/// the rejection instead of axum's plain-text one.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct Path<T>(pub(crate) T);
+
+impl<S, T> FromRequestParts<S> for Path<T>
+where
+    T: DeserializeOwned + Send,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
+        match axum::extract::Path::<T>::from_request_parts(parts, state).await {
+            Ok(axum::extract::Path(t)) => Ok(Path(t)),
+            Err(rejection) => Err(ApiError::new(
+                ErrorCode::InvalidArgument,
+                format!("bad path: {}", rejection.body_text()),
+            )),
+        }
     }
 }
 

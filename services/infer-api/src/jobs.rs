@@ -12,7 +12,7 @@ use std::sync::Arc;
 
 use axum::Json;
 use axum::extract::rejection::QueryRejection;
-use axum::extract::{Path, Query, State};
+use axum::extract::{Query, State};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
@@ -27,7 +27,7 @@ use utoipa_axum::routes;
 use crate::auth::Principal;
 use crate::data::query;
 use crate::error::{ApiError, ErrorBody, ErrorCode};
-use crate::extract::JsonBody;
+use crate::extract::{JsonBody, Path};
 use crate::manage::Manager;
 use crate::state::AppState;
 
@@ -228,23 +228,14 @@ impl Manager {
         let id: i64 = id
             .parse()
             .map_err(|_| invalid(format!("job id {id:?} is not a number")))?;
-        let job = self
-            .store
-            .jobs()
-            .get(id)
-            .await?
-            .ok_or_else(|| ApiError::new(ErrorCode::NotFound, format!("job {id} not found")))?;
-        match job.environment_id {
-            Some(env) => caller.require_environment(env)?,
-            None if caller.environment_id.is_some() => {
-                return Err(ApiError::new(
-                    ErrorCode::PermissionDenied,
-                    "this key is scoped to an environment",
-                ));
-            }
-            None => {}
+        // Another environment's job, for a scoped key, is a job that does not exist.
+        let not_found = || ApiError::new(ErrorCode::NotFound, format!("job {id} not found"));
+        let job = self.store.jobs().get(id).await?.ok_or_else(not_found)?;
+        match (caller.environment_id, job.environment_id) {
+            (Some(scope), Some(env)) if scope != env => Err(not_found()),
+            (Some(_), None) => Err(not_found()),
+            _ => Ok(job),
         }
-        Ok(job)
     }
 
     async fn job_body(&self, job: Job) -> Result<JobBody, ApiError> {
@@ -379,8 +370,8 @@ pub(crate) fn router() -> OpenApiRouter<AppState> {
         (status = 200, description = "The job already started with this idempotency key", body = JobBody),
         (status = 400, description = "Unknown kind or bad parameters", body = ErrorBody),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Not an operator, or a key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown environment", body = ErrorBody),
+        (status = 403, description = "Not an operator", body = ErrorBody),
+        (status = 404, description = "Unknown environment (or, for a scoped key, another one)", body = ErrorBody),
         (status = 409, description = "No scene to render, or the idempotency key is another kind's", body = ErrorBody),
         (status = 415, description = "Not application/json", body = ErrorBody),
     ),
@@ -411,8 +402,7 @@ pub(crate) async fn start_job(
         (status = 200, description = "The job", body = JobBody),
         (status = 400, description = "Id is not a number", body = ErrorBody),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown job", body = ErrorBody),
+        (status = 404, description = "Unknown job (or, for a scoped key, another environment's)", body = ErrorBody),
     ),
     security(("bearer" = []))
 )]
@@ -435,8 +425,8 @@ pub(crate) async fn get_job(
         (status = 200, description = "The job as it now stands", body = JobBody),
         (status = 400, description = "Id is not a number", body = ErrorBody),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Not an operator, or a key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown job", body = ErrorBody),
+        (status = 403, description = "Not an operator", body = ErrorBody),
+        (status = 404, description = "Unknown job (or, for a scoped key, another environment's)", body = ErrorBody),
     ),
     security(("bearer" = []))
 )]
@@ -464,8 +454,7 @@ pub(crate) async fn cancel_job(
         (status = 200, description = "Jobs", body = Vec<JobBody>),
         (status = 400, description = "Bad filter", body = ErrorBody),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown environment", body = ErrorBody),
+        (status = 404, description = "Unknown environment (or, for a scoped key, another one)", body = ErrorBody),
     ),
     security(("bearer" = []))
 )]

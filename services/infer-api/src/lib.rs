@@ -41,6 +41,7 @@ pub mod ops;
 pub mod registry;
 pub mod service;
 pub mod state;
+pub mod transport;
 
 use std::future::Future;
 use std::sync::Arc;
@@ -194,10 +195,12 @@ impl App {
         let http_addr = listeners.http.local_addr()?;
         tracing::info!(%http_addr, "http listening");
         let router = self.router();
-        let http = {
-            let token = token.clone();
-            axum::serve(listeners.http, router).with_graceful_shutdown(token.cancelled_owned())
+        let limits = transport::TransportLimits {
+            header_read_timeout: self.config.header_read_timeout,
+            idle_timeout: self.config.idle_timeout,
+            max_connections: self.config.max_connections,
         };
+        let http = transport::serve(listeners.http, router, limits, token.clone());
 
         let grpc = match listeners.grpc {
             None => None,
@@ -218,8 +221,16 @@ impl App {
                         .into_server(self.config.max_body_bytes);
                 let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
                 let token = token.clone();
+                // Bounded per connection: streams at once, requests in flight (more wait for
+                // HTTP/2 flow control instead of being decoded), and a peer that stops answering
+                // pings is dropped. Message size is bounded by the localizer itself.
+                let in_flight = self.config.effective_max_in_flight();
                 Some(
                     tonic::transport::Server::builder()
+                        .max_concurrent_streams(Some(GRPC_MAX_STREAMS))
+                        .concurrency_limit_per_connection(in_flight.max(1))
+                        .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
+                        .http2_keepalive_timeout(Some(std::time::Duration::from_secs(10)))
                         .add_service(health_service)
                         .add_service(reflection)
                         .add_service(localizer)
@@ -228,7 +239,10 @@ impl App {
             }
         };
 
-        let http = async { http.await.context("http server") };
+        let http = async {
+            http.await;
+            Ok::<(), anyhow::Error>(())
+        };
         let grpc = async {
             match grpc {
                 Some(g) => g.await.context("grpc server"),
@@ -242,6 +256,9 @@ impl App {
         result.map(|_| ())
     }
 }
+
+/// HTTP/2 streams one gRPC connection may have open at once.
+const GRPC_MAX_STREAMS: u32 = 64;
 
 /// Builds the service from `config` and serves it on `listeners` until `shutdown` resolves.
 pub async fn run(

@@ -3,7 +3,7 @@
 //! sheds the request before buffering its body.
 
 use axum::Json;
-use axum::extract::{Path, Request, State};
+use axum::extract::{Request, State};
 use axum::http::{HeaderMap, header};
 use axum::response::{IntoResponse, Response};
 use utoipa_axum::router::OpenApiRouter;
@@ -11,7 +11,7 @@ use utoipa_axum::routes;
 
 use crate::auth::Principal;
 use crate::error::{ApiError, ErrorBody, ErrorCode};
-use crate::extract::{Binary, drain_body, read_body};
+use crate::extract::{Binary, Path, drain_body, read_body};
 use crate::service::Localization;
 use crate::state::AppState;
 
@@ -71,8 +71,7 @@ pub(crate) fn router() -> OpenApiRouter<AppState> {
         (status = 200, description = "The camera pose (an array of them, in part order, for a multipart form)", body = Localization),
         (status = 400, description = "Empty body or undecodable image", body = ErrorBody),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Key lacks the role or the environment scope", body = ErrorBody),
-        (status = 404, description = "Unknown environment", body = ErrorBody),
+        (status = 404, description = "Unknown environment (or, for a scoped key, another one)", body = ErrorBody),
         (status = 409, description = "The environment has no active model", body = ErrorBody),
         (status = 413, description = "Body or image too large", body = ErrorBody),
         (status = 415, description = "Content type is not image/jpeg or image/png", body = ErrorBody),

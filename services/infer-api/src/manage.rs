@@ -6,7 +6,7 @@
 use std::sync::Arc;
 
 use axum::Json;
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use bytes::Bytes;
@@ -23,7 +23,7 @@ use utoipa_axum::routes;
 
 use crate::auth::{Authenticator, Principal};
 use crate::error::{ApiError, ErrorBody, ErrorCode};
-use crate::extract::JsonBody;
+use crate::extract::{JsonBody, Path};
 use crate::registry::ModelRegistry;
 use crate::service::{GeodeticBody, ModelSummary};
 use crate::state::AppState;
@@ -186,8 +186,8 @@ impl Manager {
         }
     }
 
-    /// The environment `name` when `caller` may touch it with `role`: 403 for a missing role or a
-    /// key of another environment, 404 when there is no such environment.
+    /// The environment `name` when `caller` may touch it with `role`: 403 for a missing role, 404
+    /// when there is no such environment or it is another's than the key's.
     pub(crate) async fn environment(
         &self,
         caller: &Principal,
@@ -432,8 +432,7 @@ pub(crate) async fn list_environments(
     responses(
         (status = 200, description = "The environment", body = EnvironmentBody),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown environment", body = ErrorBody),
+        (status = 404, description = "Unknown environment (or, for a scoped key, another one)", body = ErrorBody),
     ),
     security(("bearer" = []))
 )]
@@ -456,8 +455,8 @@ pub(crate) async fn get_environment(
         (status = 200, description = "The environment as changed", body = EnvironmentBody),
         (status = 400, description = "Invalid camera, origin or JSON", body = ErrorBody),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Not an operator, or a key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown environment", body = ErrorBody),
+        (status = 403, description = "Not an operator", body = ErrorBody),
+        (status = 404, description = "Unknown environment (or, for a scoped key, another one)", body = ErrorBody),
         (status = 415, description = "Not application/json", body = ErrorBody),
     ),
     security(("bearer" = []))
@@ -482,8 +481,8 @@ pub(crate) async fn update_environment(
     responses(
         (status = 204, description = "Deleted"),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Not an operator, or a key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown environment", body = ErrorBody),
+        (status = 403, description = "Not an operator", body = ErrorBody),
+        (status = 404, description = "Unknown environment (or, for a scoped key, another one)", body = ErrorBody),
     ),
     security(("bearer" = []))
 )]

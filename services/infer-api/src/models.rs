@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use axum::Json;
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::header;
 use axum::response::{IntoResponse, Response};
 use utoipa_axum::router::OpenApiRouter;
@@ -12,7 +12,7 @@ use utoipa_axum::routes;
 
 use crate::auth::Principal;
 use crate::error::{ApiError, ErrorBody, ErrorCode};
-use crate::extract::Binary;
+use crate::extract::{Binary, Path};
 use crate::manage::Manager;
 use crate::service::{ModelSummary, PoseService};
 use crate::state::AppState;
@@ -45,8 +45,7 @@ pub(crate) fn router() -> OpenApiRouter<AppState> {
     responses(
         (status = 200, description = "Versions, newest first", body = Vec<ModelSummary>),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown environment", body = ErrorBody),
+        (status = 404, description = "Unknown environment (or, for a scoped key, another one)", body = ErrorBody),
     ),
     security(("bearer" = []))
 )]
@@ -71,8 +70,8 @@ pub(crate) async fn list_models(
         (status = 200, description = "The version, now active and served by this replica", body = ModelSummary),
         (status = 400, description = "Version is not a number", body = ErrorBody),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Not an operator, or a key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown environment or version", body = ErrorBody),
+        (status = 403, description = "Not an operator", body = ErrorBody),
+        (status = 404, description = "Unknown environment or version (or, for a scoped key, another environment)", body = ErrorBody),
     ),
     security(("bearer" = []))
 )]
@@ -98,8 +97,7 @@ pub(crate) async fn activate_model(
         (status = 200, description = "The version", body = ModelSummary),
         (status = 400, description = "Version is not a number", body = ErrorBody),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown environment or version", body = ErrorBody),
+        (status = 404, description = "Unknown environment or version (or, for a scoped key, another environment)", body = ErrorBody),
     ),
     security(("bearer" = []))
 )]
@@ -125,8 +123,7 @@ pub(crate) async fn get_model(
         (status = 200, description = "The ONNX file", content_type = "application/octet-stream", body = Binary),
         (status = 400, description = "Version is not a number", body = ErrorBody),
         (status = 401, description = "Missing or invalid key", body = ErrorBody),
-        (status = 403, description = "Key of another environment", body = ErrorBody),
-        (status = 404, description = "Unknown environment or version", body = ErrorBody),
+        (status = 404, description = "Unknown environment or version (or, for a scoped key, another environment)", body = ErrorBody),
     ),
     security(("bearer" = []))
 )]

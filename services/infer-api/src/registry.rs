@@ -5,7 +5,7 @@
 //! `.await`): a request clones the `Arc` of the model it starts with and finishes on it, so an
 //! activation never fails or mixes requests in flight. Activations made through this process call
 //! [`ModelRegistry::refresh`] directly; on PostgreSQL the store announces every activation with
-//! `NOTIFY` on [`MODELS_CHANNEL`] (`Models::activate`, whoever calls it) and every replica's
+//! `NOTIFY` on [`MODELS_CHANNEL`](squeezepose_store::models::MODELS_CHANNEL) (`Models::activate`, whoever calls it) and every replica's
 //! [`ModelRegistry::listen`]
 //! refreshes at once; [`ModelRegistry::poll`] (every [`crate::Config::model_poll_interval`]) finds
 //! everything else (SQLite replicas, activations made without an announcement, lost
@@ -18,9 +18,9 @@ use squeezepose_geom::EnuFrame;
 use squeezepose_model::{EngineOptions, PoseModel};
 use squeezepose_store::blobs::BlobStore;
 use squeezepose_store::environments::Environment;
-use squeezepose_store::models::MODELS_CHANNEL;
 use squeezepose_store::models::Model;
-use squeezepose_store::{Backend, Store};
+use squeezepose_store::{ModelNotice, Store};
+use tokio::sync::broadcast::error::RecvError;
 use tokio_util::sync::CancellationToken;
 
 use crate::error::{ApiError, ErrorCode};
@@ -171,10 +171,7 @@ impl ModelRegistry {
             if self.write().remove(name).is_some() {
                 self.metrics.set_models_loaded(self.models_loaded());
             }
-            return Err(ApiError::new(
-                ErrorCode::NotFound,
-                format!("environment {name:?} not found"),
-            ));
+            return Err(crate::auth::environment_not_found(name));
         };
         let active = self.store.models().active(env.id).await?;
         let info = Arc::new(EnvironmentInfo::from_row(&env));
@@ -247,64 +244,39 @@ impl ModelRegistry {
     }
 
     /// PostgreSQL: refreshes an environment as soon as its activation is announced on
-    /// [`MODELS_CHANNEL`], until `token` is cancelled; reconnects with backoff after a lost
-    /// connection (and polls once then, for what it missed). Returns at once on SQLite.
+    /// [`MODELS_CHANNEL`](squeezepose_store::models::MODELS_CHANNEL), until `token` is cancelled. The announcements come through the store's
+    /// one `LISTEN` connection ([`Store::model_notices`], shared with the job workers), which
+    /// reconnects by itself; after a reconnection, or when this listener fell behind, it polls
+    /// once for what it missed. Returns at once on SQLite.
     pub async fn listen(self: Arc<Self>, token: CancellationToken) {
-        if self.store.backend() != Backend::Postgres {
+        let Some(mut notices) = self.store.model_notices() else {
             return;
-        }
-        let mut delay = std::time::Duration::from_millis(100);
+        };
+        tracing::debug!("listening for model activations");
         loop {
-            let connect = async {
-                let mut l = sqlx::postgres::PgListener::connect(self.store.url()).await?;
-                l.listen(MODELS_CHANNEL).await?;
-                Ok::<_, sqlx::Error>(l)
-            };
-            let listener = tokio::select! {
+            let notice = tokio::select! {
                 () = token.cancelled() => return,
-                r = connect => r,
+                n = notices.recv() => n,
             };
-            match listener {
-                Ok(mut listener) => {
-                    delay = std::time::Duration::from_millis(100);
-                    tracing::debug!("listening for model activations");
-                    if let Err(e) = self.poll().await {
-                        tracing::warn!(error = %e, "model registry poll failed");
-                    }
-                    loop {
-                        let received = tokio::select! {
-                            () = token.cancelled() => return,
-                            r = listener.recv() => r,
-                        };
-                        match received {
-                            Ok(n) => {
-                                let name = n.payload().to_owned();
-                                match self.refresh(&name).await {
-                                    Ok(r) => tracing::info!(
-                                        environment = %name,
-                                        version = r.model.as_ref().map(|m| m.version),
-                                        "activation announced"
-                                    ),
-                                    Err(e) => {
-                                        tracing::warn!(environment = %name, error = %e, "refresh after an announcement failed")
-                                    }
-                                }
-                            }
-                            Err(e) => {
-                                tracing::warn!(error = %e, "activation listener lost its connection, reconnecting");
-                                break;
-                            }
+            match notice {
+                Ok(ModelNotice::Activated { environment }) => {
+                    match self.refresh(&environment).await {
+                        Ok(r) => tracing::info!(
+                            environment = %environment,
+                            version = r.model.as_ref().map(|m| m.version),
+                            "activation announced"
+                        ),
+                        Err(e) => {
+                            tracing::warn!(environment = %environment, error = %e, "refresh after an announcement failed")
                         }
                     }
                 }
-                Err(e) => {
-                    tracing::warn!(error = %e, retry_in_ms = delay.as_millis() as u64, "cannot listen for activations; polling meanwhile");
-                    tokio::select! {
-                        () = token.cancelled() => return,
-                        () = tokio::time::sleep(delay) => {}
+                Ok(ModelNotice::Resync) | Err(RecvError::Lagged(_)) => {
+                    if let Err(e) = self.poll().await {
+                        tracing::warn!(error = %e, "model registry poll failed");
                     }
-                    delay = (delay * 2).min(std::time::Duration::from_secs(10));
                 }
+                Err(RecvError::Closed) => return,
             }
         }
     }

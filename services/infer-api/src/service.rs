@@ -251,7 +251,7 @@ impl InferService {
     ) -> Result<Localization, ApiError> {
         caller.require_role(Role::Reader)?;
         let resolved = self.registry.resolve(environment).await?;
-        caller.require_environment(resolved.env.id)?;
+        caller.require_environment(resolved.env.id, environment)?;
         let Some(model) = resolved.model else {
             return Err(ApiError::new(
                 ErrorCode::NoActiveModel,

@@ -133,7 +133,12 @@ impl RenderWorker {
             .await
             .map_err(JobError::retryable)?;
         ctx.set_progress(0.05, "loading the scene");
+        // A camera stored before cameras were bounded (or written around the store) must not
+        // size a render: a view of 8192 x 4e9 pixels is an allocation failure, which aborts.
         let camera = scaled(&camera, params.max_width);
+        camera
+            .validate()
+            .map_err(|e| JobError::permanent(format!("the environment's camera: {e}")))?;
         let views = {
             let ctx = ctx.clone();
             let params = params.clone();

@@ -44,7 +44,7 @@ impl LoadPolicy {
 
 /// The reason given for every name that would leave the folder; it depends on the name only.
 pub(super) const OUTSIDE: &str = "an upload may only refer to files inside its own folder by relative path \
-     (no absolute paths, no `..`, no URI schemes)";
+     (no absolute paths, no `..` above the folder, no URI schemes)";
 /// The reason given for a link inside the folder (wherever it points, and whether or not its
 /// target exists).
 pub(super) const LINK: &str = "an upload may not refer to files through symbolic links";
@@ -192,8 +192,9 @@ impl Files {
     }
 
     /// The file a mesh names by `name` (as written in the mesh, relative to the mesh's folder;
-    /// backslashes are separators), checked against the policy: confined, a relative path of
-    /// plain components reaching a regular file through no link; trusted, any regular file.
+    /// backslashes are separators), checked against the policy: confined, a relative path that stays
+    /// inside the folder (`..` allowed while it does) reaching a regular file through no link;
+    /// trusted, any regular file.
     pub(super) fn reference(&self, name: &str) -> Result<PathBuf, RefError> {
         let name = name.trim().replace('\\', "/");
         if name.is_empty() || name.contains('\0') {
@@ -213,14 +214,25 @@ impl Files {
                 }),
             };
         };
-        let name = Path::new(&name);
-        if !name
-            .components()
-            .all(|p| matches!(p, Component::Normal(_) | Component::CurDir))
-        {
-            return Err(RefError::Refused(OUTSIDE));
+        // `..` is resolved on the name alone (`textures/../t.png` is `t.png`), and must not climb
+        // above the folder: the file read is the resolved path, whose every component `walk`
+        // checks for links, so what a link would have resolved to never matters.
+        let mut resolved = PathBuf::new();
+        for part in c.mesh_dir.join(&name).components() {
+            match part {
+                Component::Normal(p) => resolved.push(p),
+                Component::CurDir => {}
+                Component::ParentDir => {
+                    if !resolved.pop() {
+                        return Err(RefError::Refused(OUTSIDE));
+                    }
+                }
+                Component::RootDir | Component::Prefix(_) => {
+                    return Err(RefError::Refused(OUTSIDE));
+                }
+            }
         }
-        walk(&c.root, &c.mesh_dir.join(name))
+        walk(&c.root, &resolved)
     }
 
     /// Reads `path` (a file [`Files::reference`] returned, or the mesh) whole when it is a regular

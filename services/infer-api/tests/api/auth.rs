@@ -219,6 +219,9 @@ fn expected(route: &Route, caller: Caller) -> (u16, Option<&'static str>) {
                 denied
             }
         }
+        // Another environment is, to a scoped key with the role, one that does not exist (no
+        // name oracle); without the role it is refused before anything is looked up.
+        Caller::OtherEnvironment(r) if r >= needs => (404, Some("not_found")),
         Caller::OtherEnvironment(_) => denied,
         Caller::Unscoped(r) | Caller::ThisEnvironment(r) if r >= needs => (route.ok, None),
         Caller::Unscoped(_) | Caller::ThisEnvironment(_) => denied,
@@ -472,7 +475,7 @@ async fn only_operators_of_the_environment_activate_and_this_replica_serves_the_
     assert_eq!(error_code(r).await, (403, "permission_denied".to_owned()));
     let operator_of_other = app.key(Role::Operator, Some(other.id)).await;
     let r = post(Some(operator_of_other)).await.unwrap();
-    assert_eq!(error_code(r).await, (403, "permission_denied".to_owned()));
+    assert_eq!(error_code(r).await, (404, "not_found".to_owned()));
     let admin = app.key(Role::Admin, None).await;
     for (path, status, code) in [
         ("site/models/99/activate", 404, "not_found"),

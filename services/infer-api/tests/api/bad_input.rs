@@ -12,9 +12,11 @@ use crate::helpers::{
 both_backends!(
     every_kind_of_bad_input_answers_its_4xx_json_error_and_the_server_keeps_serving,
     a_chunked_upload_over_the_body_limit_is_refused_while_it_streams,
-    the_pixel_limit_is_configurable_below_100_megapixels,
+    the_pixel_limit_is_configurable_below_the_maximum,
     too_many_requests_in_flight_are_shed_with_503_and_retry_after,
     a_request_past_the_timeout_answers_504_timeout,
+    slow_and_idle_connections_are_closed_and_connections_are_capped,
+    rejections_of_path_and_method_are_json_and_metric_labels_stay_bounded,
 );
 
 /// What, environment, content type, body, expected status and error code.
@@ -97,7 +99,23 @@ async fn every_kind_of_bad_input_answers_its_4xx_json_error_and_the_server_keeps
             "invalid_image",
         ),
         (
-            "png over 100 megapixels",
+            "a 1x1 jpeg carries no pose",
+            "lab",
+            Some("image/jpeg"),
+            jpeg(1, 1, 1),
+            400,
+            "invalid_image",
+        ),
+        (
+            "an 8x8 png carries no pose",
+            "lab",
+            Some("image/png"),
+            png(8, 8, 1),
+            400,
+            "invalid_image",
+        ),
+        (
+            "png over the pixel limit",
             "lab",
             Some("image/png"),
             png_header_only(20_000, 10_000),
@@ -105,7 +123,7 @@ async fn every_kind_of_bad_input_answers_its_4xx_json_error_and_the_server_keeps
             "image_too_large",
         ),
         (
-            "jpeg over 100 megapixels",
+            "jpeg over the pixel limit",
             "lab",
             Some("image/jpeg"),
             jpeg_header_only(20_000, 10_000),
@@ -231,7 +249,7 @@ async fn a_chunked_upload_over_the_body_limit_is_refused_while_it_streams(db: Db
     app.stop().await;
 }
 
-async fn the_pixel_limit_is_configurable_below_100_megapixels(db: Db) {
+async fn the_pixel_limit_is_configurable_below_the_maximum(db: Db) {
     let app = spawn_app_with(db, |c| c.max_pixels = 1_000_000).await;
     let env = app.create_environment("lab", None).await;
     app.register_model(&env, &model_file(1), true).await;
@@ -331,5 +349,141 @@ async fn a_request_past_the_timeout_answers_504_timeout(db: Db) {
         .localize("slow", Some(&key), Some("image/jpeg"), jpeg(2000, 1500, 1))
         .await;
     assert_eq!(error_code(r).await, (504, "timeout".to_owned()));
+    app.stop().await;
+}
+
+/// Reads until the server closes the connection (or `limit` passes: `None`).
+async fn closed_within(
+    socket: &mut tokio::net::TcpStream,
+    limit: std::time::Duration,
+) -> Option<Vec<u8>> {
+    let mut got = Vec::new();
+    let read = async {
+        let mut buf = [0u8; 4096];
+        loop {
+            match socket.read(&mut buf).await {
+                Ok(0) | Err(_) => break,
+                Ok(n) => got.extend_from_slice(&buf[..n]),
+            }
+        }
+    };
+    tokio::time::timeout(limit, read).await.ok().map(|()| got)
+}
+
+async fn slow_and_idle_connections_are_closed_and_connections_are_capped(db: Db) {
+    use std::time::Duration;
+    let app = spawn_app_with(db, |c| {
+        c.header_read_timeout = Duration::from_millis(300);
+        c.idle_timeout = Duration::from_millis(600);
+        c.max_connections = 2;
+    })
+    .await;
+    let addr = app.http.trim_start_matches("http://").to_owned();
+    // A client that connects and sends nothing, and one that never finishes its headers, are cut
+    // off (within a few times the limit, generously, for a loaded CI machine).
+    let mut silent = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let mut slow = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    slow.write_all(b"GET /healthz HTTP/1.1\r\nhost: x\r\n")
+        .await
+        .unwrap();
+    let dripping = async {
+        for _ in 0..40 {
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            if slow.write_all(b"x-drip: 1\r\n").await.is_err() {
+                return;
+            }
+        }
+    };
+    dripping.await;
+    assert!(
+        closed_within(&mut silent, Duration::from_secs(10))
+            .await
+            .is_some(),
+        "a silent connection was kept open"
+    );
+    assert!(
+        closed_within(&mut slow, Duration::from_secs(10))
+            .await
+            .is_some(),
+        "a connection that never finished its headers was kept open"
+    );
+    // A kept-alive connection that goes quiet after its answer is closed too.
+    let mut idle = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    idle.write_all(b"GET /healthz HTTP/1.1\r\nhost: x\r\n\r\n")
+        .await
+        .unwrap();
+    let answer = closed_within(&mut idle, Duration::from_secs(10))
+        .await
+        .expect("an idle kept-alive connection was kept open");
+    assert!(String::from_utf8_lossy(&answer).starts_with("HTTP/1.1 200"));
+    // Two connections at once at most: a third waits until one of them closes.
+    let _a = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let _b = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let started = std::time::Instant::now();
+    // A client of its own: a pooled connection of the shared one may have been closed as idle.
+    let client = reqwest::Client::builder()
+        .pool_max_idle_per_host(0)
+        .build()
+        .unwrap();
+    let r = client
+        .get(format!("{}/healthz", app.http))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(
+        started.elapsed() >= Duration::from_millis(250),
+        "a third connection was served while two were open"
+    );
+    app.stop().await;
+}
+
+async fn rejections_of_path_and_method_are_json_and_metric_labels_stay_bounded(db: Db) {
+    let app = spawn_app_with(db, |_| {}).await;
+    app.create_environment("lab", None).await;
+    let key = app.key(Role::Admin, None).await;
+    let addr = app.http.trim_start_matches("http://").to_owned();
+    let raw = |request: String| {
+        let addr = addr.clone();
+        async move {
+            let mut socket = tokio::net::TcpStream::connect(&addr).await.unwrap();
+            socket.write_all(request.as_bytes()).await.unwrap();
+            let mut answer = Vec::new();
+            let _ = socket.read_to_end(&mut answer).await;
+            String::from_utf8_lossy(&answer).into_owned()
+        }
+    };
+    // A path segment that is not UTF-8 once decoded.
+    let answer = raw(format!(
+        "GET /v1/environments/%FF%FE HTTP/1.1\r\nhost: x\r\nauthorization: Bearer {key}\r\nconnection: close\r\n\r\n"
+    ))
+    .await;
+    assert!(answer.starts_with("HTTP/1.1 400"), "{answer}");
+    assert!(answer.contains("application/json"), "{answer}");
+    assert!(answer.contains("\"invalid_argument\""), "{answer}");
+    // Invented methods: a JSON 405 (or 404), and one metric label for all of them.
+    for i in 0..20 {
+        let answer = raw(format!(
+            "BREW{i} /v1/environments HTTP/1.1\r\nhost: x\r\nauthorization: Bearer {key}\r\nconnection: close\r\n\r\n"
+        ))
+        .await;
+        assert!(
+            answer.starts_with("HTTP/1.1 405") || answer.starts_with("HTTP/1.1 404"),
+            "{answer}"
+        );
+        assert!(answer.contains("application/json"), "{answer}");
+    }
+    let metrics = app
+        .client
+        .get(format!("{}/metrics", app.http))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(!metrics.contains("BREW"), "invented methods became labels");
+    assert!(metrics.contains("method=\"other\""), "{metrics}");
     app.stop().await;
 }

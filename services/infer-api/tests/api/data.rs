@@ -337,6 +337,18 @@ async fn jobs_are_started_followed_listed_and_cancelled(db: Db) {
     assert_eq!(again.status(), 200);
     let again: serde_json::Value = again.json().await.unwrap();
     assert_eq!(again["id"], job["id"]);
+    // Keys are per environment: the other environment's same key is its own new job, never
+    // this one relabelled.
+    let theirs = start(
+        "other",
+        serde_json::json!({"kind": "train", "idempotency_key": "k1"}),
+    )
+    .await
+    .unwrap();
+    assert_eq!(theirs.status(), 201);
+    let theirs: serde_json::Value = theirs.json().await.unwrap();
+    assert_ne!(theirs["id"], job["id"]);
+    assert_eq!(theirs["environment"], "other");
     // Bad requests.
     for body in [
         serde_json::json!({"kind": "paint"}),
@@ -427,7 +439,7 @@ async fn jobs_are_started_followed_listed_and_cancelled(db: Db) {
         .send()
         .await
         .unwrap();
-    assert_eq!(error_code(r).await.0, 403);
+    assert_eq!(error_code(r).await.0, 404);
     let mine: Vec<serde_json::Value> = app
         .client
         .get(format!("{}/v1/jobs", app.http))
@@ -438,7 +450,8 @@ async fn jobs_are_started_followed_listed_and_cancelled(db: Db) {
         .json()
         .await
         .unwrap();
-    assert!(mine.is_empty());
+    let ids: Vec<&serde_json::Value> = mine.iter().map(|j| &j["id"]).collect();
+    assert_eq!(ids, vec![&theirs["id"]], "only its own environment's job");
     // Cancelling the retrain cancels its whole pipeline.
     let rid = retrain["id"].as_i64().unwrap();
     let r = app

@@ -168,7 +168,7 @@ async fn bad_grpc_input_answers_client_codes_and_the_server_keeps_serving(db: Db
             tonic::Code::InvalidArgument,
         ),
         (
-            "over 100 megapixels",
+            "over the pixel limit",
             with(&|r| r.image = jpeg_header_only(20_000, 10_000)),
             &key,
             tonic::Code::OutOfRange,
@@ -186,10 +186,11 @@ async fn bad_grpc_input_answers_client_codes_and_the_server_keeps_serving(db: Db
             tonic::Code::FailedPrecondition,
         ),
         (
+            // As for an environment that does not exist: no name oracle.
             "key of another environment",
             good.clone(),
             &key_of_other,
-            tonic::Code::PermissionDenied,
+            tonic::Code::NotFound,
         ),
         (
             "bad key",
