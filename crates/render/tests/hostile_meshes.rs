@@ -1068,3 +1068,29 @@ fn a_trusted_load_may_still_leave_the_mesh_folder() {
         ));
     }
 }
+
+/// Inputs the fuzz targets (`fuzz/`) found to crash a loader, each now a clear error.
+#[test]
+fn fuzz_findings_are_errors() {
+    let cases: [(&str, &[u8]); 2] = [
+        (
+            "scene.gltf",
+            include_bytes!("fuzz_regressions/gltf_position_accessor_missing.gltf"),
+        ),
+        (
+            "scene.gltf",
+            include_bytes!("fuzz_regressions/gltf_position_accessor_missing_2.gltf"),
+        ),
+    ];
+    for (name, bytes) in cases {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(name);
+        std::fs::write(&path, bytes).unwrap();
+        let r = load_scene_with(
+            &path,
+            &LoadOptions::default(),
+            &LoadPolicy::confined(dir.path()),
+        );
+        assert!(r.is_err(), "{name} loaded");
+    }
+}

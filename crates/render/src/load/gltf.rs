@@ -24,6 +24,34 @@ use super::{Context, RefError, TextureCache, invalid, linear_to_srgb};
 use crate::RenderError;
 use crate::scene::{Material, MeshBuilder, Texture};
 
+/// Parses and validates a glTF or GLB document. The gltf crate's validation indexes the accessor
+/// of a primitive's POSITION before checking that index (gltf-json 1.4 panics on one that does
+/// not exist, found by the `mesh_gltf` fuzz target), so every primitive's accessor indices are
+/// checked here first; anything else still goes through the crate's own validation.
+fn parse(bytes: &[u8]) -> Result<gltf::Gltf, String> {
+    let unchecked = gltf::Gltf::from_slice_without_validation(bytes).map_err(|e| e.to_string())?;
+    let json = unchecked.document.into_json();
+    let accessors = json.accessors.len();
+    for (m, mesh) in json.meshes.iter().enumerate() {
+        for (p, primitive) in mesh.primitives.iter().enumerate() {
+            let named = primitive
+                .attributes
+                .values()
+                .chain(primitive.indices.iter());
+            if let Some(bad) = named.map(|i| i.value()).find(|&i| i >= accessors) {
+                return Err(format!(
+                    "mesh {m} primitive {p} names accessor {bad}, but there are {accessors}"
+                ));
+            }
+        }
+    }
+    let document = gltf::Document::from_json(json).map_err(|e| e.to_string())?;
+    Ok(gltf::Gltf {
+        document,
+        blob: unchecked.blob,
+    })
+}
+
 pub(super) fn load(cx: &Context) -> Result<MeshBuilder, RenderError> {
     let path = cx.mesh();
     let limits = cx.limits();
@@ -34,7 +62,7 @@ pub(super) fn load(cx: &Context) -> Result<MeshBuilder, RenderError> {
             limits.max_json_values
         )));
     }
-    let gltf = gltf::Gltf::from_slice(&bytes).map_err(|e| invalid(path, format!("glTF: {e}")))?;
+    let gltf = parse(&bytes).map_err(|e| invalid(path, format!("glTF: {e}")))?;
     drop(bytes);
     let document = gltf.document;
     if document.materials().len() > limits.max_materials {

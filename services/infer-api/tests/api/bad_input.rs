@@ -416,11 +416,12 @@ async fn slow_and_idle_connections_are_closed_and_connections_are_capped(db: Db)
         .await
         .expect("an idle kept-alive connection was kept open");
     assert!(String::from_utf8_lossy(&answer).starts_with("HTTP/1.1 200"));
-    // Two connections at once at most: a third waits until one of them closes.
+    // Two connections at once at most: a third waits until one of them closes (the two silent
+    // ones are cut off 300 ms after they are accepted, which is after `started`).
+    let started = std::time::Instant::now();
     let _a = tokio::net::TcpStream::connect(&addr).await.unwrap();
     let _b = tokio::net::TcpStream::connect(&addr).await.unwrap();
     tokio::time::sleep(Duration::from_millis(50)).await;
-    let started = std::time::Instant::now();
     // A client of its own: a pooled connection of the shared one may have been closed as idle.
     let client = reqwest::Client::builder()
         .pool_max_idle_per_host(0)
