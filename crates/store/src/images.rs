@@ -148,6 +148,44 @@ fn from_row(row: &AnyRow) -> Result<Image> {
     })
 }
 
+/// The `INSERT` of one image, returning its row; with `ignore_conflict`, a taken name inserts
+/// nothing.
+fn insert_sql(ignore_conflict: bool) -> String {
+    format!(
+        "INSERT INTO images (environment_id, name, split, source, pose, camera, blob_key, produced_by_job, created_at) \
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) {} RETURNING {COLUMNS}",
+        if ignore_conflict {
+            "ON CONFLICT (environment_id, name) DO NOTHING"
+        } else {
+            ""
+        }
+    )
+}
+
+/// [`insert_sql`] bound to `new`, after the checks every stored image passes (rendered images
+/// never enter the test split; the camera is validated).
+fn insert_query<'q>(
+    sql: &'q str,
+    new: &'q NewImage,
+    now: i64,
+) -> Result<sqlx::query::Query<'q, sqlx::Any, sqlx::any::AnyArguments<'q>>> {
+    if new.source == Source::Rendered && new.split == Split::Test {
+        return Err(Error::InvalidArgument(
+            "rendered images never enter the test split".into(),
+        ));
+    }
+    Ok(sqlx::query(sql)
+        .bind(new.environment_id)
+        .bind(&new.name)
+        .bind(new.split.as_str())
+        .bind(new.source.as_str())
+        .bind(typed_text(&new.pose, "pose")?)
+        .bind(camera_text(new.camera.as_ref())?)
+        .bind(&new.blob_key)
+        .bind(new.produced_by_job)
+        .bind(now))
+}
+
 /// What [`Images::import`] stored.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Imported {
@@ -209,10 +247,7 @@ impl Images<'_> {
         camera: Option<&Camera>,
     ) -> Result<Imported> {
         let now = self.store.now_ms();
-        let sql = format!(
-            "INSERT INTO images (environment_id, name, split, source, pose, camera, blob_key, produced_by_job, created_at) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) RETURNING {COLUMNS}"
-        );
+        let sql = insert_sql(false);
         let mut tx = self.store.pool().begin().await?;
         let mut out = Vec::with_capacity(images.len());
         for new in images {
@@ -222,23 +257,7 @@ impl Images<'_> {
                     new.name
                 )));
             }
-            if new.source == Source::Rendered && new.split == Split::Test {
-                return Err(Error::InvalidArgument(
-                    "rendered images never enter the test split".into(),
-                ));
-            }
-            let r = sqlx::query(&sql)
-                .bind(environment_id)
-                .bind(&new.name)
-                .bind(new.split.as_str())
-                .bind(new.source.as_str())
-                .bind(typed_text(&new.pose, "pose")?)
-                .bind(camera_text(new.camera.as_ref())?)
-                .bind(&new.blob_key)
-                .bind(new.produced_by_job)
-                .bind(now)
-                .fetch_one(&mut *tx)
-                .await;
+            let r = insert_query(&sql, new, now)?.fetch_one(&mut *tx).await;
             match r {
                 Ok(row) => out.push(from_row(&row)?),
                 // Dropping the transaction rolls it back.
@@ -274,30 +293,8 @@ impl Images<'_> {
     }
 
     async fn insert(&self, new: &NewImage, ignore_conflict: bool) -> Result<Option<Image>> {
-        if new.source == Source::Rendered && new.split == Split::Test {
-            return Err(Error::InvalidArgument(
-                "rendered images never enter the test split".into(),
-            ));
-        }
-        let sql = format!(
-            "INSERT INTO images (environment_id, name, split, source, pose, camera, blob_key, produced_by_job, created_at) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) {} RETURNING {COLUMNS}",
-            if ignore_conflict {
-                "ON CONFLICT (environment_id, name) DO NOTHING"
-            } else {
-                ""
-            }
-        );
-        let r = sqlx::query(&sql)
-            .bind(new.environment_id)
-            .bind(&new.name)
-            .bind(new.split.as_str())
-            .bind(new.source.as_str())
-            .bind(typed_text(&new.pose, "pose")?)
-            .bind(camera_text(new.camera.as_ref())?)
-            .bind(&new.blob_key)
-            .bind(new.produced_by_job)
-            .bind(self.store.now_ms())
+        let sql = insert_sql(ignore_conflict);
+        let r = insert_query(&sql, new, self.store.now_ms())?
             .fetch_optional(self.store.pool())
             .await;
         match r {
