@@ -36,6 +36,8 @@ enum Command {
     /// Measure inference and preprocessing latency (JSON on the last line).
     #[command(subcommand)]
     Bench(cli::bench::BenchCommand),
+    /// Run the database migrations (once, before starting API and worker replicas).
+    Migrate(cli::migrate::MigrateArgs),
     /// Train SqueezePoseNet on a posed dataset and write the ONNX model.
     Train(Box<cli::train::TrainArgs>),
     /// Evaluate a model file on a posed test set (summary, JSON report, plots).
@@ -59,6 +61,14 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
+    // A sandbox child (scene validation, a render or train job) runs its task and exits here.
+    let tasks: Vec<squeezepose_sandbox::Task> = [
+        &squeezepose_infer_api::TASKS[..],
+        &squeezepose_render_worker::TASKS[..],
+        &squeezepose_trainer_worker::TASKS[..],
+    ]
+    .concat();
+    squeezepose_sandbox::dispatch(&tasks);
     let cli = Cli::parse();
     init_tracing(&cli.log);
     let result = match cli.command {
@@ -72,6 +82,7 @@ fn main() -> std::process::ExitCode {
         Command::Eval(args) => cli::eval::run(args),
         Command::Serve(args) => cli::serve::run(*args),
         Command::Keys(cmd) => cli::keys::run(cmd),
+        Command::Migrate(args) => cli::migrate::run(args),
         Command::Env(cmd) => cli::client::run_env(cmd),
         Command::Jobs(cmd) => cli::client::run_jobs(cmd),
         Command::Models(cmd) => cli::client::run_models(cmd),

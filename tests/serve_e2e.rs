@@ -5,10 +5,8 @@
 //! as `squeezepose predict` on the downloaded model file. On SQLite always; on PostgreSQL when
 //! `SQUEEZEPOSE_TEST_POSTGRES` names a server (skipped loudly otherwise).
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use squeezepose_proto::v1::localizer_client::LocalizerClient;
 use squeezepose_proto::v1::{LocalizeRequest, localize_stream_response};
@@ -18,7 +16,8 @@ mod common;
 // the loud skip when PostgreSQL is not configured.
 use squeezepose_store::testsuite as store_harness;
 
-use common::{ok, p};
+use common::server::{Server, http_get};
+use common::{ok, p, squeezepose};
 
 /// Every file under `dir` as a tar, paths relative to `dir`'s parent (so the archive has one
 /// top-level folder).
@@ -48,92 +47,6 @@ fn tar_dir(dir: &Path) -> Vec<u8> {
         .map(|(n, b)| (n.as_str(), b.as_slice()))
         .collect();
     squeezepose_dataset::archive::tar_of(&refs)
-}
-
-/// `squeezepose serve` in a child process; stopped with SIGTERM on drop.
-struct Server {
-    child: Child,
-    http: String,
-    grpc: String,
-    admin_key: String,
-}
-
-impl Server {
-    fn start(database_url: &str, storage: &str) -> Server {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_squeezepose"))
-            .args([
-                "serve",
-                "--listen",
-                "127.0.0.1:0",
-                "--grpc-listen",
-                "127.0.0.1:0",
-                "--database-url",
-                database_url,
-                "--storage",
-                storage,
-                "--model-poll-ms",
-                "200",
-                "--infer-workers",
-                "2",
-            ])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .unwrap();
-        let stdout = child.stdout.take().unwrap();
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines() {
-                let Ok(line) = line else { break };
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        let (mut http, mut grpc, mut admin_key) = (None, None, None);
-        let deadline = Instant::now() + Duration::from_secs(60);
-        while http.is_none() || grpc.is_none() || admin_key.is_none() {
-            let line = rx
-                .recv_timeout(deadline.saturating_duration_since(Instant::now()))
-                .expect("serve printed its addresses and admin key");
-            if let Some(v) = line.strip_prefix("http: ") {
-                http = Some(v.to_owned());
-            } else if let Some(v) = line.strip_prefix("grpc: ") {
-                grpc = Some(v.to_owned());
-            } else if let Some(v) = line.strip_prefix("admin key: ") {
-                admin_key = Some(v.to_owned());
-            }
-        }
-        Server {
-            child,
-            http: http.unwrap(),
-            grpc: grpc.unwrap(),
-            admin_key: admin_key.unwrap(),
-        }
-    }
-
-    /// SIGTERM, then waits for a clean exit.
-    fn stop(mut self) {
-        let _ = Command::new("kill")
-            .args(["-TERM", &self.child.id().to_string()])
-            .status();
-        let deadline = Instant::now() + Duration::from_secs(30);
-        loop {
-            if let Some(status) = self.child.try_wait().unwrap() {
-                assert!(status.success(), "serve exited with {status}");
-                return;
-            }
-            assert!(Instant::now() < deadline, "serve did not stop on SIGTERM");
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
 }
 
 #[test]
@@ -428,18 +341,66 @@ fn acceptance(root: &Path, database_url: &str) {
     server.stop();
 }
 
-/// The body of a plain `GET` on `base` (`http://HOST:PORT`) + `path`, over a raw HTTP/1.0 connection.
-fn http_get(base: &str, path: &str) -> String {
-    use std::io::{Read, Write};
-    let host = base.trim_start_matches("http://");
-    let mut stream = std::net::TcpStream::connect(host).unwrap();
-    write!(stream, "GET {path} HTTP/1.0\r\nHost: {host}\r\n\r\n").unwrap();
-    let mut answer = String::new();
-    stream.read_to_string(&mut answer).unwrap();
-    let (head, body) = answer.split_once("\r\n\r\n").unwrap();
-    assert!(
-        head.starts_with("HTTP/1.0 200") || head.starts_with("HTTP/1.1 200"),
-        "{head}"
+use squeezepose_dataset::archive::zip_of;
+
+/// A plane of `n` × `n` quads as OBJ text (2n² triangles).
+fn grid_obj(n: usize) -> String {
+    use std::fmt::Write;
+    let mut obj = String::new();
+    for y in 0..=n {
+        for x in 0..=n {
+            writeln!(obj, "v {x} {y} 0").unwrap();
+        }
+    }
+    for y in 0..n {
+        for x in 0..n {
+            let a = y * (n + 1) + x + 1;
+            let (b, c, d) = (a + 1, a + n + 2, a + n + 1);
+            writeln!(obj, "f {a} {b} {c}\nf {a} {c} {d}").unwrap();
+        }
+    }
+    obj
+}
+
+/// Scene validation runs in a child process with limits: a mesh that needs more memory than
+/// the check may use is a 400 that says so, and the server (the parent) goes on serving and
+/// validating.
+#[test]
+fn a_mesh_beyond_the_scene_check_limits_is_a_400_and_the_server_lives_on() {
+    let root = tempfile::tempdir().unwrap();
+    let url = format!("sqlite://{}/db.sqlite", root.path().display());
+    let storage = format!("file://{}/blobs", root.path().display());
+    let server = Server::start_with_env(
+        &url,
+        &storage,
+        &[("SQUEEZEPOSE_SCENE_CHECK_MEMORY_MB", "48")],
     );
-    body.to_owned()
+    let client = |args: &[&str]| {
+        let mut v: Vec<&str> = args.to_vec();
+        v.extend(["--server", &server.http, "--key", &server.admin_key]);
+        squeezepose(&v)
+    };
+    assert!(client(&["env", "create", "yard"]).status.success());
+    // 1.1 M triangles: 30 MB of OBJ, several times that once loaded.
+    let big = root.path().join("big.zip");
+    std::fs::write(&big, zip_of(&[("big.obj", grid_obj(750).as_bytes())])).unwrap();
+    let out = client(&["env", "scene", "yard", p(&big)]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "a mesh beyond the limits was accepted"
+    );
+    assert!(
+        stderr.contains("the mesh could not be loaded within the server's limits")
+            && stderr.contains("48 MiB of memory"),
+        "{stderr}"
+    );
+    // The server lives on and validates (and stores) a mesh that fits.
+    assert!(http_get(&server.http, "/healthz").contains("ok"));
+    let small = root.path().join("small.zip");
+    std::fs::write(&small, zip_of(&[("small.obj", grid_obj(4).as_bytes())])).unwrap();
+    let answer: serde_json::Value =
+        serde_json::from_slice(&client(&["env", "scene", "yard", p(&small)]).stdout).unwrap();
+    assert_eq!(answer["triangles"], 32, "{answer}");
+    server.stop();
 }

@@ -2,7 +2,9 @@
 //! test on SQLite and on PostgreSQL (`SQUEEZEPOSE_TEST_POSTGRES`; skipped loudly when unset), on a
 //! fresh database: effects keyed by the job id (a re-run publishes nothing twice), permanent
 //! failures for jobs that can never succeed, and promotion only of a better model. (Here, beside
-//! the CLI, because it needs both workers and no service depends on another.)
+//! the CLI, because it needs both workers and no service depends on another.) The jobs run in
+//! child processes of the `squeezepose` binary, as in production; one that dies there fails its
+//! attempt, and the worker (this process) lives on.
 
 use bytes::Bytes;
 use serde_json::json;
@@ -10,6 +12,7 @@ use squeezepose_geom::{Camera, Pose};
 use squeezepose_jobs::{RetrainParams, retrain_chain};
 use squeezepose_model::{ModelMeta, ModelSpec, Weights, write_onnx};
 use squeezepose_render_worker::RenderWorker;
+use squeezepose_sandbox::{Isolation, Limits, Sandbox};
 use squeezepose_store::Store;
 use squeezepose_store::blobs::BlobStore;
 use squeezepose_store::environments::{Environment, EnvironmentFields};
@@ -32,6 +35,16 @@ both_backends! {
         => hopeless_jobs_fail_at_once_on_sqlite, hopeless_jobs_fail_at_once_on_postgres;
     a_stored_pose_that_does_not_parse_fails_the_render_job_instead_of_being_dropped
         => a_bad_stored_pose_fails_the_render_job_on_sqlite, a_bad_stored_pose_fails_the_render_job_on_postgres;
+    a_job_that_keeps_killing_its_process_goes_dead_and_the_worker_lives_on
+        => a_job_killing_its_process_goes_dead_on_sqlite, a_job_killing_its_process_goes_dead_on_postgres;
+}
+
+/// Jobs in child processes of the `squeezepose` binary under `limits`.
+fn child_processes(limits: Limits) -> Sandbox {
+    Sandbox {
+        isolation: Isolation::Program(env!("CARGO_BIN_EXE_squeezepose").into()),
+        limits,
+    }
 }
 
 struct Fixture {
@@ -115,8 +128,16 @@ async fn active_version(f: &Fixture) -> i64 {
 
 /// Runs both workers until the queue has nothing runnable for them.
 async fn drain(f: &Fixture) -> Vec<(i64, JobStatus)> {
-    let render = RenderWorker::new(f.store.clone(), f.blobs.clone());
-    let trainer = TrainerWorker::new(f.store.clone(), f.blobs.clone());
+    let render = RenderWorker::with_sandbox(
+        f.store.clone(),
+        f.blobs.clone(),
+        child_processes(squeezepose_render_worker::DEFAULT_LIMITS),
+    );
+    let trainer = TrainerWorker::with_sandbox(
+        f.store.clone(),
+        f.blobs.clone(),
+        child_processes(squeezepose_trainer_worker::DEFAULT_LIMITS),
+    );
     let mut rw = Worker::new(f.store.clone(), WorkerConfig::new("render-test"));
     let mut tw = Worker::new(f.store.clone(), WorkerConfig::new("trainer-test"));
     let mut done = Vec::new();
@@ -351,4 +372,113 @@ async fn a_stored_pose_that_does_not_parse_fails_the_render_job_instead_of_being
         message.contains("bad-pose.jpg") && message.contains("stored pose"),
         "{message}"
     );
+}
+
+async fn a_job_that_keeps_killing_its_process_goes_dead_and_the_worker_lives_on(db: &TestDb) {
+    let f = fixture(db).await;
+    // A camera of 12 MP: its frame and depth buffers need far more than the 64 MiB the job's
+    // process may use, so every attempt dies allocating them.
+    f.store
+        .environments()
+        .update(
+            f.env.id,
+            EnvironmentFields {
+                camera: Some(Camera::pinhole(3000.0, 3000.0, 2000.0, 1500.0, 4000, 3000)),
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap();
+    let job = f
+        .store
+        .jobs()
+        .enqueue(
+            NewJob::new(JobKind::Render, json!({"count": 2, "max_width": 4000}))
+                .environment(f.env.id)
+                .max_attempts(2),
+        )
+        .await
+        .unwrap()
+        .job;
+    let limits = Limits {
+        memory_bytes: Some(64 << 20),
+        ..Default::default()
+    };
+    let render =
+        RenderWorker::with_sandbox(f.store.clone(), f.blobs.clone(), child_processes(limits));
+    let mut worker = Worker::new(f.store.clone(), WorkerConfig::new("render-test"));
+    let mut attempts = 0;
+    let job = loop {
+        let outcome = render.run_once(&mut worker).await.unwrap();
+        let now = f.store.jobs().require(job.id).await.unwrap();
+        if now.status == JobStatus::Dead {
+            break now;
+        }
+        if let Outcome::Completed { .. } = outcome {
+            attempts += 1;
+            assert_eq!(now.status, JobStatus::Queued, "{now:?}");
+        }
+        assert!(
+            attempts <= 2,
+            "the job should be dead after two attempts: {now:?}"
+        );
+        // Skip the backoff.
+        sqlx::query("UPDATE jobs SET run_after = 0 WHERE id = $1")
+            .bind(job.id)
+            .execute(f.store.pool())
+            .await
+            .unwrap();
+    };
+    assert_eq!(job.attempts, 2);
+    let error = job.error.expect("an error");
+    let message = error["message"].as_str().unwrap();
+    // (An allocation beyond the limit aborts; on a machine with very many cores a thread's
+    // stack may be the allocation that fails, and that is a panic.)
+    assert!(
+        message.starts_with("the render process was aborted (SIGABRT)")
+            || message.starts_with("the render process panicked"),
+        "{message}"
+    );
+    assert!(message.ends_with("(limits: 64 MiB of memory)"), "{message}");
+    // Nothing was published, and this process (the worker) still runs jobs: with room to work
+    // in, the same environment renders.
+    assert_eq!(rendered_count(&f).await, 0);
+    let ok = f
+        .store
+        .jobs()
+        .enqueue(
+            NewJob::new(JobKind::Render, json!({"count": 2, "max_width": 64}))
+                .environment(f.env.id),
+        )
+        .await
+        .unwrap()
+        .job;
+    let render = RenderWorker::with_sandbox(
+        f.store.clone(),
+        f.blobs.clone(),
+        child_processes(squeezepose_render_worker::DEFAULT_LIMITS),
+    );
+    assert_eq!(
+        render.run_once(&mut worker).await.unwrap(),
+        Outcome::Completed {
+            job_id: ok.id,
+            status: JobStatus::Succeeded
+        }
+    );
+    assert_eq!(rendered_count(&f).await, 2);
+}
+
+async fn rendered_count(f: &Fixture) -> usize {
+    f.store
+        .images()
+        .list(
+            f.env.id,
+            &squeezepose_store::images::ImageFilter {
+                source: Some(Source::Rendered),
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap()
+        .len()
 }

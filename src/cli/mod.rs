@@ -7,6 +7,7 @@ pub(crate) mod dataset;
 pub(crate) mod demo;
 pub(crate) mod eval;
 pub(crate) mod keys;
+pub(crate) mod migrate;
 pub(crate) mod model;
 pub(crate) mod predict;
 pub(crate) mod render;

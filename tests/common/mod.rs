@@ -1,5 +1,7 @@
 //! Helpers shared by the end-to-end tests of the `squeezepose` binary.
 
+pub(crate) mod server;
+
 use std::path::Path;
 use std::process::{Command, Output};
 

@@ -336,6 +336,12 @@ pub fn extract(archive: &Path, dest: &Path, limits: Limits) -> Result<Extracted,
         source,
     };
     let mut file = File::open(archive).map_err(io)?;
+    // What a decompression bomb unpacks to is bounded by the archive's own size.
+    let size = file.metadata().map_err(io)?.len();
+    let limits = Limits {
+        max_bytes: limits.unpack_budget(size),
+        ..limits
+    };
     let mut head = Vec::with_capacity(512);
     (&mut file).take(512).read_to_end(&mut head).map_err(io)?;
     file.rewind().map_err(io)?;
@@ -553,6 +559,12 @@ pub fn zip_of(files: &[(&str, &[u8])]) -> Vec<u8> {
 mod tests {
     use super::*;
 
+    fn tar_gz_of(files: &[(&str, &[u8])]) -> Vec<u8> {
+        let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+        gz.write_all(&tar_of(files)).unwrap();
+        gz.finish().unwrap()
+    }
+
     #[test]
     fn paths_that_leave_the_archive_are_refused() {
         for bad in [
@@ -600,6 +612,48 @@ mod tests {
                 "{what}"
             );
         }
+    }
+
+    #[test]
+    fn a_decompression_bomb_is_refused_by_its_expansion() {
+        let limits = Limits {
+            expansion_floor: 1 << 20,
+            ..Limits::default()
+        };
+        // 4 MiB of zeros deflate to a few KiB: far beyond 100 times the archive's size.
+        let zeros = vec![0u8; 4 << 20];
+        // The same size of incompressible bytes unpacks (the archive is as large as its content).
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let noise: Vec<u8> = (0..4 << 20)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 24) as u8
+            })
+            .collect();
+        for (what, bytes) in [
+            ("zip", zip_of(&[("images/a.jpg", &zeros)])),
+            ("tar.gz", tar_gz_of(&[("images/a.jpg", &zeros)])),
+        ] {
+            let dir = tempfile::tempdir().unwrap();
+            let archive = dir.path().join("upload");
+            std::fs::write(&archive, &bytes).unwrap();
+            assert!(bytes.len() < 64 << 10, "{what}: {}", bytes.len());
+            let r = extract(&archive, &dir.path().join("out"), limits);
+            assert!(
+                matches!(&r, Err(ArchiveError::TooLarge(m)) if m.contains(&(1u64 << 20).to_string())),
+                "{what}: {r:?}"
+            );
+            assert!(!dir.path().join("out/images/a.jpg").exists(), "{what}");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let archive = dir.path().join("upload");
+        std::fs::write(&archive, zip_of(&[("images/a.jpg", &noise)])).unwrap();
+        let x = extract(&archive, &dir.path().join("out"), limits).unwrap();
+        assert_eq!(x.bytes, 4 << 20);
+        assert_eq!(limits.unpack_budget(10), 1 << 20);
+        assert_eq!(limits.unpack_budget(1 << 40), limits.max_bytes);
     }
 
     #[test]

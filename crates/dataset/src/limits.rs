@@ -28,6 +28,22 @@ pub struct ArchiveLimits {
     /// Bytes of the headers read between two entries (tar: GNU long names, pax records, which the
     /// `tar` crate holds in memory whole), default 1 MiB.
     pub max_header_bytes: u64,
+    /// How many times its own size an archive may unpack to, default 100 (a decompression bomb
+    /// unpacks to a thousand times its size; images do not compress, and pose files a few times).
+    pub max_expansion: u64,
+    /// …except that any archive may unpack to this many bytes, default 64 MiB.
+    pub expansion_floor: u64,
+}
+
+impl ArchiveLimits {
+    /// The bytes an archive of `size` bytes may unpack to: [`Self::max_bytes`], bounded by
+    /// [`Self::max_expansion`] times `size` (but never below [`Self::expansion_floor`]).
+    pub fn unpack_budget(&self, size: u64) -> u64 {
+        self.max_bytes.min(
+            size.saturating_mul(self.max_expansion)
+                .max(self.expansion_floor),
+        )
+    }
 }
 
 impl Default for ArchiveLimits {
@@ -40,6 +56,8 @@ impl Default for ArchiveLimits {
             max_component_bytes: 255,
             max_depth: 32,
             max_header_bytes: 1 << 20,
+            max_expansion: 100,
+            expansion_floor: 64 << 20,
         }
     }
 }

@@ -8,6 +8,10 @@
 //! - `render` ([`RenderParams`], [`SamplerKind`]) — the render worker.
 //! - `train` ([`TrainParams`], [`TrainMode`]), `evaluate` ([`EvaluateParams`]) and `retrain`
 //!   ([`RetrainParams`], enqueued as the pipeline [`retrain_chain`]) — the trainer worker.
+//!
+//! [`isolation`] runs a job's heavy part in a child process with limits, for both workers.
+
+pub mod isolation;
 
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};

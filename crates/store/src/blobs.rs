@@ -59,6 +59,11 @@ fn invalid(url: &str, reason: impl Into<String>) -> Error {
     }
 }
 
+/// The content-addressed key `bytes` are stored under (what [`BlobStore::put_bytes`] answers).
+pub fn key_of(bytes: &[u8]) -> String {
+    key_for_sha256(&hex::encode(Sha256::digest(bytes)))
+}
+
 /// The content-addressed key of a digest.
 pub fn key_for_sha256(hex: &str) -> String {
     format!("sha256/{}/{hex}", &hex[..2])

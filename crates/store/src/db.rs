@@ -84,6 +84,20 @@ pub struct StoreConfig {
     pub backoff_base: Duration,
     /// The cap of a failed job's backoff.
     pub backoff_max: Duration,
+    /// Whether opening runs the migrations (the default, and `squeezepose migrate`) or only
+    /// requires them to have run (replicas, so that they never race to migrate).
+    pub migrations: Migrations,
+}
+
+/// What a store does about the schema when it opens.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Migrations {
+    /// Runs the migrations not applied yet (serialized across processes).
+    #[default]
+    Run,
+    /// Runs none: opening fails with [`Error::SchemaBehind`] (retried while `connect_retry`
+    /// allows) until every migration of this build has been applied.
+    Require,
 }
 
 impl StoreConfig {
@@ -99,6 +113,7 @@ impl StoreConfig {
             connect_retry: ConnectRetry::default(),
             backoff_base: Duration::from_secs(2),
             backoff_max: Duration::from_secs(600),
+            migrations: Migrations::Run,
         }
     }
 }
@@ -154,12 +169,17 @@ impl Store {
                 }
                 Err(e) if e.is_transient() && retry.max_attempts.is_none_or(|m| attempt < m) => {
                     let wait = jitter(delay);
+                    let what = if matches!(e, Error::SchemaBehind(_)) {
+                        "waiting for the database migrations"
+                    } else {
+                        "database unavailable at start-up, retrying"
+                    };
                     tracing::warn!(
                         attempt,
                         retry_in_ms = wait.as_millis() as u64,
                         url = %redact_url(&config.url),
                         error = %e,
-                        "database unavailable at start-up, retrying"
+                        "{what}"
                     );
                     tokio::time::sleep(wait).await;
                     delay = (delay * 2).min(retry.max_delay);
@@ -209,15 +229,21 @@ impl Store {
             .connect(&url)
             .await?;
         let result = async {
-            match backend {
-                Backend::Sqlite => {
-                    // WAL lets readers run beside the single writer; it is a property of the file.
-                    pool.execute("PRAGMA journal_mode = WAL").await?;
-                    migrate_sqlite(&pool).await?;
-                }
+            if backend == Backend::Sqlite {
+                // WAL lets readers run beside the single writer; it is a property of the file.
+                pool.execute("PRAGMA journal_mode = WAL").await?;
+            }
+            match (config.migrations, backend) {
+                (Migrations::Run, Backend::Sqlite) => migrate_sqlite(&pool).await?,
                 // The PostgreSQL migrator holds an advisory lock while it runs, so concurrent
                 // start-ups serialize.
-                Backend::Postgres => POSTGRES_MIGRATOR.run(&pool).await?,
+                (Migrations::Run, Backend::Postgres) => POSTGRES_MIGRATOR.run(&pool).await?,
+                (Migrations::Require, _) => {
+                    let missing = missing_migrations(&pool, backend).await;
+                    if !missing.is_empty() {
+                        return Err(Error::SchemaBehind(missing));
+                    }
+                }
             }
             Ok::<_, Error>(())
         }
@@ -422,6 +448,46 @@ async fn listen_loop(
 
 /// SQLite: two processes may race to apply the first migration; the loser's statement fails
 /// (table exists) after the winner commits, and a second run then finds everything applied.
+/// The migrator of a backend.
+fn migrator(backend: Backend) -> &'static Migrator {
+    match backend {
+        Backend::Sqlite => &SQLITE_MIGRATOR,
+        Backend::Postgres => &POSTGRES_MIGRATOR,
+    }
+}
+
+/// The versions of this build's migrations that the database has not applied (all of them when
+/// it has no migrations table).
+async fn missing_migrations(pool: &AnyPool, backend: Backend) -> Vec<i64> {
+    let applied: Vec<i64> = sqlx::query("SELECT version FROM _sqlx_migrations")
+        .fetch_all(pool)
+        .await
+        .map(|rows| {
+            rows.iter()
+                .filter_map(|r| sqlx::Row::try_get::<i64, _>(r, "version").ok())
+                .collect()
+        })
+        .unwrap_or_default();
+    migrator(backend)
+        .iter()
+        .map(|m| m.version)
+        .filter(|v| !applied.contains(v))
+        .collect()
+}
+
+impl Store {
+    /// The migrations the database has applied, by version (what `squeezepose migrate`
+    /// reports).
+    pub async fn applied_migrations(&self) -> Result<Vec<i64>> {
+        let rows = sqlx::query("SELECT version FROM _sqlx_migrations ORDER BY version")
+            .fetch_all(self.pool())
+            .await?;
+        rows.iter()
+            .map(|r| Ok(sqlx::Row::try_get::<i64, _>(r, "version")?))
+            .collect()
+    }
+}
+
 async fn migrate_sqlite(pool: &AnyPool) -> Result<()> {
     let mut tries = 0;
     loop {

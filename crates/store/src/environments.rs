@@ -96,6 +96,19 @@ pub fn valid_name(name: &str) -> bool {
             .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
 }
 
+/// The longest description an environment may have, bytes.
+pub const MAX_DESCRIPTION_BYTES: usize = 4096;
+
+fn check_description(fields: &EnvironmentFields) -> Result<()> {
+    match &fields.description {
+        Some(d) if d.len() > MAX_DESCRIPTION_BYTES => Err(Error::InvalidArgument(format!(
+            "description must be at most {MAX_DESCRIPTION_BYTES} bytes (got {})",
+            d.len()
+        ))),
+        _ => Ok(()),
+    }
+}
+
 impl Environments<'_> {
     /// Creates an environment; [`Error::AlreadyExists`] when the name is taken.
     pub async fn create(&self, name: &str, fields: EnvironmentFields) -> Result<Environment> {
@@ -105,6 +118,7 @@ impl Environments<'_> {
                  with a letter or digit"
             )));
         }
+        check_description(&fields)?;
         let now = self.store.now_ms();
         let sql = format!(
             "INSERT INTO environments (name, description, camera, geodetic_origin, extent, created_at, updated_at) \
@@ -172,6 +186,7 @@ impl Environments<'_> {
 
     /// Changes the given fields; [`Error::NotFound`] when there is no such environment.
     pub async fn update(&self, id: i64, fields: EnvironmentFields) -> Result<Environment> {
+        check_description(&fields)?;
         let now = self.store.now_ms();
         let sql = format!(
             "UPDATE environments SET description = COALESCE($1, description), camera = COALESCE($2, camera), \

@@ -98,6 +98,14 @@ pub enum Error {
     /// Applying migrations failed.
     #[error("migration failed: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
+
+    /// The database lacks migrations this build needs (a store opened with
+    /// [`crate::Migrations::Require`]); retried at start-up, so a replica waits for the migration.
+    #[error(
+        "the database schema lacks migrations {0:?}: run `squeezepose migrate --database-url URL` \
+         (or start with --migrate)"
+    )]
+    SchemaBehind(Vec<i64>),
     /// The blob store failed.
     #[error("blob store error: {0}")]
     Blob(#[from] object_store::Error),
@@ -113,7 +121,9 @@ impl Error {
         match self {
             Error::Database(e) => is_transient_sqlx(e),
             Error::Migrate(sqlx::migrate::MigrateError::Execute(e)) => is_transient_sqlx(e),
-            Error::Blob(_) | Error::Io(_) | Error::ConnectTimeout(_) => true,
+            Error::Blob(_) | Error::Io(_) | Error::ConnectTimeout(_) | Error::SchemaBehind(_) => {
+                true
+            }
             _ => false,
         }
     }

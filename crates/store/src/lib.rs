@@ -46,6 +46,7 @@ pub mod jobs;
 pub mod keys;
 pub mod models;
 pub mod scenes;
+pub mod staging;
 #[cfg(feature = "testsuite")]
 pub mod testsuite;
 mod util;
@@ -57,5 +58,5 @@ pub use clock::{Clock, ManualClock, SystemClock};
 pub const DEFAULT_DATABASE_URL: &str = "sqlite://squeezepose-data/squeezepose.db";
 /// The default blob store: a local directory (DESIGN §7).
 pub const DEFAULT_STORAGE_URL: &str = "file://squeezepose-data/blobs";
-pub use db::{Backend, ConnectRetry, ModelNotice, Store, StoreConfig, redact_url};
+pub use db::{Backend, ConnectRetry, Migrations, ModelNotice, Store, StoreConfig, redact_url};
 pub use error::{Error, Result};

@@ -542,12 +542,25 @@ pub async fn connect(
     database_url: &str,
     storage_url: &str,
 ) -> Result<(Store, BlobStore), ConnectError> {
-    let store = Store::connect(database_url)
-        .await
-        .map_err(|source| ConnectError::Database {
-            url: redact_url(database_url),
-            source,
-        })?;
+    connect_with(database_url, storage_url, crate::Migrations::Run).await
+}
+
+/// [`connect`], running the migrations or only requiring them (a replica that was not told to
+/// migrate waits, logging, until `squeezepose migrate` has run).
+pub async fn connect_with(
+    database_url: &str,
+    storage_url: &str,
+    migrations: crate::Migrations,
+) -> Result<(Store, BlobStore), ConnectError> {
+    let store = Store::open(crate::StoreConfig {
+        migrations,
+        ..crate::StoreConfig::new(database_url)
+    })
+    .await
+    .map_err(|source| ConnectError::Database {
+        url: redact_url(database_url),
+        source,
+    })?;
     let blobs = BlobStore::open(storage_url).map_err(|source| ConnectError::Blobs {
         url: redact_url(storage_url),
         source,

@@ -48,6 +48,83 @@ both_backends! {
     an_enqueue_wakes_an_idle_worker => an_enqueue_wakes_an_idle_worker_sqlite, an_enqueue_wakes_an_idle_worker_postgres;
     a_database_outage_mid_run_loses_no_job => a_database_outage_mid_run_loses_no_job_sqlite, a_database_outage_mid_run_loses_no_job_postgres;
     typed_columns_keep_their_json_and_a_bad_stored_value_is_an_error => typed_columns_keep_their_json_and_a_bad_stored_value_is_an_error_sqlite, typed_columns_keep_their_json_and_a_bad_stored_value_is_an_error_postgres;
+    the_blobs_of_an_interrupted_upload_are_deleted_and_nothing_else => the_blobs_of_an_interrupted_upload_are_deleted_sqlite, the_blobs_of_an_interrupted_upload_are_deleted_postgres;
+}
+
+async fn the_blobs_of_an_interrupted_upload_are_deleted_and_nothing_else(db: &TestDb) {
+    use squeezepose_store::blobs::BlobStore;
+    let (store, clock) = clocked(&db.store().await);
+    let dir = tempfile::tempdir().unwrap();
+    let blobs = BlobStore::open(&format!("file://{}", dir.path().display())).unwrap();
+    let env = store
+        .environments()
+        .create("yard", EnvironmentFields::default())
+        .await
+        .unwrap()
+        .id;
+    let staging = store.staging();
+    // Stages its key, writes the blob (as an upload does) and answers the key.
+    let upload = |content: &'static [u8], batch: String| {
+        let (staging, blobs) = (store.staging(), blobs.clone());
+        async move {
+            let key = squeezepose_store::blobs::key_of(content);
+            staging
+                .add(&batch, std::slice::from_ref(&key))
+                .await
+                .unwrap();
+            let stored = blobs
+                .put_bytes(bytes::Bytes::from_static(content))
+                .await
+                .unwrap();
+            assert_eq!(stored.key, key);
+            key
+        }
+    };
+    // An import that committed its rows but died before unstaging…
+    let committed = upload(b"committed image", staging.new_batch()).await;
+    store
+        .images()
+        .create(&NewImage {
+            environment_id: env,
+            name: "a.jpg".into(),
+            split: Split::Train,
+            source: Source::Real,
+            pose: pose(1.0),
+            camera: None,
+            blob_key: committed.clone(),
+            produced_by_job: None,
+        })
+        .await
+        .unwrap();
+    // …one killed before its commit, one whose content a newer upload is writing again…
+    let orphan = upload(b"orphaned image", staging.new_batch()).await;
+    let again = upload(b"uploaded twice", staging.new_batch()).await;
+    let unrelated = blobs
+        .put_bytes(bytes::Bytes::from_static(b"a report nobody staged"))
+        .await
+        .unwrap()
+        .key;
+    clock.advance(2 * 3600 * SEC);
+    let fresh_batch = staging.new_batch();
+    assert_eq!(upload(b"uploaded twice", fresh_batch.clone()).await, again);
+    let fresh = upload(b"an upload under way", fresh_batch.clone()).await;
+    assert_eq!(staging.count().await.unwrap(), 5);
+
+    let deleted = staging
+        .collect(&blobs, Duration::from_secs(3600))
+        .await
+        .unwrap();
+    assert_eq!(deleted, 1, "only the orphan goes");
+    assert!(!blobs.exists(&orphan).await.unwrap());
+    for kept in [&committed, &again, &fresh, &unrelated] {
+        assert!(blobs.exists(kept).await.unwrap(), "{kept} was deleted");
+    }
+    // The stale batches are forgotten; the upload under way keeps its keys until it unstages.
+    assert_eq!(staging.count().await.unwrap(), 2);
+    staging.unstage(&fresh_batch).await.unwrap();
+    assert_eq!(staging.count().await.unwrap(), 0);
+    // Collecting again finds nothing to do.
+    assert_eq!(staging.collect(&blobs, Duration::ZERO).await.unwrap(), 0);
 }
 
 async fn an_activation_is_announced_by_the_store_once_it_commits(db: &TestDb) {
@@ -196,6 +273,19 @@ async fn environments_are_created_found_updated_and_deleted(db: &TestDb) {
             "{bad:?} accepted as an environment name"
         );
     }
+    // A description has a bound too, on create and on update.
+    let long = EnvironmentFields {
+        description: Some("d".repeat(4097)),
+        ..Default::default()
+    };
+    assert!(matches!(
+        envs.create("long", long.clone()).await,
+        Err(Error::InvalidArgument(m)) if m.contains("at most 4096 bytes")
+    ));
+    assert!(matches!(
+        envs.update(e.id, long).await,
+        Err(Error::InvalidArgument(_))
+    ));
     for good in ["a", "9", "a.b-c_d", &"a".repeat(128)] {
         let e = envs
             .create(good, EnvironmentFields::default())

@@ -107,6 +107,11 @@ pub struct Config {
     /// Path of libonnxruntime.so for the ort engine.
     #[arg(long, env = "ORT_DYLIB_PATH")]
     pub ort_library: Option<std::path::PathBuf>,
+    /// Run the database migrations at start. Without it a replica waits (logging) until
+    /// `squeezepose migrate` has run them, so that replicas never race to migrate (`serve`, the
+    /// single-node command, always runs them).
+    #[arg(long, env = "SQUEEZEPOSE_MIGRATE")]
+    pub migrate: bool,
 }
 
 impl Config {
@@ -128,6 +133,7 @@ impl Config {
             model_poll_interval: Duration::from_secs(2),
             engine: EngineKind::Tract,
             ort_library: None,
+            migrate: false,
         }
     }
 

@@ -461,9 +461,16 @@ impl Manager {
         // Blobs first (content-addressed: one a crash leaves behind is unreferenced, and a retry
         // writes the same key), then every row in one transaction: a process killed at any
         // point leaves no row, and the same archive posted again imports.
+        // Each key is staged before its blob is written, so that the blobs of an import killed
+        // before its commit are found and deleted at the next start (store::staging).
+        let staging = self.store.staging();
+        let batch = staging.new_batch();
         let mut rows = Vec::with_capacity(prepared.len());
         for p in &prepared {
             let bytes = tokio::fs::read(&p.path).await.map_err(ApiError::internal)?;
+            staging
+                .add(&batch, &[squeezepose_store::blobs::key_of(&bytes)])
+                .await?;
             let blob = self.blobs.put_bytes(Bytes::from(bytes)).await?;
             rows.push(NewImage {
                 environment_id: env.id,
@@ -493,6 +500,7 @@ impl Manager {
             }
             Err(e) => return Err(e.into()),
         };
+        staging.unstage(&batch).await?;
         let created = imported.images;
         let camera_set = imported.camera_set;
         self.audit(
@@ -661,26 +669,20 @@ impl Manager {
         let mesh_format = upload::sniff(&bytes)
             .map_err(|e| ApiError::new(ErrorCode::UnsupportedMediaType, e.to_string()))?;
         let format = scene_format(mesh_format);
-        let stats = {
-            let bytes = bytes.clone();
-            joined(
-                tokio::task::spawn_blocking(move || {
-                    upload::load(&bytes, mesh_format)
-                        .map(|s| *s.stats())
-                        .map_err(|e| match e {
-                            upload::SceneError::Io(e) => ApiError::internal(e),
-                            other => invalid(other.to_string()),
-                        })
-                })
-                .await,
-            )?
-        };
+        // Loaded in a child process with limits: no mesh can take the API down.
+        let stats = crate::scene_check::check(&self.scene_sandbox, &bytes).await?;
+        let batch = self
+            .store
+            .staging()
+            .stage(&[squeezepose_store::blobs::key_of(&bytes)])
+            .await?;
         let blob = self.blobs.put_bytes(bytes).await?;
         let scene = self
             .store
             .scenes()
             .create(env.id, &blob.key, format)
             .await?;
+        self.store.staging().unstage(&batch).await?;
         self.audit(
             caller,
             "scene.upload",

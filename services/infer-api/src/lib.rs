@@ -39,6 +39,7 @@ pub mod multipart;
 pub mod openapi;
 pub mod ops;
 pub mod registry;
+pub mod scene_check;
 pub mod service;
 pub mod state;
 pub mod transport;
@@ -55,6 +56,28 @@ use tokio_util::sync::CancellationToken;
 pub use config::{Config, DatabaseUrl, ListenAddrs};
 pub use error::{ApiError, ErrorCode};
 pub use service::{InferService, Localization, PoseService};
+
+/// Uploads take less than this; staged blobs and temporary upload objects older than it are
+/// leftovers of a process that died mid-upload.
+pub const LEFTOVER_AGE: std::time::Duration = std::time::Duration::from_secs(3600);
+
+/// Deletes what interrupted uploads left behind: the blobs of imports killed before their
+/// commit ([`squeezepose_store::staging`]) and temporary objects of cut-off streaming uploads,
+/// older than [`LEFTOVER_AGE`]. Failures are logged (the next start tries again).
+pub async fn collect_leftovers(store: Store, blobs: BlobStore) {
+    match store.staging().collect(&blobs, LEFTOVER_AGE).await {
+        Ok(n) => tracing::debug!(deleted = n, "staged blobs collected"),
+        Err(e) => tracing::warn!(error = %e, "collecting staged blobs failed"),
+    }
+    match blobs.remove_stale_uploads(LEFTOVER_AGE).await {
+        Ok(n) => tracing::debug!(deleted = n, "stale upload objects removed"),
+        Err(e) => tracing::warn!(error = %e, "removing stale upload objects failed"),
+    }
+}
+
+/// The sandbox tasks of the API (scene validation), for [`squeezepose_sandbox::dispatch`] in
+/// `main`.
+pub const TASKS: [squeezepose_sandbox::Task; 1] = [scene_check::TASK];
 
 /// The sockets to serve on, bound by the caller.
 #[derive(Debug)]
@@ -83,11 +106,20 @@ impl std::fmt::Debug for App {
 }
 
 impl App {
-    /// Connects to the database (running migrations) and the blob store of `config`.
+    /// Connects to the database (running the migrations when `config.migrate`, else waiting
+    /// until they have run) and the blob store of `config`.
     pub async fn build(config: Config) -> anyhow::Result<Self> {
-        let store = Store::connect(config.database_url.expose())
-            .await
-            .with_context(|| format!("connecting to {}", config.database_url))?;
+        let migrations = if config.migrate {
+            squeezepose_store::Migrations::Run
+        } else {
+            squeezepose_store::Migrations::Require
+        };
+        let store = Store::open(squeezepose_store::StoreConfig {
+            migrations,
+            ..squeezepose_store::StoreConfig::new(config.database_url.expose())
+        })
+        .await
+        .with_context(|| format!("connecting to {}", config.database_url))?;
         let blobs = BlobStore::open(&config.storage)
             .with_context(|| format!("opening blob store {}", config.storage))?;
         Ok(Self::with_store(config, store, blobs))
@@ -168,6 +200,12 @@ impl App {
             shutdown.await;
             trigger.cancel();
         });
+
+        // What interrupted uploads left behind, in the background.
+        tokio::spawn(collect_leftovers(
+            self.store.clone(),
+            self.manager.blobs.clone(),
+        ));
 
         let registry_task = {
             let service = self.service.clone();

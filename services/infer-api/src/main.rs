@@ -15,8 +15,13 @@ struct Cli {
     config: Config,
 }
 
-#[tokio::main]
-async fn main() -> anyhow::Result<()> {
+fn main() -> anyhow::Result<()> {
+    // A sandbox child runs its task and exits here, before any runtime or logging starts.
+    squeezepose_sandbox::dispatch(&squeezepose_infer_api::TASKS);
+    tokio::runtime::Runtime::new()?.block_on(serve())
+}
+
+async fn serve() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),

@@ -168,6 +168,8 @@ pub struct Manager {
     pub(crate) blobs: BlobStore,
     registry: Arc<ModelRegistry>,
     auth: Arc<Authenticator>,
+    /// Where uploaded meshes are loaded ([`crate::scene_check`]).
+    pub(crate) scene_sandbox: squeezepose_sandbox::Sandbox,
 }
 
 impl Manager {
@@ -183,6 +185,7 @@ impl Manager {
             blobs,
             registry,
             auth,
+            scene_sandbox: crate::scene_check::sandbox_from_env(),
         }
     }
 

@@ -51,9 +51,14 @@ pub fn require_form(headers: &HeaderMap) -> Result<(), ApiError> {
     ))
 }
 
-/// Splits a form into its parts. `head` is the request's head: its `Content-Type` carries the
-/// boundary, and its extensions carry the router's lifted default body limit (the body was read
-/// under the API's own limit already).
+/// The most parts a form may have (a localize request's images, an image upload's fields): each
+/// image of a localize request is a decode and an inference, so the work one request can ask
+/// for is bounded.
+pub const MAX_PARTS: usize = 32;
+
+/// Splits a form into its parts (at most [`MAX_PARTS`]). `head` is the request's head: its
+/// `Content-Type` carries the boundary, and its extensions carry the router's lifted default body
+/// limit (the body was read under the API's own limit already).
 pub async fn parse(head: Parts, body: Bytes) -> Result<Vec<Part>, ApiError> {
     let request = Request::from_parts(head, Body::from(body));
     let mut form = Multipart::from_request(request, &())
@@ -65,6 +70,11 @@ pub async fn parse(head: Parts, body: Bytes) -> Result<Vec<Part>, ApiError> {
         .await
         .map_err(|e| bad(format!("malformed multipart body: {}", e.body_text())))?
     {
+        if parts.len() == MAX_PARTS {
+            return Err(bad(format!(
+                "a form may have at most {MAX_PARTS} parts (send more images in more requests)"
+            )));
+        }
         let name = field
             .name()
             .map(str::to_owned)
@@ -141,6 +151,19 @@ mod tests {
         assert_eq!(&parts[0].data[..], br#"{"a":1}"#);
         assert_eq!(parts[1].filename.as_deref(), Some("a.jpg"));
         assert_eq!(&parts[1].data[..], b"\xff\xd8\r\n--xy\r\nbytes");
+    }
+
+    #[tokio::test]
+    async fn a_form_may_have_at_most_max_parts() {
+        let image: &[u8] = b"x";
+        let parts = |n: usize| vec![("image", Some("a.jpg"), image); n];
+        let full = build("xyz", &parts(MAX_PARTS));
+        let ct = "multipart/form-data; boundary=xyz";
+        assert_eq!(parse_form(ct, &full).await.unwrap().len(), MAX_PARTS);
+        let over = build("xyz", &parts(MAX_PARTS + 1));
+        let e = parse_form(ct, &over).await.unwrap_err();
+        assert_eq!(e.code, ErrorCode::InvalidArgument);
+        assert!(e.message.contains("at most 32 parts"), "{}", e.message);
     }
 
     #[tokio::test]

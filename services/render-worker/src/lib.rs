@@ -11,15 +11,19 @@
 //! Run it alone with `squeezepose-render-worker --database-url URL --storage URL`; embed it with
 //! [`run`] (as `squeezepose serve` does) or step it with [`RenderWorker::run_once`] in tests.
 
+use std::path::Path;
 use std::sync::Arc;
 
+use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use squeezepose_geom::{Camera, Pose};
+use squeezepose_jobs::isolation::{self, job_error as task_error, run_sandboxed};
 use squeezepose_jobs::{RenderParams, SamplerKind};
 use squeezepose_render::envelope::EnvelopeConfig;
 use squeezepose_render::sampler::{PerturbConfig, Sampler, VolumeConfig};
 use squeezepose_render::upload::{self, MeshFormat, SceneError};
 use squeezepose_render::{RenderOptions, Renderer};
+use squeezepose_sandbox::{Limits, Reporter, Sandbox, Task, TaskError};
 use squeezepose_store::Store;
 use squeezepose_store::blobs::BlobStore;
 use squeezepose_store::images::{ImageFilter, NewImage, Source, Split};
@@ -58,17 +62,51 @@ pub async fn environment_camera(
     Ok(first.first().and_then(|image| image.camera))
 }
 
+/// The sandbox tasks of this worker, for [`squeezepose_sandbox::dispatch`] in `main`.
+pub const TASKS: [Task; 1] = [RENDER_TASK];
+
+/// Loads the scene, samples the poses and renders the views (in a child process).
+const RENDER_TASK: Task = Task {
+    name: "render",
+    run: render_task,
+};
+
+/// The limits of a render job's process by default: 8 GiB of memory, no CPU limit (a job is
+/// cancelled instead). `SQUEEZEPOSE_RENDER_JOB_MEMORY_MB`, `…_CPU_SECONDS` and `…_WALL_SECONDS`
+/// override them.
+pub const DEFAULT_LIMITS: Limits = Limits {
+    memory_bytes: Some(8 << 30),
+    cpu_seconds: None,
+    wall: None,
+};
+
+/// The sandbox of render jobs as the environment configures it (see [`DEFAULT_LIMITS`]).
+pub fn sandbox_from_env() -> Sandbox {
+    isolation::sandbox_from_env("SQUEEZEPOSE_RENDER_JOB", DEFAULT_LIMITS)
+}
+
 /// Shared state of a render worker.
 #[derive(Debug, Clone)]
 pub struct RenderWorker {
     store: Store,
     blobs: BlobStore,
+    sandbox: Sandbox,
 }
 
 impl RenderWorker {
-    /// A worker over the store and blob store.
+    /// A worker over the store and blob store, rendering in child processes limited as the
+    /// environment says ([`sandbox_from_env`]).
     pub fn new(store: Store, blobs: BlobStore) -> Self {
-        Self { store, blobs }
+        Self::with_sandbox(store, blobs, sandbox_from_env())
+    }
+
+    /// A worker whose jobs run in `sandbox`.
+    pub fn with_sandbox(store: Store, blobs: BlobStore, sandbox: Sandbox) -> Self {
+        Self {
+            store,
+            blobs,
+            sandbox,
+        }
     }
 
     /// Handles one claimed render job.
@@ -139,16 +177,9 @@ impl RenderWorker {
         camera
             .validate()
             .map_err(|e| JobError::permanent(format!("the environment's camera: {e}")))?;
-        let views = {
-            let ctx = ctx.clone();
-            let params = params.clone();
-            let format = scene_row.format;
-            tokio::task::spawn_blocking(move || {
-                render_views(&mesh, format, &camera, &training, &params, &ctx)
-            })
-            .await
-            .map_err(|e| JobError::permanent(format!("rendering failed: {e}")))??
-        };
+        let views = self
+            .render_isolated(&mesh, scene_row.format, &camera, training, &params, &ctx)
+            .await?;
         if ctx.is_cancelled() {
             return Err(JobError::retryable("cancelled"));
         }
@@ -183,6 +214,42 @@ impl RenderWorker {
             "camera": camera_json,
             "sampler": params.sampler,
         }))
+    }
+
+    /// Renders in the sandbox: the request and the mesh go into a fresh folder, the child writes
+    /// the views there. A child that dies (a limit, a crash) fails the attempt, retryably: a job
+    /// that keeps killing its child ends `dead` with the reason.
+    async fn render_isolated(
+        &self,
+        mesh: &[u8],
+        format: SceneFormat,
+        camera: &Camera,
+        training: Vec<Pose>,
+        params: &RenderParams,
+        ctx: &JobContext,
+    ) -> Result<Vec<(Pose, Vec<u8>)>, JobError> {
+        let dir = tempfile::tempdir().map_err(JobError::retryable)?;
+        let request = RenderRequest {
+            format,
+            camera: *camera,
+            training,
+            params: params.clone(),
+        };
+        tokio::fs::write(dir.path().join(MESH_FILE), mesh)
+            .await
+            .map_err(JobError::retryable)?;
+        squeezepose_sandbox::write_json(dir.path(), REQUEST_FILE, &request).map_err(task_error)?;
+        run_sandboxed(&self.sandbox, &RENDER_TASK, dir.path(), ctx).await?;
+        let poses: Vec<Pose> =
+            squeezepose_sandbox::read_json(dir.path(), VIEWS_FILE).map_err(task_error)?;
+        let mut views = Vec::with_capacity(poses.len());
+        for (i, pose) in poses.into_iter().enumerate() {
+            let jpeg = tokio::fs::read(dir.path().join(view_file(i)))
+                .await
+                .map_err(JobError::retryable)?;
+            views.push((pose, jpeg));
+        }
+        Ok(views)
     }
 
     /// One step: claims a render job and handles it ([`Outcome::Empty`] when there is none).
@@ -221,18 +288,20 @@ fn mesh_format(format: SceneFormat) -> MeshFormat {
     }
 }
 
-/// Samples the poses and renders them as JPEG files (blocking; parallel over views).
+/// Samples the poses and renders them as JPEG files, handing each to `emit` (blocking; parallel
+/// over views); answers how many.
 fn render_views(
     mesh: &[u8],
     format: SceneFormat,
     camera: &Camera,
     training: &[Pose],
     params: &RenderParams,
-    ctx: &JobContext,
-) -> Result<Vec<(Pose, Vec<u8>)>, JobError> {
+    reporter: &Reporter,
+    mut emit: impl FnMut(usize, &Pose, Vec<u8>) -> Result<(), TaskError>,
+) -> Result<usize, TaskError> {
     let scene = upload::load(mesh, mesh_format(format)).map_err(|e| match e {
-        SceneError::Io(e) => JobError::retryable(e),
-        other => JobError::permanent(other),
+        SceneError::Io(e) => TaskError::retryable(e),
+        other => TaskError::permanent(other),
     })?;
     let sampler = match params.sampler {
         SamplerKind::Envelope => Sampler::Envelope(EnvelopeConfig::default()),
@@ -242,27 +311,72 @@ fn render_views(
     };
     let poses = sampler
         .sample(&scene, camera, training, params.count, params.seed)
-        .map_err(JobError::permanent)?;
+        .map_err(TaskError::permanent)?;
     let renderer =
-        Renderer::new(&scene, camera, &RenderOptions::default()).map_err(JobError::permanent)?;
-    let mut out = Vec::with_capacity(poses.len());
+        Renderer::new(&scene, camera, &RenderOptions::default()).map_err(TaskError::permanent)?;
+    let mut done = 0;
     for chunk in poses.chunks(16) {
-        if ctx.is_cancelled() {
-            return Err(JobError::retryable("cancelled"));
+        if reporter.is_cancelled() {
+            return Err(TaskError::retryable("cancelled"));
         }
         for (pose, image) in chunk.iter().zip(renderer.render_all(chunk)) {
             let mut jpeg = Vec::new();
             image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, params.jpeg_quality)
                 .encode_image(&image)
-                .map_err(JobError::permanent)?;
-            out.push((*pose, jpeg));
+                .map_err(TaskError::permanent)?;
+            emit(done, pose, jpeg)?;
+            done += 1;
         }
-        ctx.set_progress(
-            0.05 + 0.85 * out.len() as f64 / poses.len().max(1) as f64,
-            format!("rendered {}/{}", out.len(), poses.len()),
+        reporter.progress(
+            0.05 + 0.85 * done as f64 / poses.len().max(1) as f64,
+            &format!("rendered {done}/{}", poses.len()),
         );
     }
-    Ok(out)
+    Ok(done)
+}
+
+/// The mesh's bytes in a render task's folder.
+const MESH_FILE: &str = "scene.bin";
+/// The [`RenderRequest`] in a render task's folder.
+const REQUEST_FILE: &str = "request.json";
+/// The poses of the rendered views (JSON), written by the task.
+const VIEWS_FILE: &str = "views.json";
+
+/// The JPEG file of view `i` in a render task's folder.
+fn view_file(i: usize) -> String {
+    format!("view-{i:05}.jpg")
+}
+
+/// What a render task is asked to do.
+#[derive(Serialize, Deserialize)]
+struct RenderRequest {
+    format: SceneFormat,
+    camera: Camera,
+    training: Vec<Pose>,
+    params: RenderParams,
+}
+
+/// The render task: reads the request and the mesh from `dir`, writes one JPEG per view and the
+/// views' poses.
+fn render_task(dir: &Path, reporter: &Reporter) -> Result<(), TaskError> {
+    let request: RenderRequest = squeezepose_sandbox::read_json(dir, REQUEST_FILE)?;
+    let mesh = std::fs::read(dir.join(MESH_FILE)).map_err(TaskError::retryable)?;
+    reporter.progress(0.05, "loading the scene");
+    let mut poses = Vec::new();
+    render_views(
+        &mesh,
+        request.format,
+        &request.camera,
+        &request.training,
+        &request.params,
+        reporter,
+        |i, pose, jpeg| {
+            std::fs::write(dir.join(view_file(i)), jpeg).map_err(TaskError::retryable)?;
+            poses.push(*pose);
+            Ok(())
+        },
+    )?;
+    squeezepose_sandbox::write_json(dir, VIEWS_FILE, &poses)
 }
 
 /// Runs a render worker until `shutdown` is cancelled.

@@ -15,17 +15,31 @@ struct Cli {
     /// Blob store URL (file://DIR or s3://BUCKET?endpoint=…).
     #[arg(long, env = "SQUEEZEPOSE_STORAGE", default_value = squeezepose_store::DEFAULT_STORAGE_URL)]
     storage: String,
+    /// Run the database migrations at start (else wait until `squeezepose migrate` has run
+    /// them, so that replicas never race to migrate).
+    #[arg(long, env = "SQUEEZEPOSE_MIGRATE")]
+    migrate: bool,
 }
 
-#[tokio::main]
-async fn main() -> anyhow::Result<()> {
+fn main() -> anyhow::Result<()> {
+    // A sandbox child runs its task and exits here, before any runtime or logging starts.
+    squeezepose_sandbox::dispatch(&squeezepose_render_worker::TASKS);
+    tokio::runtime::Runtime::new()?.block_on(serve())
+}
+
+async fn serve() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .init();
     let cli = Cli::parse();
-    let (store, blobs) = worker::connect(&cli.database_url, &cli.storage).await?;
+    let migrations = if cli.migrate {
+        squeezepose_store::Migrations::Run
+    } else {
+        squeezepose_store::Migrations::Require
+    };
+    let (store, blobs) = worker::connect_with(&cli.database_url, &cli.storage, migrations).await?;
     let shutdown = worker::shutdown_token();
     squeezepose_render_worker::run(
         store,

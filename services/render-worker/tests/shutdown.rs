@@ -17,6 +17,9 @@ both_backends! {
 }
 
 async fn sigterm_stops_the_worker_cleanly(db: &TestDb) {
+    // Migrated beforehand, as `squeezepose migrate` does: the worker (not told to migrate)
+    // requires the schema and finds it.
+    db.store().await;
     let blobs = tempfile::tempdir().unwrap();
     let storage = format!("file://{}", blobs.path().display());
     let mut child = tokio::process::Command::new(env!("CARGO_BIN_EXE_squeezepose-render-worker"))

@@ -21,12 +21,16 @@
 //! the heartbeats; a cancelled job stops at the next epoch.
 
 use std::ops::ControlFlow;
+use std::path::Path;
 use std::sync::Arc;
 
+use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use squeezepose_geom::{ErrorSummary, Pose, PoseError};
+use squeezepose_jobs::isolation::{self, job_error as task_error, run_sandboxed};
 use squeezepose_jobs::{EvaluateParams, TrainMode, TrainParams};
 use squeezepose_model::{EngineOptions, ModelSpec, PoseModel, Preprocessor, ResizePolicy};
+use squeezepose_sandbox::{Limits, Reporter, Sandbox, Task, TaskError};
 use squeezepose_store::Store;
 use squeezepose_store::blobs::BlobStore;
 use squeezepose_store::images::{ImageFilter, Source, Split};
@@ -72,11 +76,42 @@ struct Fetched {
     rendered: bool,
 }
 
+/// The sandbox tasks of this worker, for [`squeezepose_sandbox::dispatch`] in `main`.
+pub const TASKS: [Task; 2] = [TRAIN_TASK, EVALUATE_TASK];
+
+/// Preprocesses, trains, exports and evaluates (in a child process).
+const TRAIN_TASK: Task = Task {
+    name: "train",
+    run: train_task,
+};
+
+/// Evaluates one or two model files on the test images (in a child process).
+const EVALUATE_TASK: Task = Task {
+    name: "evaluate",
+    run: evaluate_task,
+};
+
+/// The limits of a train or evaluate job's process by default: 16 GiB of memory, no CPU limit
+/// (a job is cancelled instead). `SQUEEZEPOSE_TRAIN_JOB_MEMORY_MB`, `…_CPU_SECONDS` and
+/// `…_WALL_SECONDS` override them.
+pub const DEFAULT_LIMITS: Limits = Limits {
+    memory_bytes: Some(16 << 30),
+    cpu_seconds: None,
+    wall: None,
+};
+
+/// The sandbox of train and evaluate jobs as the environment configures it (see
+/// [`DEFAULT_LIMITS`]).
+pub fn sandbox_from_env() -> Sandbox {
+    isolation::sandbox_from_env("SQUEEZEPOSE_TRAIN_JOB", DEFAULT_LIMITS)
+}
+
 /// Shared state of a trainer worker.
 #[derive(Debug, Clone)]
 pub struct TrainerWorker {
     store: Store,
     blobs: BlobStore,
+    sandbox: Sandbox,
 }
 
 fn retryable(e: impl std::fmt::Display) -> JobError {
@@ -84,9 +119,19 @@ fn retryable(e: impl std::fmt::Display) -> JobError {
 }
 
 impl TrainerWorker {
-    /// A worker over the store and blob store.
+    /// A worker over the store and blob store, training in child processes limited as the
+    /// environment says ([`sandbox_from_env`]).
     pub fn new(store: Store, blobs: BlobStore) -> Self {
-        Self { store, blobs }
+        Self::with_sandbox(store, blobs, sandbox_from_env())
+    }
+
+    /// A worker whose jobs run in `sandbox`.
+    pub fn with_sandbox(store: Store, blobs: BlobStore, sandbox: Sandbox) -> Self {
+        Self {
+            store,
+            blobs,
+            sandbox,
+        }
     }
 
     /// Handles one claimed job of [`KINDS`].
@@ -208,83 +253,32 @@ impl TrainerWorker {
             Some(v) => Some(self.model_bytes(env_id, v).await?),
             None => None,
         };
-        let recipe = recipe(&params).map_err(JobError::Permanent)?;
-        let (w, h) = recipe.input;
-        let env_name = env.name.clone();
-        let ctx2 = ctx.clone();
-        let params2 = params.clone();
-        let job_id = job.id;
-        let (onnx, summary, training, report_files) = tokio::task::spawn_blocking(move || {
-            let spec = ModelSpec::squeezenet11(w, h);
-            let pre = Preprocessor::new(w as u32, h as u32, ResizePolicy::CoverCenterCrop);
-            let samples = preprocess(&train_images, &pre)?;
-            let (real, rendered): (Vec<Sample>, Vec<Sample>) =
-                samples.into_iter().partition(|s| !s.rendered);
-            let val = if val_images.is_empty() {
-                None
-            } else {
-                Some(preprocess(&val_images, &pre)?)
-            };
-            let n_rendered = rendered.len();
-            let data = recipe
-                .data(&pre, real, val, rendered, params2.val_fraction)
-                .map_err(JobError::permanent)?;
-            let init = match &init {
-                Some(bytes) => {
-                    squeezepose_train::load_init(bytes, &spec).map_err(JobError::permanent)?
-                }
-                None => Init::Scratch,
-            };
-            let config = TrainConfig {
-                checkpoint: None,
-                progress: false,
-                environment: env_name,
-                version: format!("job-{job_id}"),
-                ..recipe.train.clone()
-            };
-            let epochs = config.planned_epochs(data.train.len()).max(1) as f64;
-            let mut observer = |r: &squeezepose_train::EpochRecord| {
-                ctx2.set_progress(
-                    0.05 + 0.8 * r.epoch as f64 / epochs,
-                    format!("epoch {} loss {:.4}", r.epoch, r.loss),
-                );
-                if ctx2.is_cancelled() {
-                    ControlFlow::Break(())
-                } else {
-                    ControlFlow::Continue(())
-                }
-            };
-            let outcome =
-                squeezepose_train::train_observed(&spec, &config, &data, &init, &mut observer)
-                    .map_err(JobError::permanent)?;
-            let onnx = outcome.to_onnx().map_err(JobError::permanent)?;
-            ctx2.set_progress(0.9, "evaluating on the test split");
-            let (summary, report_files) = if test_images.is_empty() {
-                (None, Vec::new())
-            } else {
-                let report = evaluate(&onnx, &test_images)?;
-                let positions: Vec<_> = train_images
-                    .iter()
-                    .filter(|f| !f.rendered)
-                    .map(|f| f.pose.position)
-                    .collect();
-                (Some(report.summary), report_files(&report, &positions))
-            };
-            let training = json!({
-                "epochs": outcome.history.last().map_or(0, |r| r.epoch),
-                "stop": outcome.stop,
-                "seconds": outcome.seconds,
-                "images": data.train.len(),
-                "rendered_images": n_rendered,
-                "validation_images": data.val.len(),
-                "mode": params2.mode,
-                "input": format!("{w}x{h}"),
-                "best_val": outcome.best_val(),
-            });
-            Ok::<_, JobError>((onnx, summary, training, report_files))
-        })
-        .await
-        .map_err(|e| JobError::permanent(format!("training failed: {e}")))??;
+        recipe(&params).map_err(JobError::Permanent)?;
+        let dir = tempfile::tempdir().map_err(retryable)?;
+        let request = TrainRequest {
+            params: params.clone(),
+            environment: env.name.clone(),
+            job_id: job.id,
+            train: write_images(dir.path(), "train", train_images)?,
+            val: write_images(dir.path(), "val", val_images)?,
+            test: write_images(dir.path(), "test", test_images)?,
+            init: init.is_some(),
+        };
+        if let Some(bytes) = &init {
+            std::fs::write(dir.path().join(INIT_FILE), bytes).map_err(retryable)?;
+        }
+        squeezepose_sandbox::write_json(dir.path(), REQUEST_FILE, &request).map_err(task_error)?;
+        run_sandboxed(&self.sandbox, &TRAIN_TASK, dir.path(), ctx).await?;
+        let out: TrainOutput =
+            squeezepose_sandbox::read_json(dir.path(), RESULT_FILE).map_err(task_error)?;
+        let onnx = std::fs::read(dir.path().join(MODEL_FILE)).map_err(retryable)?;
+        let mut report_files = Vec::new();
+        for name in &out.report_files {
+            let bytes =
+                std::fs::read(dir.path().join(REPORTS_DIR).join(name)).map_err(retryable)?;
+            report_files.push((name.clone(), bytes));
+        }
+        let (summary, training) = (out.summary, out.training);
         if ctx.is_cancelled() {
             return Err(JobError::retryable("cancelled"));
         }
@@ -352,17 +346,25 @@ impl TrainerWorker {
             _ => None,
         };
         ctx.set_progress(0.1, "evaluating");
-        let test = Arc::new(test);
-        let (mine, theirs) = tokio::task::spawn_blocking(move || {
-            let mine = evaluate(&candidate, &test)?.summary;
-            let theirs = match other {
-                Some((v, bytes)) => Some((v, evaluate(&bytes, &test)?.summary)),
-                None => None,
-            };
-            Ok::<_, JobError>((mine, theirs))
-        })
-        .await
-        .map_err(|e| JobError::permanent(format!("evaluation failed: {e}")))??;
+        let dir = tempfile::tempdir().map_err(retryable)?;
+        std::fs::write(dir.path().join(MODEL_FILE), &candidate).map_err(retryable)?;
+        let other_version = match other {
+            Some((v, bytes)) => {
+                std::fs::write(dir.path().join(OTHER_MODEL_FILE), &bytes).map_err(retryable)?;
+                Some(v)
+            }
+            None => None,
+        };
+        let request = EvaluateRequest {
+            test: write_images(dir.path(), "test", test)?,
+            other: other_version.is_some(),
+        };
+        squeezepose_sandbox::write_json(dir.path(), REQUEST_FILE, &request).map_err(task_error)?;
+        run_sandboxed(&self.sandbox, &EVALUATE_TASK, dir.path(), ctx).await?;
+        let out: EvaluateOutput =
+            squeezepose_sandbox::read_json(dir.path(), RESULT_FILE).map_err(task_error)?;
+        let mine = out.candidate;
+        let theirs = other_version.zip(out.other);
         let better = match &theirs {
             None => active.as_ref().is_none_or(|a| a.version != version),
             Some((_, t)) => is_better(&mine, t),
@@ -444,10 +446,10 @@ pub fn is_better(a: &ErrorSummary, b: &ErrorSummary) -> bool {
 }
 
 /// Preprocesses fetched images in parallel (blocking).
-fn preprocess(images: &[Fetched], pre: &Preprocessor) -> Result<Vec<Sample>, JobError> {
+fn preprocess(images: &[Fetched], pre: &Preprocessor) -> Result<Vec<Sample>, TaskError> {
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let chunk = images.len().div_ceil(threads).max(1);
-    let parts: Vec<Result<Vec<Sample>, JobError>> = std::thread::scope(|scope| {
+    let parts: Vec<Result<Vec<Sample>, TaskError>> = std::thread::scope(|scope| {
         let handles: Vec<_> = images
             .chunks(chunk)
             .map(|part| {
@@ -455,7 +457,7 @@ fn preprocess(images: &[Fetched], pre: &Preprocessor) -> Result<Vec<Sample>, Job
                     part.iter()
                         .map(|f| {
                             let image = pre.run(&f.bytes).map_err(|e| {
-                                JobError::permanent(format!("image {:?}: {e}", f.name))
+                                TaskError::permanent(format!("image {:?}: {e}", f.name))
                             })?;
                             Ok(Sample {
                                 name: f.name.clone(),
@@ -472,7 +474,7 @@ fn preprocess(images: &[Fetched], pre: &Preprocessor) -> Result<Vec<Sample>, Job
             .into_iter()
             .map(|h| {
                 h.join()
-                    .unwrap_or_else(|_| Err(JobError::permanent("preprocessing panicked")))
+                    .unwrap_or_else(|_| Err(TaskError::permanent("preprocessing panicked")))
             })
             .collect()
     });
@@ -515,14 +517,14 @@ fn report_files(
 }
 
 /// Runs the model file on every test image (blocking) and compares with the stored poses.
-fn evaluate(onnx: &[u8], test: &[Fetched]) -> Result<EvalReport, JobError> {
-    let model = PoseModel::load(onnx, &EngineOptions::default()).map_err(JobError::permanent)?;
+fn evaluate(onnx: &[u8], test: &[Fetched]) -> Result<EvalReport, TaskError> {
+    let model = PoseModel::load(onnx, &EngineOptions::default()).map_err(TaskError::permanent)?;
     let results = test
         .iter()
         .map(|f| {
             let p = model
                 .predict(&f.bytes)
-                .map_err(|e| JobError::permanent(format!("image {:?}: {e}", f.name)))?;
+                .map_err(|e| TaskError::permanent(format!("image {:?}: {e}", f.name)))?;
             let estimate = squeezepose_train::eval::pose_from(
                 p.position.map(f64::from),
                 p.orientation.map(f64::from),
@@ -536,7 +538,7 @@ fn evaluate(onnx: &[u8], test: &[Fetched]) -> Result<EvalReport, JobError> {
                 rotation_error_deg: e.rotation_deg,
             })
         })
-        .collect::<Result<Vec<_>, JobError>>()?;
+        .collect::<Result<Vec<_>, TaskError>>()?;
     Ok(EvalReport::from_results(results))
 }
 
@@ -554,4 +556,218 @@ pub async fn run(
     };
     let mut worker = Worker::new(store, config);
     worker.run(&KINDS, &handler, shutdown).await;
+}
+
+/// The request of a task in its folder ([`TrainRequest`], [`EvaluateRequest`]).
+const REQUEST_FILE: &str = "request.json";
+/// What a task answers ([`TrainOutput`], [`EvaluateOutput`]).
+const RESULT_FILE: &str = "result.json";
+/// The trained model (train), the candidate (evaluate).
+const MODEL_FILE: &str = "model.onnx";
+/// The version the candidate is compared with (evaluate).
+const OTHER_MODEL_FILE: &str = "other.onnx";
+/// The model training starts from (train, optional).
+const INIT_FILE: &str = "init.onnx";
+/// The evaluation report and plots (train).
+const REPORTS_DIR: &str = "reports";
+/// The images, one file each.
+const IMAGES_DIR: &str = "images";
+
+/// One image in a task's folder.
+#[derive(Serialize, Deserialize)]
+struct ImageFile {
+    name: String,
+    pose: Pose,
+    rendered: bool,
+    /// Its file in [`IMAGES_DIR`].
+    file: String,
+}
+
+/// What a train task is asked to do.
+#[derive(Serialize, Deserialize)]
+struct TrainRequest {
+    params: TrainParams,
+    environment: String,
+    job_id: i64,
+    train: Vec<ImageFile>,
+    val: Vec<ImageFile>,
+    test: Vec<ImageFile>,
+    /// Whether [`INIT_FILE`] holds the model to start from.
+    init: bool,
+}
+
+/// What a train task answers besides [`MODEL_FILE`] and the files in [`REPORTS_DIR`].
+#[derive(Serialize, Deserialize)]
+struct TrainOutput {
+    summary: Option<ErrorSummary>,
+    training: Value,
+    report_files: Vec<String>,
+}
+
+/// What an evaluate task is asked to do.
+#[derive(Serialize, Deserialize)]
+struct EvaluateRequest {
+    test: Vec<ImageFile>,
+    /// Whether [`OTHER_MODEL_FILE`] holds a version to compare with.
+    other: bool,
+}
+
+/// What an evaluate task answers.
+#[derive(Serialize, Deserialize)]
+struct EvaluateOutput {
+    candidate: ErrorSummary,
+    other: Option<ErrorSummary>,
+}
+
+/// Writes fetched images into a task's folder (named `{prefix}-N`), freeing their bytes.
+fn write_images(
+    dir: &Path,
+    prefix: &str,
+    images: Vec<Fetched>,
+) -> Result<Vec<ImageFile>, JobError> {
+    let folder = dir.join(IMAGES_DIR);
+    std::fs::create_dir_all(&folder).map_err(retryable)?;
+    images
+        .into_iter()
+        .enumerate()
+        .map(|(i, f)| {
+            let file = format!("{prefix}-{i:06}");
+            std::fs::write(folder.join(&file), &f.bytes).map_err(retryable)?;
+            Ok(ImageFile {
+                name: f.name,
+                pose: f.pose,
+                rendered: f.rendered,
+                file,
+            })
+        })
+        .collect()
+}
+
+/// Reads the images of a task's folder back.
+fn read_images(dir: &Path, list: &[ImageFile]) -> Result<Vec<Fetched>, TaskError> {
+    let folder = dir.join(IMAGES_DIR);
+    list.iter()
+        .map(|e| {
+            let bytes = std::fs::read(folder.join(&e.file)).map_err(TaskError::retryable)?;
+            Ok(Fetched {
+                name: e.name.clone(),
+                pose: e.pose,
+                bytes: bytes.into(),
+                rendered: e.rendered,
+            })
+        })
+        .collect()
+}
+
+/// The train task: preprocesses the images, trains, exports the ONNX file and evaluates it on
+/// the test images (blocking).
+fn train_task(dir: &Path, reporter: &Reporter) -> Result<(), TaskError> {
+    let request: TrainRequest = squeezepose_sandbox::read_json(dir, REQUEST_FILE)?;
+    let train_images = read_images(dir, &request.train)?;
+    let val_images = read_images(dir, &request.val)?;
+    let test_images = read_images(dir, &request.test)?;
+    let init = if request.init {
+        Some(std::fs::read(dir.join(INIT_FILE)).map_err(TaskError::retryable)?)
+    } else {
+        None
+    };
+    let params = &request.params;
+    let recipe = recipe(params).map_err(TaskError::permanent)?;
+    let (w, h) = recipe.input;
+    let spec = ModelSpec::squeezenet11(w, h);
+    let pre = Preprocessor::new(w as u32, h as u32, ResizePolicy::CoverCenterCrop);
+    let samples = preprocess(&train_images, &pre)?;
+    let (real, rendered): (Vec<Sample>, Vec<Sample>) =
+        samples.into_iter().partition(|s| !s.rendered);
+    let val = if val_images.is_empty() {
+        None
+    } else {
+        Some(preprocess(&val_images, &pre)?)
+    };
+    let n_rendered = rendered.len();
+    let data = recipe
+        .data(&pre, real, val, rendered, params.val_fraction)
+        .map_err(TaskError::permanent)?;
+    let init = match &init {
+        Some(bytes) => squeezepose_train::load_init(bytes, &spec).map_err(TaskError::permanent)?,
+        None => Init::Scratch,
+    };
+    let config = TrainConfig {
+        checkpoint: None,
+        progress: false,
+        environment: request.environment.clone(),
+        version: format!("job-{}", request.job_id),
+        ..recipe.train.clone()
+    };
+    let epochs = config.planned_epochs(data.train.len()).max(1) as f64;
+    let mut observer = |r: &squeezepose_train::EpochRecord| {
+        reporter.progress(
+            0.05 + 0.8 * r.epoch as f64 / epochs,
+            &format!("epoch {} loss {:.4}", r.epoch, r.loss),
+        );
+        if reporter.is_cancelled() {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    };
+    let outcome = squeezepose_train::train_observed(&spec, &config, &data, &init, &mut observer)
+        .map_err(TaskError::permanent)?;
+    let onnx = outcome.to_onnx().map_err(TaskError::permanent)?;
+    reporter.progress(0.9, "evaluating on the test split");
+    let (summary, files) = if test_images.is_empty() {
+        (None, Vec::new())
+    } else {
+        let report = evaluate(&onnx, &test_images)?;
+        let positions: Vec<_> = train_images
+            .iter()
+            .filter(|f| !f.rendered)
+            .map(|f| f.pose.position)
+            .collect();
+        (Some(report.summary), report_files(&report, &positions))
+    };
+    let training = json!({
+        "epochs": outcome.history.last().map_or(0, |r| r.epoch),
+        "stop": outcome.stop,
+        "seconds": outcome.seconds,
+        "images": data.train.len(),
+        "rendered_images": n_rendered,
+        "validation_images": data.val.len(),
+        "mode": params.mode,
+        "input": format!("{w}x{h}"),
+        "best_val": outcome.best_val(),
+    });
+    std::fs::write(dir.join(MODEL_FILE), &onnx).map_err(TaskError::retryable)?;
+    let reports = dir.join(REPORTS_DIR);
+    std::fs::create_dir_all(&reports).map_err(TaskError::retryable)?;
+    let mut names = Vec::new();
+    for (name, bytes) in files {
+        std::fs::write(reports.join(&name), bytes).map_err(TaskError::retryable)?;
+        names.push(name);
+    }
+    squeezepose_sandbox::write_json(
+        dir,
+        RESULT_FILE,
+        &TrainOutput {
+            summary,
+            training,
+            report_files: names,
+        },
+    )
+}
+
+/// The evaluate task: the candidate (and the version to compare with) on the test images.
+fn evaluate_task(dir: &Path, reporter: &Reporter) -> Result<(), TaskError> {
+    let request: EvaluateRequest = squeezepose_sandbox::read_json(dir, REQUEST_FILE)?;
+    let test = read_images(dir, &request.test)?;
+    let candidate = std::fs::read(dir.join(MODEL_FILE)).map_err(TaskError::retryable)?;
+    let candidate = evaluate(&candidate, &test)?.summary;
+    let other = if request.other {
+        reporter.progress(0.5, "evaluating the active version");
+        let bytes = std::fs::read(dir.join(OTHER_MODEL_FILE)).map_err(TaskError::retryable)?;
+        Some(evaluate(&bytes, &test)?.summary)
+    } else {
+        None
+    };
+    squeezepose_sandbox::write_json(dir, RESULT_FILE, &EvaluateOutput { candidate, other })
 }

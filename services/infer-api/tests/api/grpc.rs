@@ -14,6 +14,7 @@ both_backends!(
     grpc_localize_and_stream_answer_what_http_answers,
     bad_grpc_input_answers_client_codes_and_the_server_keeps_serving,
     the_grpc_health_and_reflection_services_list_the_localizer,
+    a_grpc_call_beyond_capacity_is_refused_before_its_message_is_read,
 );
 
 fn authorized<T>(message: T, key: &str) -> Request<T> {
@@ -275,4 +276,79 @@ async fn the_grpc_health_and_reflection_services_list_the_localizer(db: Db) {
     );
     assert!(names.contains(&"grpc.health.v1.Health"), "{names:?}");
     app.stop().await;
+}
+
+/// The code a unary call with `request` gets (it must fail).
+async fn failing_code(
+    app: &crate::helpers::TestApp,
+    request: &LocalizeRequest,
+    key: &str,
+) -> tonic::Code {
+    let mut client = app.grpc_client().await;
+    client
+        .localize(authorized(request.clone(), key))
+        .await
+        .expect_err("the call must fail")
+        .code()
+}
+
+async fn a_grpc_call_beyond_capacity_is_refused_before_its_message_is_read(db: Db) {
+    use tokio::io::AsyncWriteExt;
+    let app = spawn_app_with(db, |c| {
+        c.max_in_flight = 1;
+        c.max_body_bytes = 1 << 20;
+    })
+    .await;
+    let env = app.create_environment("yard", None).await;
+    app.register_model(&env, &model_file(4), true).await;
+    let key = app.key(Role::Reader, None).await;
+    // A message over the limit: with a free slot the decoder reads it and refuses it…
+    let oversized = LocalizeRequest {
+        environment: "yard".into(),
+        image: vec![0xAB; 2 << 20],
+        content_type: "image/jpeg".into(),
+        frame_id: 0,
+    };
+    assert_eq!(
+        failing_code(&app, &oversized, &key).await,
+        tonic::Code::OutOfRange
+    );
+    // …with the one slot held (an HTTP localize whose upload never finishes), the same call is
+    // answered from its headers: overloaded, not "too large", so its message was never decoded.
+    let addr = app.http.trim_start_matches("http://").to_owned();
+    let mut stalled = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    stalled
+        .write_all(
+            format!(
+                "POST /v1/environments/yard/localize HTTP/1.1\r\nHost: x\r\n\
+                 Authorization: Bearer {key}\r\nContent-Type: image/jpeg\r\n\
+                 Content-Length: 100000\r\n\r\nab"
+            )
+            .as_bytes(),
+        )
+        .await
+        .unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    loop {
+        let code = failing_code(&app, &oversized, &key).await;
+        if code == tonic::Code::ResourceExhausted {
+            break;
+        }
+        assert_eq!(code, tonic::Code::OutOfRange);
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the stalled upload never took the slot"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    // Once the upload goes away, the slot is free again.
+    drop(stalled);
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while failing_code(&app, &oversized, &key).await != tonic::Code::OutOfRange {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the slot was never given back"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
 }

@@ -178,6 +178,7 @@ fn test_config(db: &TestDb) -> Config {
     let mut config = Config::new(db.url.clone(), db.storage.clone());
     config.workers = 2;
     config.model_poll_interval = Duration::from_millis(100);
+    config.migrate = true;
     config
 }
 
