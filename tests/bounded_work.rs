@@ -15,9 +15,9 @@ use squeezepose_store::Store;
 use squeezepose_store::blobs::BlobStore;
 use squeezepose_store::environments::EnvironmentFields;
 
-#[path = "common/server.rs"]
-mod server;
-use server::{Server, http_get};
+mod common;
+use common::grid_obj;
+use common::server::{Server, http_get};
 
 const MB: usize = 1_000_000;
 const GB: u64 = 1_000_000_000;
@@ -149,21 +149,7 @@ fn zip_of(files: &[(&str, &[u8])]) -> Vec<u8> {
 
 /// A zipped OBJ grid of `n` × `n` quads.
 fn grid_zip(n: usize) -> Vec<u8> {
-    use std::fmt::Write as _;
-    let mut obj = String::new();
-    for y in 0..=n {
-        for x in 0..=n {
-            writeln!(obj, "v {x} {y} 0").unwrap();
-        }
-    }
-    for y in 0..n {
-        for x in 0..n {
-            let a = y * (n + 1) + x + 1;
-            let (b, c, d) = (a + 1, a + n + 2, a + n + 1);
-            writeln!(obj, "f {a} {b} {c}\nf {a} {c} {d}").unwrap();
-        }
-    }
-    zip_of(&[("grid.obj", obj.as_bytes())])
+    zip_of(&[("grid.obj", grid_obj(n).as_bytes())])
 }
 
 /// The largest zipped OBJ grid that fits in 1 MB.

@@ -6,19 +6,8 @@
 use squeezepose_store::testsuite::TestDb;
 use squeezepose_store::{ConnectRetry, Error, Migrations, Store, StoreConfig, both_backends};
 
-/// `squeezepose migrate --database-url URL`: its standard output (it must succeed).
-fn migrate(url: &str) -> String {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_squeezepose"))
-        .args(["migrate", "--database-url", url])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
+mod common;
+use common::ok;
 
 both_backends! {
     a_replica_requires_the_schema_that_migrate_applies
@@ -45,7 +34,7 @@ async fn a_replica_requires_the_schema_that_migrate_applies(db: &TestDb) {
         other => panic!("a fresh database was accepted: {other:?}"),
     }
     for _ in 0..2 {
-        let out = migrate(&db.url);
+        let out = ok(&["migrate", "--database-url", &db.url]);
         let answer: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
         let applied: Vec<i64> = serde_json::from_value(answer["applied"].clone()).unwrap();
         assert!(applied.starts_with(&[1, 2, 3]), "{answer}");

@@ -17,7 +17,7 @@ mod common;
 use squeezepose_store::testsuite as store_harness;
 
 use common::server::{Server, http_get};
-use common::{ok, p, squeezepose};
+use common::{grid_obj, ok, p, squeezepose};
 
 /// Every file under `dir` as a tar, paths relative to `dir`'s parent (so the archive has one
 /// top-level folder).
@@ -342,25 +342,6 @@ fn acceptance(root: &Path, database_url: &str) {
 }
 
 use squeezepose_dataset::archive::zip_of;
-
-/// A plane of `n` × `n` quads as OBJ text (2n² triangles).
-fn grid_obj(n: usize) -> String {
-    use std::fmt::Write;
-    let mut obj = String::new();
-    for y in 0..=n {
-        for x in 0..=n {
-            writeln!(obj, "v {x} {y} 0").unwrap();
-        }
-    }
-    for y in 0..n {
-        for x in 0..n {
-            let a = y * (n + 1) + x + 1;
-            let (b, c, d) = (a + 1, a + n + 2, a + n + 1);
-            writeln!(obj, "f {a} {b} {c}\nf {a} {c} {d}").unwrap();
-        }
-    }
-    obj
-}
 
 /// Scene validation runs in a child process with limits: a mesh that needs more memory than
 /// the check may use is a 400 that says so, and the server (the parent) goes on serving and

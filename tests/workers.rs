@@ -214,20 +214,7 @@ async fn a_retrain_renders_trains_evaluates_and_promotes_and_a_rerun_publishes_n
         .unwrap();
     let report: serde_json::Value = serde_json::from_slice(&report).unwrap();
     assert_eq!(report["per_image"].as_array().unwrap().len(), 4);
-    let rendered = |store: Store| async move {
-        store
-            .images()
-            .list(
-                f.env.id,
-                &squeezepose_store::images::ImageFilter {
-                    source: Some(Source::Rendered),
-                    ..Default::default()
-                },
-            )
-            .await
-            .unwrap()
-    };
-    let views = rendered(f.store.clone()).await;
+    let views = rendered(&f.store, f.env.id).await;
     assert_eq!(views.len(), 4);
     assert!(views.iter().all(|v| v.produced_by_job == Some(ids[0])));
 
@@ -243,7 +230,7 @@ async fn a_retrain_renders_trains_evaluates_and_promotes_and_a_rerun_publishes_n
             (ids[1], JobStatus::Succeeded)
         ]
     );
-    assert_eq!(rendered(f.store.clone()).await, views);
+    assert_eq!(rendered(&f.store, f.env.id).await, views);
     assert_eq!(f.store.models().list(f.env.id).await.unwrap().len(), 1);
     let train = f.store.jobs().require(ids[1]).await.unwrap();
     assert_eq!(train.result.unwrap()["model_version"], 1);
@@ -442,7 +429,7 @@ async fn a_job_that_keeps_killing_its_process_goes_dead_and_the_worker_lives_on(
     assert!(message.ends_with("(limits: 64 MiB of memory)"), "{message}");
     // Nothing was published, and this process (the worker) still runs jobs: with room to work
     // in, the same environment renders.
-    assert_eq!(rendered_count(&f).await, 0);
+    assert_eq!(rendered(&f.store, f.env.id).await.len(), 0);
     let ok = f
         .store
         .jobs()
@@ -465,14 +452,15 @@ async fn a_job_that_keeps_killing_its_process_goes_dead_and_the_worker_lives_on(
             status: JobStatus::Succeeded
         }
     );
-    assert_eq!(rendered_count(&f).await, 2);
+    assert_eq!(rendered(&f.store, f.env.id).await.len(), 2);
 }
 
-async fn rendered_count(f: &Fixture) -> usize {
-    f.store
+/// The environment's rendered images.
+async fn rendered(store: &Store, env: i64) -> Vec<squeezepose_store::images::Image> {
+    store
         .images()
         .list(
-            f.env.id,
+            env,
             &squeezepose_store::images::ImageFilter {
                 source: Some(Source::Rendered),
                 ..Default::default()
@@ -480,5 +468,4 @@ async fn rendered_count(f: &Fixture) -> usize {
         )
         .await
         .unwrap()
-        .len()
 }

@@ -1,6 +1,4 @@
-//! `squeezepose serve` as a child process, for the end-to-end tests of the service. (Each test
-//! binary that includes it uses a part of it.)
-#![allow(dead_code)]
+//! `squeezepose serve` as a child process, for the end-to-end tests of the service.
 
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};

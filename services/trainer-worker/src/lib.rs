@@ -253,7 +253,6 @@ impl TrainerWorker {
             Some(v) => Some(self.model_bytes(env_id, v).await?),
             None => None,
         };
-        recipe(&params).map_err(JobError::Permanent)?;
         let dir = tempfile::tempdir().map_err(retryable)?;
         let request = TrainRequest {
             params: params.clone(),
