@@ -69,7 +69,8 @@ fn main() -> std::process::ExitCode {
     ]
     .concat();
     squeezepose_sandbox::dispatch(&tasks);
-    let cli = Cli::parse();
+    // `serve --config FILE`: the file's `[serve]` keys under the environment and the flags.
+    let cli: Cli = squeezepose_config::parse("serve");
     init_tracing(&cli.log);
     let result = match cli.command {
         Command::Demo(args) => cli::demo::run(args),

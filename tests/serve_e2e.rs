@@ -19,36 +19,6 @@ use squeezepose_store::testsuite as store_harness;
 use common::server::{Server, http_get};
 use common::{grid_obj, ok, p, squeezepose};
 
-/// Every file under `dir` as a tar, paths relative to `dir`'s parent (so the archive has one
-/// top-level folder).
-fn tar_dir(dir: &Path) -> Vec<u8> {
-    let base = dir.parent().unwrap();
-    let mut files = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let path = e.unwrap().path();
-            if path.is_dir() {
-                stack.push(path);
-            } else {
-                let rel = path
-                    .strip_prefix(base)
-                    .unwrap()
-                    .to_str()
-                    .unwrap()
-                    .to_owned();
-                files.push((rel, std::fs::read(&path).unwrap()));
-            }
-        }
-    }
-    files.sort();
-    let refs: Vec<(&str, &[u8])> = files
-        .iter()
-        .map(|(n, b)| (n.as_str(), b.as_slice()))
-        .collect();
-    squeezepose_dataset::archive::tar_of(&refs)
-}
-
 #[test]
 fn serve_retrains_through_its_workers_and_localizes_like_predict_on_sqlite() {
     let tmp = tempfile::tempdir().unwrap();
@@ -67,75 +37,8 @@ fn serve_retrains_through_its_workers_and_localizes_like_predict_on_postgres() {
 }
 
 fn acceptance(root: &Path, database_url: &str) {
-    // A small generated environment: a textured mesh, a training and a test flight rendered from it.
-    let scene = squeezepose_demo::scene::generate(&root.join("scene"), 3, 0.25).unwrap();
-    let camera = "40,40,24,18,48,36";
-    for (name, count, seed) in [("train", "24", "1"), ("test", "6", "2")] {
-        ok(&[
-            "render",
-            "--scene",
-            p(&scene.obj),
-            "--camera",
-            camera,
-            "--sampler",
-            "volume",
-            "--count",
-            count,
-            "--seed",
-            seed,
-            "--quiet",
-            "--out",
-            p(&root.join(name)),
-        ]);
-    }
-    // Distinct image names in the two flights (the renderer names views render_NNNNNN).
-    let test_dir = root.join("test");
-    let model_txt = std::fs::read_to_string(test_dir.join("images.txt")).unwrap();
-    std::fs::write(
-        test_dir.join("images.txt"),
-        model_txt.replace("render_", "test_"),
-    )
-    .unwrap();
-    for dir in [test_dir.clone(), test_dir.join("images")] {
-        let Ok(entries) = std::fs::read_dir(&dir) else {
-            continue;
-        };
-        for e in entries {
-            let path = e.unwrap().path();
-            let name = path.file_name().unwrap().to_str().unwrap().to_owned();
-            if name.starts_with("render_") {
-                std::fs::rename(&path, dir.join(name.replace("render_", "test_"))).unwrap();
-            }
-        }
-    }
-    let scene_zip = {
-        let dir = scene.obj.parent().unwrap();
-        let files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .map(|p| {
-                (
-                    p.file_name().unwrap().to_str().unwrap().to_owned(),
-                    std::fs::read(&p).unwrap(),
-                )
-            })
-            .collect();
-        let refs: Vec<(&str, &[u8])> = files
-            .iter()
-            .map(|(n, b)| (n.as_str(), b.as_slice()))
-            .collect();
-        squeezepose_dataset::archive::zip_of(&refs)
-    };
-    let archives = root.join("archives");
-    std::fs::create_dir_all(&archives).unwrap();
-    for name in ["train", "test"] {
-        std::fs::write(
-            archives.join(format!("{name}.tar")),
-            tar_dir(&root.join(name)),
-        )
-        .unwrap();
-    }
-    std::fs::write(archives.join("scene.zip"), &scene_zip).unwrap();
+    let prepared = common::environment::prepare(root, 24, 6);
+    let archives = prepared.archives.clone();
 
     let storage = format!("file://{}/blobs", root.display());
     let server = Server::start(database_url, &storage);
@@ -220,26 +123,7 @@ fn acceptance(root: &Path, database_url: &str) {
     let args = client_args(&["models", "download", "atrium", "1", "--out", p(&onnx)]);
     let refs: Vec<&str> = args.iter().map(String::as_str).collect();
     ok(&refs);
-    let test_images: Vec<PathBuf> = {
-        let dir = if root.join("test").join("images").is_dir() {
-            root.join("test").join("images")
-        } else {
-            root.join("test")
-        };
-        let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .filter(|p| {
-                p.file_name()
-                    .unwrap()
-                    .to_str()
-                    .unwrap()
-                    .starts_with("test_")
-            })
-            .collect();
-        v.sort();
-        v
-    };
+    let test_images = &prepared.test_images;
     assert_eq!(test_images.len(), 6, "{test_images:?}");
     let mut predict_args = vec!["predict".to_owned(), "--model".into(), p(&onnx).into()];
     predict_args.extend(test_images.iter().map(|i| p(i).to_owned()));

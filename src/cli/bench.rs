@@ -63,7 +63,7 @@ pub(crate) struct AccuracyArgs {
 pub(crate) struct EngineArgs {
     /// Inference engine: tract (pure Rust), ort (onnxruntime shared library) or auto (ort when it
     /// loads, else tract).
-    #[arg(long, env = "SQUEEZEPOSE_ENGINE", default_value = "tract")]
+    #[arg(long, env = "SQUEEZEPOSE_ENGINE", default_value = "auto")]
     engine: String,
     /// Path of libonnxruntime.so for --engine ort|auto (the PyPI wheel has it in onnxruntime/capi/).
     #[arg(long, env = "ORT_DYLIB_PATH")]

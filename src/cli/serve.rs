@@ -94,6 +94,8 @@ pub(crate) struct ServeArgs {
     pub(crate) no_admin_key: bool,
     #[command(flatten)]
     pub(crate) config: Config,
+    #[command(flatten)]
+    pub(crate) file: squeezepose_config::ConfigFile,
 }
 
 // `new`, `Ready::store` and `Ready::blobs` are the hooks `demo` serves its model through.
@@ -107,6 +109,7 @@ impl ServeArgs {
             publish: Vec::new(),
             no_admin_key: false,
             config: Config::new(database_url, storage),
+            file: Default::default(),
         }
     }
 }
@@ -172,7 +175,7 @@ pub(crate) async fn serve(
         store: store.clone(),
         blobs: blobs.clone(),
     };
-    let app = App::with_store(args.config.clone(), store.clone(), blobs.clone());
+    let app = App::with_store(args.config.clone(), store.clone(), blobs.clone())?;
     let token = CancellationToken::new();
     let mut workers = Vec::new();
     if args.run_workers.render {

@@ -2,6 +2,7 @@
 //! includes it uses a part of it.)
 #![allow(dead_code)]
 
+pub(crate) mod environment;
 pub(crate) mod server;
 
 use std::path::Path;

@@ -8,7 +8,11 @@
 //! - [`OrtEngine`]: onnxruntime through the `ort` crate, loading `libonnxruntime.so` at run time
 //!   from [`EngineOptions::ort_library`] (the `ORT_DYLIB_PATH` of the CLI; the PyPI wheel
 //!   `onnxruntime` ships the library in `onnxruntime/capi/`), so building needs no download.
-//! - [`EngineKind::Auto`] takes onnxruntime when its library loads, tract otherwise.
+//! - [`EngineKind::Auto`] (the default of every command and service; the library's is tract) takes onnxruntime when its
+//!   library can be found and loads ([`find_ort_library`]: the configured path, a copy beside the
+//!   executable or in the image's `/usr/lib/squeezepose`, a system installation, or the Python
+//!   package `onnxruntime`), tract otherwise. [`choose_engine`] settles it once per process, so
+//!   that every model of a server runs on the engine it reports.
 
 use std::io::Cursor;
 use std::path::{Path, PathBuf};
@@ -82,12 +86,13 @@ pub trait Engine: Send + Sync {
 /// Which backend to load.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum EngineKind {
-    /// Pure-Rust tract.
+    /// Pure-Rust tract (the library default: deterministic, nothing to find; the commands and
+    /// services default to `Auto`).
     #[default]
     Tract,
     /// onnxruntime (shared library loaded at run time).
     Ort,
-    /// onnxruntime when its library loads, tract otherwise.
+    /// onnxruntime when its library can be found and loads, tract otherwise.
     Auto,
 }
 
@@ -127,6 +132,159 @@ impl Default for EngineOptions {
     }
 }
 
+/// The engine a process settled on ([`choose_engine`]).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ChosenEngine {
+    /// The options to load every model with: `kind` is [`EngineKind::Tract`] or
+    /// [`EngineKind::Ort`] (never `Auto`), and an onnxruntime engine names its library.
+    pub options: EngineOptions,
+    /// `tract` or `onnxruntime`, as [`Engine::name`] says.
+    pub name: &'static str,
+    /// Why: the library onnxruntime was loaded from, or why `auto` fell back to tract.
+    pub detail: String,
+}
+
+/// Settles which engine `options` mean in this process: `Auto` becomes onnxruntime when
+/// [`find_ort_library`] finds a library that loads, tract otherwise (with the reason); `Ort`
+/// fails when no library loads. Loading the library is process-wide and final.
+pub fn choose_engine(options: &EngineOptions) -> Result<ChosenEngine, EngineError> {
+    let tract = |detail: String| ChosenEngine {
+        options: EngineOptions {
+            kind: EngineKind::Tract,
+            ort_library: None,
+            ..options.clone()
+        },
+        name: "tract",
+        detail,
+    };
+    if options.kind == EngineKind::Tract {
+        return Ok(tract("requested".into()));
+    }
+    let loaded = find_ort_library(options.ort_library.as_deref())
+        .map_err(EngineError::OrtUnavailable)
+        .and_then(|library| init_ort(Some(&library)).map(|()| library));
+    match (loaded, options.kind) {
+        (Ok(library), _) => Ok(ChosenEngine {
+            detail: library.display().to_string(),
+            options: EngineOptions {
+                kind: EngineKind::Ort,
+                ort_library: Some(library),
+                ..options.clone()
+            },
+            name: "onnxruntime",
+        }),
+        (Err(EngineError::OrtUnavailable(why)), EngineKind::Auto) => {
+            Ok(tract(format!("onnxruntime unavailable: {why}")))
+        }
+        (Err(e), _) => Err(e),
+    }
+}
+
+/// Where `libonnxruntime.so` is: `configured` when given (the `--ort-library` flag or
+/// `ORT_DYLIB_PATH`), else the first found of: beside the executable (and in its `../lib`), the
+/// container image's `/usr/lib/squeezepose`, the system's library folders, and the Python package
+/// `onnxruntime` of the `python3` on `PATH`. The error says where it looked.
+pub fn find_ort_library(configured: Option<&Path>) -> Result<PathBuf, String> {
+    if let Some(path) = configured {
+        return Ok(path.to_owned());
+    }
+    // Looked for once per process (it may ask Python).
+    static FOUND: std::sync::OnceLock<Result<PathBuf, String>> = std::sync::OnceLock::new();
+    FOUND.get_or_init(search_ort_library).clone()
+}
+
+fn search_ort_library() -> Result<PathBuf, String> {
+    let mut dirs = Vec::new();
+    if let Some(exe_dir) = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(Path::to_owned))
+    {
+        dirs.push(exe_dir.join("../lib"));
+        dirs.push(exe_dir);
+    }
+    dirs.extend(
+        [
+            "/usr/lib/squeezepose",
+            "/usr/local/lib",
+            "/usr/lib",
+            "/usr/lib/x86_64-linux-gnu",
+            "/usr/lib/aarch64-linux-gnu",
+            "/opt/onnxruntime/lib",
+        ]
+        .map(PathBuf::from),
+    );
+    if let Some(found) = find_ort_in(&dirs) {
+        return Ok(found);
+    }
+    if let Some(capi) = python_onnxruntime_dir() {
+        if let Some(found) = find_ort_in(&[capi.join("capi")]) {
+            return Ok(found);
+        }
+    }
+    Err(format!(
+        "no libonnxruntime.so in {} or in a Python onnxruntime package (set ORT_DYLIB_PATH)",
+        dirs.iter()
+            .map(|d| d.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    ))
+}
+
+/// The first `libonnxruntime.so` (or versioned `libonnxruntime.so.1…`) file in `dirs`, in order.
+pub fn find_ort_in(dirs: &[PathBuf]) -> Option<PathBuf> {
+    dirs.iter().find_map(|dir| {
+        let plain = dir.join("libonnxruntime.so");
+        if plain.is_file() {
+            return Some(plain);
+        }
+        let mut versioned: Vec<PathBuf> = std::fs::read_dir(dir)
+            .ok()?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.is_file()
+                    && p.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| n.starts_with("libonnxruntime.so."))
+            })
+            .collect();
+        versioned.sort();
+        versioned.pop()
+    })
+}
+
+/// The folder of the `onnxruntime` Python package, asked of `python3` (at most 10 s).
+fn python_onnxruntime_dir() -> Option<PathBuf> {
+    use std::process::{Command, Stdio};
+    let mut child = Command::new("python3")
+        .args([
+            "-c",
+            "import os, onnxruntime; print(os.path.dirname(onnxruntime.__file__))",
+        ])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .ok()?;
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    loop {
+        match child.try_wait() {
+            Ok(Some(status)) if status.success() => break,
+            Ok(None) if std::time::Instant::now() < deadline => {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            _ => {
+                let _ = child.kill();
+                let _ = child.wait();
+                return None;
+            }
+        }
+    }
+    let mut out = String::new();
+    std::io::Read::read_to_string(&mut child.stdout.take()?, &mut out).ok()?;
+    let dir = PathBuf::from(out.trim());
+    dir.is_dir().then_some(dir)
+}
+
 /// Loads an engine for the ONNX file `bytes` (one of ours: see [`crate::onnx::read_model`]).
 pub fn load_engine(bytes: &[u8], options: &EngineOptions) -> Result<Arc<dyn Engine>, EngineError> {
     let model = read_model(bytes)?;
@@ -139,17 +297,22 @@ fn load_engine_for(
     size: (usize, usize),
     options: &EngineOptions,
 ) -> Result<Arc<dyn Engine>, EngineError> {
-    match options.kind {
-        EngineKind::Tract => Ok(Arc::new(TractEngine::load(bytes, size, options)?)),
-        EngineKind::Ort => Ok(Arc::new(OrtEngine::load(bytes, size, options)?)),
-        EngineKind::Auto => match OrtEngine::load(bytes, size, options) {
-            Ok(e) => Ok(Arc::new(e)),
-            Err(EngineError::OrtUnavailable(why)) => {
-                tracing::info!(reason = %why, "onnxruntime unavailable, using tract");
-                Ok(Arc::new(TractEngine::load(bytes, size, options)?))
+    let chosen;
+    let options = match options.kind {
+        EngineKind::Tract => options,
+        EngineKind::Ort | EngineKind::Auto => {
+            chosen = choose_engine(options)?;
+            if options.kind == EngineKind::Auto && chosen.name == "tract" {
+                tracing::info!(reason = %chosen.detail, "using tract");
             }
-            Err(e) => Err(e),
-        },
+            &chosen.options
+        }
+    };
+    match options.kind {
+        EngineKind::Ort => Ok(Arc::new(OrtEngine::load(bytes, size, options)?)),
+        EngineKind::Tract | EngineKind::Auto => {
+            Ok(Arc::new(TractEngine::load(bytes, size, options)?))
+        }
     }
 }
 

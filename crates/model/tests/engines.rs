@@ -230,3 +230,49 @@ fn auto_falls_back_to_tract_and_ort_without_a_library_is_a_clear_error() {
     // Not a model at all.
     assert!(load_engine(b"\x00\x01garbage", &tract(1, 1)).is_err());
 }
+
+#[test]
+fn the_ort_library_is_found_by_its_plain_or_newest_versioned_name_in_folder_order() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (empty, versioned, plain) = (
+        tmp.path().join("empty"),
+        tmp.path().join("versioned"),
+        tmp.path().join("plain"),
+    );
+    for d in [&empty, &versioned, &plain] {
+        std::fs::create_dir(d).unwrap();
+    }
+    for name in [
+        "libonnxruntime.so.1.20.0",
+        "libonnxruntime.so.1.32.0",
+        "libonnxruntime_providers_shared.so",
+    ] {
+        std::fs::write(versioned.join(name), b"").unwrap();
+    }
+    std::fs::write(plain.join("libonnxruntime.so"), b"").unwrap();
+    // A folder named like the library is not it.
+    std::fs::create_dir(empty.join("libonnxruntime.so")).unwrap();
+    let find = squeezepose_model::find_ort_in;
+    assert_eq!(
+        find(&[empty.clone(), versioned.clone(), plain.clone()]),
+        Some(versioned.join("libonnxruntime.so.1.32.0"))
+    );
+    assert_eq!(
+        find(&[plain.clone(), versioned.clone()]),
+        Some(plain.join("libonnxruntime.so"))
+    );
+    assert_eq!(find(&[empty, tmp.path().join("missing")]), None);
+}
+
+#[test]
+fn choosing_tract_looks_for_nothing_and_a_configured_library_is_taken_as_given() {
+    let chosen = squeezepose_model::choose_engine(&tract(1, 2)).unwrap();
+    assert_eq!((chosen.name, chosen.detail.as_str()), ("tract", "requested"));
+    assert_eq!(chosen.options.kind, EngineKind::Tract);
+    assert_eq!(chosen.options.workers, 2);
+    let given = std::path::Path::new("/somewhere/libonnxruntime.so");
+    assert_eq!(
+        squeezepose_model::find_ort_library(Some(given)).unwrap(),
+        given
+    );
+}

@@ -122,6 +122,40 @@ impl ApiKeys<'_> {
         Ok((plaintext, from_row(&row)?))
     }
 
+    /// Stores a key chosen outside (the bootstrap admin key of a deployment, from its secret)
+    /// unless one with its prefix exists: answers whether it was added, so that running it again
+    /// changes nothing. The key must read `sp_<12 hex>_<40 hex>`, as [`ApiKeys::create`] makes them.
+    pub async fn import(&self, plaintext: &str, role: Role, label: &str) -> Result<bool> {
+        let well_formed = plaintext.len() == 56
+            && plaintext.is_ascii()
+            && plaintext.starts_with("sp_")
+            && plaintext.as_bytes()[15] == b'_'
+            && plaintext[3..15]
+                .chars()
+                .chain(plaintext[16..].chars())
+                .all(|c| c.is_ascii_hexdigit() && !c.is_ascii_uppercase());
+        if !well_formed {
+            return Err(Error::InvalidArgument(
+                "an API key reads sp_ then 12 lowercase hex digits, _ and 40 more \
+                 (e.g. sp_$(openssl rand -hex 6)_$(openssl rand -hex 20))"
+                    .into(),
+            ));
+        }
+        let inserted = sqlx::query(
+            "INSERT INTO api_keys (prefix, hash, role, environment_id, label, created_at) \
+             VALUES ($1, $2, $3, NULL, $4, $5) ON CONFLICT (prefix) DO NOTHING",
+        )
+        .bind(&plaintext[..15])
+        .bind(digest(plaintext))
+        .bind(role.as_str())
+        .bind(label)
+        .bind(self.store.now_ms())
+        .execute(self.store.pool())
+        .await?
+        .rows_affected();
+        Ok(inserted == 1)
+    }
+
     /// The key's record when `plaintext` is a valid, unrevoked key; records its use.
     pub async fn verify(&self, plaintext: &str) -> Result<Option<ApiKey>> {
         // sp_ + 12 hex = 15 characters of prefix.

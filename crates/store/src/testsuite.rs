@@ -207,3 +207,114 @@ macro_rules! both_backends {
         )+
     };
 }
+
+/// A running `moto_server` (a local S3, PyPI `moto[server]`, installed by
+/// `crates/store/tests/setup_moto.sh`) on a free loopback port, killed on drop.
+pub struct Moto {
+    child: std::process::Child,
+    /// Its port on 127.0.0.1.
+    pub port: u16,
+}
+
+impl Drop for Moto {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Moto {
+    /// The server: `$SQUEEZEPOSE_MOTO_SERVER`, the setup script's venv, or `moto_server` on
+    /// `PATH`; `None` after a loud SKIP line when none starts, and a panic instead when
+    /// `SQUEEZEPOSE_REQUIRE_S3=1` (CI).
+    pub fn start_or_skip(test: &str) -> Option<Moto> {
+        match Self::start() {
+            Ok(m) => Some(m),
+            Err(why) if std::env::var("SQUEEZEPOSE_REQUIRE_S3").as_deref() == Ok("1") => {
+                panic!("SQUEEZEPOSE_REQUIRE_S3=1 but the S3 server could not start: {why}")
+            }
+            Err(why) => {
+                // Straight to the stderr stream, not eprintln!: the test harness would swallow that.
+                use std::io::Write;
+                let _ = writeln!(std::io::stderr(), "\n*** SKIP {test}: {why} ***\n");
+                None
+            }
+        }
+    }
+
+    fn binary() -> Option<String> {
+        use std::process::{Command, Stdio};
+        if let Ok(p) = std::env::var("SQUEEZEPOSE_MOTO_SERVER") {
+            return Some(p);
+        }
+        if let Ok(home) = std::env::var("HOME") {
+            let p = format!("{home}/.cache/squeezepose-moto-venv/bin/moto_server");
+            if std::path::Path::new(&p).is_file() {
+                return Some(p);
+            }
+        }
+        let on_path = Command::new("moto_server")
+            .arg("--help")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status();
+        on_path
+            .ok()
+            .filter(|s| s.success())
+            .map(|_| "moto_server".to_owned())
+    }
+
+    /// Starts the server and waits until it listens.
+    pub fn start() -> Result<Moto, String> {
+        use std::process::{Command, Stdio};
+        let bin =
+            Self::binary().ok_or("no moto_server found (run crates/store/tests/setup_moto.sh)")?;
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .map_err(|e| format!("no free port: {e}"))?
+            .port();
+        let child = Command::new(&bin)
+            .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .map_err(|e| format!("cannot run {bin}: {e}"))?;
+        let mut moto = Moto { child, port };
+        let t = std::time::Instant::now();
+        loop {
+            if std::net::TcpStream::connect(("127.0.0.1", port)).is_ok() {
+                return Ok(moto);
+            }
+            if let Ok(Some(status)) = moto.child.try_wait() {
+                return Err(format!("{bin} exited at start: {status}"));
+            }
+            if t.elapsed() > Duration::from_secs(30) {
+                return Err(format!("{bin} did not listen on port {port} within 30 s"));
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    /// Creates a bucket with a bare HTTP PUT (moto does not check signatures).
+    pub fn create_bucket(&self, bucket: &str) {
+        use std::io::{Read, Write};
+        let port = self.port;
+        let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+        write!(s, "PUT /{bucket} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n").unwrap();
+        let mut resp = String::new();
+        s.read_to_string(&mut resp).unwrap();
+        assert!(
+            resp.starts_with("HTTP/1.1 200") || resp.starts_with("HTTP/1.0 200"),
+            "create bucket: {resp}"
+        );
+    }
+
+    /// The storage URL of `bucket_and_prefix` on this server (credentials from the environment,
+    /// or appended by the caller as `&access_key_id=…&secret_access_key=…`).
+    pub fn url(&self, bucket_and_prefix: &str) -> String {
+        format!(
+            "s3://{bucket_and_prefix}?endpoint=http://127.0.0.1:{}&region=us-east-1&allow_http=true",
+            self.port
+        )
+    }
+}

@@ -287,6 +287,7 @@ impl Worker {
     ) -> Result<Outcome> {
         let Claimed { job, lease } = claimed;
         let job_id = job.id;
+        tracing::info!(job_id, kind = job.kind.as_str(), attempt = job.attempts, worker_id = %lease.worker_id, "job claimed");
         let ctx = JobContext {
             job: Arc::new(job),
             lease: lease.clone(),
@@ -396,10 +397,13 @@ impl Worker {
             }
         };
         match finished {
-            Ok(job) => Ok(Outcome::Completed {
-                job_id,
-                status: job.status,
-            }),
+            Ok(job) => {
+                tracing::info!(job_id, status = job.status.as_str(), worker_id = %lease.worker_id, "job finished");
+                Ok(Outcome::Completed {
+                    job_id,
+                    status: job.status,
+                })
+            }
             Err(Error::LeaseLost { .. }) => {
                 tracing::warn!(job_id, worker_id = %lease.worker_id, "lease lost before the result was recorded, dropping it");
                 Ok(Outcome::Completed {

@@ -2,16 +2,15 @@
 //! (`moto_server`, installed by `tests/setup_moto.sh`; the S3 test skips loudly when it cannot
 //! start one, or fails when `SQUEEZEPOSE_REQUIRE_S3=1`).
 
-use std::io::{Read, Write};
-use std::net::TcpStream;
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+
+use std::time::Duration;
 
 use bytes::Bytes;
 use futures::{StreamExt, TryStreamExt};
 use sha2::{Digest, Sha256};
 use squeezepose_store::Error;
 use squeezepose_store::blobs::{BlobStore, key_for_sha256};
+use squeezepose_store::testsuite::Moto;
 
 /// SHA-256 of "hello world", from `printf 'hello world' | sha256sum`.
 const HELLO_SHA256: &str = "b94d27b9934d3e08a52e52d7da7dabfac484efe37a5380ee9088f7ace2efcde9";
@@ -204,102 +203,15 @@ async fn storage_urls_are_checked() {
     ));
 }
 
-/// A running `moto_server`, killed on drop.
-struct Moto {
-    child: Child,
-    port: u16,
-}
-
-impl Drop for Moto {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn moto_binary() -> Option<String> {
-    if let Ok(p) = std::env::var("SQUEEZEPOSE_MOTO_SERVER") {
-        return Some(p);
-    }
-    if let Ok(home) = std::env::var("HOME") {
-        let p = format!("{home}/.cache/squeezepose-moto-venv/bin/moto_server");
-        if std::path::Path::new(&p).is_file() {
-            return Some(p);
-        }
-    }
-    let on_path = Command::new("moto_server")
-        .arg("--help")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status();
-    on_path
-        .ok()
-        .filter(|s| s.success())
-        .map(|_| "moto_server".to_owned())
-}
-
-fn start_moto() -> Result<Moto, String> {
-    let bin = moto_binary().ok_or("no moto_server found (run crates/store/tests/setup_moto.sh)")?;
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let child = Command::new(&bin)
-        .args(["-H", "127.0.0.1", "-p", &port.to_string()])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .map_err(|e| format!("cannot run {bin}: {e}"))?;
-    let mut moto = Moto { child, port };
-    let t = Instant::now();
-    loop {
-        if TcpStream::connect(("127.0.0.1", port)).is_ok() {
-            return Ok(moto);
-        }
-        if let Ok(Some(status)) = moto.child.try_wait() {
-            return Err(format!("{bin} exited at start: {status}"));
-        }
-        if t.elapsed() > Duration::from_secs(30) {
-            return Err(format!("{bin} did not listen on port {port} within 30 s"));
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
-/// Creates a bucket with a bare HTTP PUT (moto does not check signatures).
-fn create_bucket(port: u16, bucket: &str) {
-    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
-    write!(s, "PUT /{bucket} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n").unwrap();
-    let mut resp = String::new();
-    s.read_to_string(&mut resp).unwrap();
-    assert!(
-        resp.starts_with("HTTP/1.1 200") || resp.starts_with("HTTP/1.0 200"),
-        "create bucket: {resp}"
-    );
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn blob_suite_on_a_local_s3_server_s3() {
-    let moto = match start_moto() {
-        Ok(m) => m,
-        Err(why) if std::env::var("SQUEEZEPOSE_REQUIRE_S3").as_deref() == Ok("1") => {
-            panic!("SQUEEZEPOSE_REQUIRE_S3=1 but the S3 server could not start: {why}")
-        }
-        Err(why) => {
-            // Straight to the stderr stream, not eprintln!: the test harness would swallow that.
-            let _ = writeln!(
-                std::io::stderr(),
-                "\n*** SKIP blob_suite_on_a_local_s3_server_s3: {why} ***\n"
-            );
-            return;
-        }
+    let Some(moto) = Moto::start_or_skip("blob_suite_on_a_local_s3_server_s3") else {
+        return;
     };
-    create_bucket(moto.port, "squeezepose-test");
+    moto.create_bucket("squeezepose-test");
     let url = format!(
-        "s3://squeezepose-test/prefix?endpoint=http://127.0.0.1:{}&region=us-east-1&allow_http=true\
-         &access_key_id=test&secret_access_key=test",
-        moto.port
+        "{}&access_key_id=test&secret_access_key=test",
+        moto.url("squeezepose-test/prefix")
     );
     let blobs = BlobStore::open(&url).unwrap();
     blob_suite(&blobs).await;

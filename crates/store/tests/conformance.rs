@@ -28,6 +28,7 @@ both_backends! {
     images_scenes_and_models_round_trip => images_scenes_and_models_round_trip_sqlite, images_scenes_and_models_round_trip_postgres;
     an_activation_is_announced_by_the_store_once_it_commits => an_activation_is_announced_sqlite, an_activation_is_announced_postgres;
     api_keys_verify_only_their_own_unrevoked_secret => api_keys_verify_only_their_own_unrevoked_secret_sqlite, api_keys_verify_only_their_own_unrevoked_secret_postgres;
+    an_imported_key_verifies_once_and_importing_it_again_changes_nothing => an_imported_key_sqlite, an_imported_key_postgres;
     audit_log_appends_and_pages_newest_first => audit_log_appends_and_pages_newest_first_sqlite, audit_log_appends_and_pages_newest_first_postgres;
     an_import_is_all_or_nothing_and_sets_a_missing_camera => an_import_is_all_or_nothing_and_sets_a_missing_camera_sqlite, an_import_is_all_or_nothing_and_sets_a_missing_camera_postgres;
     the_same_idempotency_key_gives_the_same_job => the_same_idempotency_key_gives_the_same_job_sqlite, the_same_idempotency_key_gives_the_same_job_postgres;
@@ -549,6 +550,28 @@ async fn api_keys_verify_only_their_own_unrevoked_secret(db: &TestDb) {
         keys.revoke(999).await,
         Err(Error::NotFound { .. })
     ));
+}
+
+async fn an_imported_key_verifies_once_and_importing_it_again_changes_nothing(db: &TestDb) {
+    let store = db.store().await;
+    let keys = store.api_keys();
+    let plain = format!("sp_{}_{}", "ab12".repeat(3), "0f".repeat(20));
+    assert!(keys.import(&plain, Role::Admin, "bootstrap").await.unwrap());
+    assert!(!keys.import(&plain, Role::Admin, "bootstrap").await.unwrap());
+    let v = keys.verify(&plain).await.unwrap().expect("the imported key verifies");
+    assert_eq!((v.role, v.environment_id, v.label.as_str()), (Role::Admin, None, "bootstrap"));
+    assert_eq!(keys.list().await.unwrap().len(), 1);
+    for bad in [
+        "sp_short",
+        &plain.to_uppercase(),
+        &plain.replace("sp_", "xx_"),
+        &format!("{}é", &plain[..54]),
+    ] {
+        assert!(
+            matches!(keys.import(bad, Role::Admin, "").await, Err(Error::InvalidArgument(_))),
+            "{bad:?}"
+        );
+    }
 }
 
 async fn audit_log_appends_and_pages_newest_first(db: &TestDb) {

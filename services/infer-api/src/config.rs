@@ -101,12 +101,20 @@ pub struct Config {
     /// How often the registry looks for activations made by other replicas, milliseconds.
     #[arg(long = "model-poll-ms", env = "SQUEEZEPOSE_MODEL_POLL_MS", default_value = "2000", value_parser = parse_duration_ms)]
     pub model_poll_interval: Duration,
-    /// Inference engine: tract, ort or auto.
-    #[arg(long, env = "SQUEEZEPOSE_ENGINE", default_value = "tract", value_parser = parse_engine)]
+    /// Inference engine: auto (onnxruntime when its library is found and loads: ORT_DYLIB_PATH,
+    /// beside the executable, /usr/lib/squeezepose, the system's library folders, or Python's
+    /// onnxruntime package; else tract), ort or tract. The choice is logged at start and reported
+    /// by /readyz and /metrics.
+    #[arg(long, env = "SQUEEZEPOSE_ENGINE", default_value = "auto", value_parser = parse_engine)]
     pub engine: EngineKind,
-    /// Path of libonnxruntime.so for the ort engine.
+    /// Path of libonnxruntime.so for the ort and auto engines.
     #[arg(long, env = "ORT_DYLIB_PATH")]
     pub ort_library: Option<std::path::PathBuf>,
+    /// On SIGTERM, how long to go on serving while /readyz answers 503, so that load balancers
+    /// stop sending requests before the listener closes (then the requests in flight finish),
+    /// milliseconds. Kubernetes: a few seconds, within terminationGracePeriodSeconds.
+    #[arg(long = "shutdown-delay-ms", env = "SQUEEZEPOSE_SHUTDOWN_DELAY_MS", default_value = "0", value_parser = parse_duration_ms)]
+    pub shutdown_delay: Duration,
     /// Run the database migrations at start. Without it a replica waits (logging) until
     /// `squeezepose migrate` has run them, so that replicas never race to migrate (`serve`, the
     /// single-node command, always runs them).
@@ -131,9 +139,10 @@ impl Config {
             idle_timeout: Duration::from_secs(60),
             max_connections: 4096,
             model_poll_interval: Duration::from_secs(2),
-            engine: EngineKind::Tract,
+            engine: EngineKind::Auto,
             ort_library: None,
             migrate: false,
+            shutdown_delay: Duration::ZERO,
         }
     }
 

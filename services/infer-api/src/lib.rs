@@ -34,6 +34,7 @@ pub mod jobs;
 pub mod localize;
 pub mod manage;
 pub mod metrics;
+pub mod migrate;
 pub mod models;
 pub mod multipart;
 pub mod openapi;
@@ -122,21 +123,28 @@ impl App {
         .with_context(|| format!("connecting to {}", config.database_url))?;
         let blobs = BlobStore::open(&config.storage)
             .with_context(|| format!("opening blob store {}", config.storage))?;
-        Ok(Self::with_store(config, store, blobs))
+        Self::with_store(config, store, blobs)
     }
 
     /// A service over an existing store and blob store (to share them with workers in one
     /// process, as `squeezepose serve` does).
-    pub fn with_store(config: Config, store: Store, blobs: BlobStore) -> Self {
+    /// Settles the inference engine first (`--engine auto` looks for onnxruntime's library), and
+    /// fails when an explicit `ort` cannot load it.
+    pub fn with_store(config: Config, store: Store, blobs: BlobStore) -> anyhow::Result<Self> {
         let metrics = Arc::new(metrics::Metrics::new());
+        let engine = squeezepose_model::choose_engine(&config.engine_options())
+            .context("choosing the inference engine")?;
+        tracing::info!(engine = engine.name, detail = %engine.detail, "inference engine");
+        metrics.set_engine(engine.name);
         let registry = Arc::new(registry::ModelRegistry::new(
             store.clone(),
             blobs.clone(),
-            config.engine_options(),
+            engine.options,
             metrics.clone(),
         ));
         let service = Arc::new(InferService::new(
             store.clone(),
+            engine.name,
             registry,
             metrics.clone(),
             service::Limits {
@@ -152,13 +160,13 @@ impl App {
             service.registry().clone(),
             service.authenticator().clone(),
         ));
-        Self {
+        Ok(Self {
             config,
             store,
             metrics,
             service,
             manager,
-        }
+        })
     }
 
     /// The store the service uses.
@@ -196,8 +204,16 @@ impl App {
     ) -> anyhow::Result<()> {
         let token = CancellationToken::new();
         let trigger = token.clone();
+        let (draining, delay) = (self.service.clone(), self.config.shutdown_delay);
         tokio::spawn(async move {
             shutdown.await;
+            // Not ready at once, still serving for `delay` while load balancers take this
+            // replica out; then no new connections, and the requests in flight finish.
+            draining.mark_draining();
+            if !delay.is_zero() {
+                tracing::info!(delay_ms = delay.as_millis() as u64, "shutting down: not ready, still serving");
+                tokio::time::sleep(delay).await;
+            }
             trigger.cancel();
         });
 

@@ -38,6 +38,12 @@ struct JobLabels {
     status: String,
 }
 
+/// Labels of the inference engine in use.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct EngineLabels {
+    engine: String,
+}
+
 /// Labels of a shed or rejected localization.
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct ReasonLabels {
@@ -68,6 +74,7 @@ pub struct Metrics {
     shed: Family<ReasonLabels, Counter>,
     jobs: Family<JobLabels, Gauge>,
     job_duration: Family<JobLabels, Histogram, fn() -> Histogram>,
+    engine: Family<EngineLabels, Gauge>,
     /// The last job read into `job_duration`: `(finished_at, id)`. Starts at this instance's
     /// creation, so each replica counts the jobs that ended while it ran (a restart resets the
     /// histogram, as for every Prometheus counter). The async lock also keeps two concurrent
@@ -153,6 +160,12 @@ impl Metrics {
              the store when scraped",
             job_duration.clone(),
         );
+        let engine = Family::<EngineLabels, Gauge>::default();
+        registry.register(
+            "engine",
+            "The inference engine this replica runs its models on (tract or onnxruntime): 1",
+            engine.clone(),
+        );
         let now_ms = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_millis() as i64);
@@ -168,8 +181,18 @@ impl Metrics {
             shed,
             jobs,
             job_duration,
+            engine,
             job_watermark: tokio::sync::Mutex::new((now_ms, 0)),
         }
+    }
+
+    /// Records the inference engine in use (`tract` or `onnxruntime`).
+    pub fn set_engine(&self, name: &str) {
+        self.engine
+            .get_or_create(&EngineLabels {
+                engine: name.to_owned(),
+            })
+            .set(1);
     }
 
     /// Counts one HTTP request.
@@ -293,7 +316,12 @@ mod tests {
         m.observe_http("/healthz", "GET", 200, Duration::from_millis(3));
         m.observe_http("/healthz", "GET", 200, Duration::from_millis(3));
         m.set_models_loaded(2);
+        m.set_engine("onnxruntime");
         let text = m.encode();
+        assert!(
+            text.contains(r#"squeezepose_engine{engine="onnxruntime"} 1"#),
+            "{text}"
+        );
         assert!(
             text.contains(
                 r#"squeezepose_http_requests_total{route="/healthz",method="GET",status="200"} 2"#

@@ -85,3 +85,37 @@ pub(crate) async fn openapi_json(State(state): State<AppState>) -> Response {
 pub(crate) async fn docs() -> Html<&'static str> {
     Html(include_str!("docs.html"))
 }
+
+/// GETs a plain-http `url` and answers the response's status code, within `timeout` (the
+/// `healthcheck` command of the container image, which has no curl).
+pub async fn probe(url: &str, timeout: std::time::Duration) -> anyhow::Result<u16> {
+    use anyhow::Context;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let rest = url
+        .strip_prefix("http://")
+        .with_context(|| format!("{url:?} is not an http:// URL"))?;
+    let (host, path) = rest.split_at(rest.find('/').unwrap_or(rest.len()));
+    let path = if path.is_empty() { "/" } else { path };
+    let exchange = async {
+        let mut stream = tokio::net::TcpStream::connect(host)
+            .await
+            .with_context(|| format!("connecting to {host}"))?;
+        let request = format!("GET {path} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n");
+        stream.write_all(request.as_bytes()).await?;
+        let mut head = vec![0u8; 64];
+        let mut len = 0;
+        while len < 12 {
+            let n = stream.read(&mut head[len..]).await?;
+            anyhow::ensure!(n > 0, "{host} closed the connection without an answer");
+            len += n;
+        }
+        // "HTTP/1.1 200 …"
+        std::str::from_utf8(&head[9..12])
+            .ok()
+            .and_then(|code| code.parse::<u16>().ok())
+            .with_context(|| format!("{host} did not answer HTTP"))
+    };
+    tokio::time::timeout(timeout, exchange)
+        .await
+        .with_context(|| format!("{url} did not answer within {timeout:?}"))?
+}

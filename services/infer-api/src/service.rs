@@ -128,6 +128,11 @@ pub struct Readiness {
     pub models_loaded: bool,
     /// Models currently loaded.
     pub models: usize,
+    /// The inference engine the models run on: `tract` or `onnxruntime`.
+    pub engine: String,
+    /// The replica is shutting down: it still answers the requests it gets while the load
+    /// balancer takes it out, then drains and stops.
+    pub draining: bool,
 }
 
 /// What the HTTP and gRPC adapters call: authentication and localization. Both APIs are thin
@@ -204,12 +209,16 @@ pub struct InferService {
     /// Blocking workers (decode, preprocess, inference).
     workers: Arc<Semaphore>,
     initial_load_done: AtomicBool,
+    draining: AtomicBool,
+    engine: &'static str,
 }
 
 impl InferService {
-    /// A service with `workers` blocking workers admitting `max_in_flight` localizations at once.
+    /// A service with `workers` blocking workers admitting `max_in_flight` localizations at once;
+    /// `engine` names the engine its registry loads models on.
     pub fn new(
         store: Store,
+        engine: &'static str,
         registry: Arc<ModelRegistry>,
         metrics: Arc<Metrics>,
         limits: Limits,
@@ -225,7 +234,14 @@ impl InferService {
             in_flight: Arc::new(Semaphore::new(max_in_flight.max(1))),
             workers: Arc::new(Semaphore::new(workers.max(1))),
             initial_load_done: AtomicBool::new(false),
+            draining: AtomicBool::new(false),
+            engine,
         }
+    }
+
+    /// From now on readiness answers not ready (a SIGTERM: see [`crate::App::serve`]).
+    pub fn mark_draining(&self) {
+        self.draining.store(true, Ordering::Release);
     }
 
     /// The key verifier (shared with the operator endpoints, which invalidate its cache).
@@ -433,11 +449,14 @@ impl PoseService for InferService {
         Box::pin(async move {
             let database = self.store.ping().await.is_ok();
             let models_loaded = self.initial_load_done.load(Ordering::Acquire);
+            let draining = self.draining.load(Ordering::Acquire);
             Readiness {
-                ready: database && models_loaded,
+                ready: database && models_loaded && !draining,
                 database,
                 models_loaded,
                 models: self.registry.models_loaded(),
+                engine: self.engine.to_owned(),
+                draining,
             }
         })
     }

@@ -19,6 +19,8 @@ struct Cli {
     /// them, so that replicas never race to migrate).
     #[arg(long, env = "SQUEEZEPOSE_MIGRATE")]
     migrate: bool,
+    #[command(flatten)]
+    file: squeezepose_config::ConfigFile,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -33,7 +35,7 @@ async fn serve() -> anyhow::Result<()> {
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .init();
-    let cli = Cli::parse();
+    let cli: Cli = squeezepose_config::parse("render-worker");
     let migrations = if cli.migrate {
         squeezepose_store::Migrations::Run
     } else {

@@ -112,6 +112,7 @@ pub struct TrainerWorker {
     store: Store,
     blobs: BlobStore,
     sandbox: Sandbox,
+    gpu: Option<usize>,
 }
 
 fn retryable(e: impl std::fmt::Display) -> JobError {
@@ -131,7 +132,15 @@ impl TrainerWorker {
             store,
             blobs,
             sandbox,
+            gpu: None,
         }
+    }
+
+    /// Trains on CUDA device `gpu` (a build with the `cuda` feature) instead of the CPU, whatever
+    /// the job's recipe says.
+    pub fn with_gpu(mut self, gpu: Option<usize>) -> Self {
+        self.gpu = gpu;
+        self
     }
 
     /// Handles one claimed job of [`KINDS`].
@@ -262,6 +271,7 @@ impl TrainerWorker {
             val: write_images(dir.path(), "val", val_images)?,
             test: write_images(dir.path(), "test", test_images)?,
             init: init.is_some(),
+            gpu: self.gpu,
         };
         if let Some(bytes) = &init {
             std::fs::write(dir.path().join(INIT_FILE), bytes).map_err(retryable)?;
@@ -548,7 +558,13 @@ pub async fn run(
     config: WorkerConfig,
     shutdown: CancellationToken,
 ) {
-    let state = Arc::new(TrainerWorker::new(store.clone(), blobs));
+    run_worker(TrainerWorker::new(store, blobs), config, shutdown).await;
+}
+
+/// Runs `state` (e.g. [`TrainerWorker::with_gpu`]) as a worker until `shutdown` is cancelled.
+pub async fn run_worker(state: TrainerWorker, config: WorkerConfig, shutdown: CancellationToken) {
+    let store = state.store.clone();
+    let state = Arc::new(state);
     let handler = move |ctx: JobContext| {
         let state = state.clone();
         async move { state.handle(ctx).await }
@@ -593,6 +609,9 @@ struct TrainRequest {
     test: Vec<ImageFile>,
     /// Whether [`INIT_FILE`] holds the model to start from.
     init: bool,
+    /// The CUDA device to train on ([`TrainerWorker::with_gpu`]).
+    #[serde(default)]
+    gpu: Option<usize>,
 }
 
 /// What a train task answers besides [`MODEL_FILE`] and the files in [`REPORTS_DIR`].
@@ -696,6 +715,7 @@ fn train_task(dir: &Path, reporter: &Reporter) -> Result<(), TaskError> {
         progress: false,
         environment: request.environment.clone(),
         version: format!("job-{}", request.job_id),
+        gpu: request.gpu.or(recipe.train.gpu),
         ..recipe.train.clone()
     };
     let epochs = config.planned_epochs(data.train.len()).max(1) as f64;

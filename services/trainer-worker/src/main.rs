@@ -19,6 +19,12 @@ struct Cli {
     /// them, so that replicas never race to migrate).
     #[arg(long, env = "SQUEEZEPOSE_MIGRATE")]
     migrate: bool,
+    /// Train on this CUDA device (an image built with `--features cuda`; the `-cuda` image)
+    /// instead of the CPU.
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_GPU")]
+    gpu: Option<usize>,
+    #[command(flatten)]
+    file: squeezepose_config::ConfigFile,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -33,7 +39,7 @@ async fn serve() -> anyhow::Result<()> {
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .init();
-    let cli = Cli::parse();
+    let cli: Cli = squeezepose_config::parse("trainer-worker");
     let migrations = if cli.migrate {
         squeezepose_store::Migrations::Run
     } else {
@@ -41,9 +47,8 @@ async fn serve() -> anyhow::Result<()> {
     };
     let (store, blobs) = worker::connect_with(&cli.database_url, &cli.storage, migrations).await?;
     let shutdown = worker::shutdown_token();
-    squeezepose_trainer_worker::run(
-        store,
-        blobs,
+    squeezepose_trainer_worker::run_worker(
+        squeezepose_trainer_worker::TrainerWorker::new(store, blobs).with_gpu(cli.gpu),
         WorkerConfig::new(WorkerConfig::unique_id("trainer")),
         shutdown,
     )
