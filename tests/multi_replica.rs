@@ -19,6 +19,7 @@
 //! its folder and printed for the failing step; `SQUEEZEPOSE_TEST_SHOW_LOGS=1` streams them.
 
 mod common;
+#[path = "multi_replica/topology.rs"]
 mod topology;
 
 use std::collections::{HashMap, HashSet};
@@ -57,7 +58,10 @@ impl Client {
         let resp = r.send().await.unwrap_or_else(|e| panic!("{url}: {e}"));
         let status = resp.status().as_u16();
         let text = resp.text().await.unwrap();
-        (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+        (
+            status,
+            serde_json::from_str(&text).unwrap_or(Value::String(text)),
+        )
     }
 
     async fn get(&self, url: &str) -> Value {
@@ -144,7 +148,12 @@ struct Load {
 }
 
 impl Load {
-    fn start(client: Arc<Client>, targets: Arc<std::sync::Mutex<Vec<String>>>, env: &str, image: Vec<u8>) -> Load {
+    fn start(
+        client: Arc<Client>,
+        targets: Arc<std::sync::Mutex<Vec<String>>>,
+        env: &str,
+        image: Vec<u8>,
+    ) -> Load {
         let stop = Arc::new(AtomicBool::new(false));
         let sent = Arc::new(AtomicUsize::new(0));
         let failures = Arc::new(std::sync::Mutex::new(Vec::new()));
@@ -205,16 +214,29 @@ impl Load {
 }
 
 /// Waits until `base` serves `version` of `env`: the time it took from `since`.
-async fn served_within(client: &Client, base: &str, env: &str, image: &[u8], version: i64, since: Instant, logs: &[&Replica]) -> Duration {
-    until(Duration::from_secs(10), &format!("{base} serving version {version}"), logs, || async {
-        match client.localize(base, env, image).await {
-            Ok(v) if v == version => Some(since.elapsed()),
-            _ => {
-                tokio::time::sleep(Duration::from_millis(10)).await;
-                None
+async fn served_within(
+    client: &Client,
+    base: &str,
+    env: &str,
+    image: &[u8],
+    version: i64,
+    since: Instant,
+    logs: &[&Replica],
+) -> Duration {
+    until(
+        Duration::from_secs(10),
+        &format!("{base} serving version {version}"),
+        logs,
+        || async {
+            match client.localize(base, env, image).await {
+                Ok(v) if v == version => Some(since.elapsed()),
+                _ => {
+                    tokio::time::sleep(Duration::from_millis(10)).await;
+                    None
+                }
             }
-        }
-    })
+        },
+    )
     .await
 }
 
@@ -247,7 +269,10 @@ async fn the_manifests_topology_retrains_swaps_models_and_survives_killed_and_st
     }
     let cluster = Cluster {
         manifests: Manifests::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/k8s/base")),
-        bin_dir: Path::new(env!("CARGO_BIN_EXE_squeezepose")).parent().unwrap().to_owned(),
+        bin_dir: Path::new(env!("CARGO_BIN_EXE_squeezepose"))
+            .parent()
+            .unwrap()
+            .to_owned(),
         root: root.join("replicas"),
         secrets,
         config_overrides: [(
@@ -270,7 +295,10 @@ async fn the_manifests_topology_retrains_swaps_models_and_survives_killed_and_st
             .and_then(|e| e["value"].as_str())
             .map(str::to_owned)
     };
-    let delay_ms: u64 = env_value("SQUEEZEPOSE_SHUTDOWN_DELAY_MS").expect("a shutdown delay").parse().unwrap();
+    let delay_ms: u64 = env_value("SQUEEZEPOSE_SHUTDOWN_DELAY_MS")
+        .expect("a shutdown delay")
+        .parse()
+        .unwrap();
     let grace = api_pod["terminationGracePeriodSeconds"].as_u64().unwrap();
     assert!(
         grace * 1000 > 30_000 + delay_ms,
@@ -285,26 +313,72 @@ async fn the_manifests_topology_retrains_swaps_models_and_survives_killed_and_st
     let a = cluster.launch(API.0, API.1, "api-a");
     let b = cluster.launch(API.0, API.1, "api-b");
     let http = reqwest::Client::new();
-    until(Duration::from_secs(30), "replicas waiting for the migrations", &[&a, &b], || async {
-        (a.logged("waiting for the database migrations") && b.logged("waiting for the database migrations")).then_some(())
-    })
+    until(
+        Duration::from_secs(30),
+        "replicas waiting for the migrations",
+        &[&a, &b],
+        || async {
+            (a.logged("waiting for the database migrations")
+                && b.logged("waiting for the database migrations"))
+            .then_some(())
+        },
+    )
     .await;
-    assert!(!ready(&http, &a).await && !ready(&http, &b).await, "ready before the migrations ran");
+    assert!(
+        !ready(&http, &a).await && !ready(&http, &b).await,
+        "ready before the migrations ran"
+    );
     let mut job = cluster.launch(MIGRATE.0, MIGRATE.1, "migrate");
-    let status = job.wait_exit(Duration::from_secs(60)).expect("the migration Job ends");
+    let status = job
+        .wait_exit(Duration::from_secs(60))
+        .expect("the migration Job ends");
     assert!(status.success(), "migrate failed\n{}", job.tail(30));
-    let report: Value = serde_json::from_str(job.lines().iter().rev().find(|l| l.starts_with('{')).expect("a JSON report")).unwrap();
+    let report: Value = serde_json::from_str(
+        job.lines()
+            .iter()
+            .rev()
+            .find(|l| l.starts_with('{'))
+            .expect("a JSON report"),
+    )
+    .unwrap();
     assert_eq!(report["applied"], json!([1, 2, 3]), "{report}");
     assert_eq!(report["bootstrap_admin_key"]["added"], true, "{report}");
     for r in [&a, &b] {
-        until(Duration::from_secs(60), &format!("{} ready", r.name), &[r], || async { ready(&http, r).await.then_some(()) }).await;
+        until(
+            Duration::from_secs(60),
+            &format!("{} ready", r.name),
+            &[r],
+            || async { ready(&http, r).await.then_some(()) },
+        )
+        .await;
     }
-    let readiness: Value = http.get(a.readiness.clone().unwrap()).send().await.unwrap().json().await.unwrap();
-    let expected_engine = if std::env::var_os("ORT_DYLIB_PATH").is_some() { "onnxruntime" } else { "tract" };
+    let readiness: Value = http
+        .get(a.readiness.clone().unwrap())
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let expected_engine = if std::env::var_os("ORT_DYLIB_PATH").is_some() {
+        "onnxruntime"
+    } else {
+        "tract"
+    };
     assert_eq!(readiness["engine"], expected_engine, "{readiness}");
-    assert!(http.get(a.liveness.clone().unwrap()).send().await.unwrap().status().is_success());
+    assert!(
+        http.get(a.liveness.clone().unwrap())
+            .send()
+            .await
+            .unwrap()
+            .status()
+            .is_success()
+    );
 
-    let client = Arc::new(Client { http: http.clone(), key: admin_key.clone() });
+    let client = Arc::new(Client {
+        http: http.clone(),
+        key: admin_key.clone(),
+    });
     let (a_url, b_url) = (base(&a), base(&b));
     let cli = |args: &[&str]| -> Value {
         let mut v: Vec<&str> = args.to_vec();
@@ -314,24 +388,59 @@ async fn the_manifests_topology_retrains_swaps_models_and_survives_killed_and_st
     let archives = &prepared.archives;
     for env in ["e1", "e2"] {
         cli(&["env", "create", env]);
-        let train = cli(&["env", "import", env, p(&archives.join("train.tar")), "--format", "colmap", "--split", "train"]);
+        let train = cli(&[
+            "env",
+            "import",
+            env,
+            p(&archives.join("train.tar")),
+            "--format",
+            "colmap",
+            "--split",
+            "train",
+        ]);
         assert_eq!(train["imported"], 16, "{train}");
-        cli(&["env", "import", env, p(&archives.join("test.tar")), "--split", "test"]);
+        cli(&[
+            "env",
+            "import",
+            env,
+            p(&archives.join("test.tar")),
+            "--split",
+            "test",
+        ]);
         cli(&["env", "scene", env, p(&archives.join("scene.zip"))]);
     }
 
     // Workers, then two retrains through replica A.
-    let renders = [cluster.launch(RENDER.0, RENDER.1, "render-1"), cluster.launch(RENDER.0, RENDER.1, "render-2")];
-    let mut trainers = vec![cluster.launch(TRAINER.0, TRAINER.1, "trainer-1"), cluster.launch(TRAINER.0, TRAINER.1, "trainer-2")];
+    let renders = [
+        cluster.launch(RENDER.0, RENDER.1, "render-1"),
+        cluster.launch(RENDER.0, RENDER.1, "render-2"),
+    ];
+    let mut trainers = vec![
+        cluster.launch(TRAINER.0, TRAINER.1, "trainer-1"),
+        cluster.launch(TRAINER.0, TRAINER.1, "trainer-2"),
+    ];
     let workers: Vec<&Replica> = renders.iter().chain(trainers.iter()).collect();
-    until(Duration::from_secs(60), "workers started", &workers, || async {
-        workers.iter().all(|w| w.logged("worker started")).then_some(())
-    })
+    until(
+        Duration::from_secs(60),
+        "workers started",
+        &workers,
+        || async {
+            workers
+                .iter()
+                .all(|w| w.logged("worker started"))
+                .then_some(())
+        },
+    )
     .await;
     let params: Value = serde_json::from_str(RETRAIN).unwrap();
     let mut retrains = Vec::new();
     for env in ["e1", "e2"] {
-        let job = client.post(&format!("{a_url}/v1/environments/{env}/jobs"), json!({"kind": "retrain", "params": params})).await;
+        let job = client
+            .post(
+                &format!("{a_url}/v1/environments/{env}/jobs"),
+                json!({"kind": "retrain", "params": params}),
+            )
+            .await;
         retrains.push(job["id"].as_i64().unwrap());
     }
     // While e1 retrains, B answers 409 (no model yet); the promotion reaches B within 2 s.
@@ -344,7 +453,14 @@ async fn the_manifests_topology_retrains_swaps_models_and_survives_killed_and_st
             match job["status"].as_str().unwrap() {
                 "succeeded" => {}
                 "queued" | "running" => done = false,
-                other => panic!("retrain {id} ended {other}: {job}\n{}", workers.iter().map(|w| w.tail(30)).collect::<Vec<_>>().join("\n")),
+                other => panic!(
+                    "retrain {id} ended {other}: {job}\n{}",
+                    workers
+                        .iter()
+                        .map(|w| w.tail(30))
+                        .collect::<Vec<_>>()
+                        .join("\n")
+                ),
             }
         }
         if promoted_on_b.is_none() && client.localize(&b_url, "e1", &image).await == Ok(1) {
@@ -353,7 +469,10 @@ async fn the_manifests_topology_retrains_swaps_models_and_survives_killed_and_st
         if done {
             break;
         }
-        assert!(started.elapsed() < Duration::from_secs(600), "the retrains took over 10 minutes");
+        assert!(
+            started.elapsed() < Duration::from_secs(600),
+            "the retrains took over 10 minutes"
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     if promoted_on_b.is_none() {
@@ -362,11 +481,23 @@ async fn the_manifests_topology_retrains_swaps_models_and_survives_killed_and_st
         promoted_on_b = Some(std::time::SystemTime::now());
     }
     eprintln!("two retrains took {:.1} s", started.elapsed().as_secs_f64());
-    let models = client.get(&format!("{a_url}/v1/environments/e1/models")).await;
-    let v1 = models.as_array().unwrap().iter().find(|m| m["version"] == 1).expect("version 1").clone();
+    let models = client
+        .get(&format!("{a_url}/v1/environments/e1/models"))
+        .await;
+    let v1 = models
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["version"] == 1)
+        .expect("version 1")
+        .clone();
     assert_eq!(v1["status"], "active", "{v1}");
     let activated_at = v1["activated_at"].as_i64().unwrap();
-    let seen_at = promoted_on_b.unwrap().duration_since(std::time::UNIX_EPOCH).unwrap().as_millis() as i64;
+    let seen_at = promoted_on_b
+        .unwrap()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as i64;
     assert!(
         seen_at - activated_at <= 2000,
         "B served the promoted model {} ms after its activation",
@@ -379,10 +510,17 @@ async fn the_manifests_topology_retrains_swaps_models_and_survives_killed_and_st
     let jobs = jobs.as_array().unwrap();
     assert_eq!(jobs.len(), 8, "{jobs:?}");
     for j in jobs {
-        assert_eq!((j["status"].as_str(), j["attempts"].as_i64()), (Some("succeeded"), Some(1)), "{j}");
+        assert_eq!(
+            (j["status"].as_str(), j["attempts"].as_i64()),
+            (Some("succeeded"), Some(1)),
+            "{j}"
+        );
     }
     let mut claims: Vec<i64> = workers.iter().flat_map(|w| w.claimed_jobs()).collect();
-    let per_worker: Vec<(String, Vec<i64>)> = workers.iter().map(|w| (w.name.clone(), w.claimed_jobs())).collect();
+    let per_worker: Vec<(String, Vec<i64>)> = workers
+        .iter()
+        .map(|w| (w.name.clone(), w.claimed_jobs()))
+        .collect();
     claims.sort();
     let all: Vec<i64> = {
         let mut v: Vec<i64> = jobs.iter().map(|j| j["id"].as_i64().unwrap()).collect();
@@ -391,62 +529,117 @@ async fn the_manifests_topology_retrains_swaps_models_and_survives_killed_and_st
     };
     assert_eq!(claims, all, "each job claimed exactly once: {per_worker:?}");
     for (name, claimed) in &per_worker {
-        assert!(!claimed.is_empty(), "{name} ran none of the jobs: {per_worker:?}");
+        assert!(
+            !claimed.is_empty(),
+            "{name} ran none of the jobs: {per_worker:?}"
+        );
     }
     eprintln!("jobs per worker: {per_worker:?}");
 
     // Activations through A reach B within 2 s, both ways, while both replicas serve.
     let candidate = client
-        .post(&format!("{a_url}/v1/environments/e1/jobs"), json!({"kind": "train", "params": params["train"]}))
+        .post(
+            &format!("{a_url}/v1/environments/e1/jobs"),
+            json!({"kind": "train", "params": params["train"]}),
+        )
         .await;
     let candidate_id = candidate["id"].as_i64().unwrap();
-    until(Duration::from_secs(300), "the candidate's training", &workers, || async {
-        let job = client.get(&format!("{a_url}/v1/jobs/{candidate_id}")).await;
-        match job["status"].as_str().unwrap() {
-            "succeeded" => Some(()),
-            "queued" | "running" => None,
-            other => panic!("train {candidate_id} ended {other}: {job}"),
-        }
-    })
+    until(
+        Duration::from_secs(300),
+        "the candidate's training",
+        &workers,
+        || async {
+            let job = client.get(&format!("{a_url}/v1/jobs/{candidate_id}")).await;
+            match job["status"].as_str().unwrap() {
+                "succeeded" => Some(()),
+                "queued" | "running" => None,
+                other => panic!("train {candidate_id} ended {other}: {job}"),
+            }
+        },
+    )
     .await;
     let targets = Arc::new(std::sync::Mutex::new(vec![a_url.clone(), b_url.clone()]));
     let load = Load::start(client.clone(), targets.clone(), "e1", image.clone());
     for version in [2, 1, 2] {
-        client.post(&format!("{a_url}/v1/environments/e1/models/{version}/activate"), json!({})).await;
+        client
+            .post(
+                &format!("{a_url}/v1/environments/e1/models/{version}/activate"),
+                json!({}),
+            )
+            .await;
         let at = Instant::now();
         let took = served_within(&client, &b_url, "e1", &image, version, at, &[&a, &b]).await;
-        eprintln!("version {version}: served by B {} ms after its activation on A", took.as_millis());
-        assert!(took <= Duration::from_secs(2), "B took {took:?} to serve version {version}");
+        eprintln!(
+            "version {version}: served by B {} ms after its activation on A",
+            took.as_millis()
+        );
+        assert!(
+            took <= Duration::from_secs(2),
+            "B took {took:?} to serve version {version}"
+        );
     }
     let (sent, failures) = load.finish().await;
     assert!(sent > 20, "the load sent {sent} requests");
-    assert!(failures.is_empty(), "{} of {sent} requests failed while models swapped: {failures:?}", failures.len());
+    assert!(
+        failures.is_empty(),
+        "{} of {sent} requests failed while models swapped: {failures:?}",
+        failures.len()
+    );
 
     // A trainer killed in the middle of a job: the other finishes it once the lease expires.
-    let long = json!({"mode": "full", "epochs": 40, "input": "48x36", "batch_size": 8, "patience": 0});
-    let job = client.post(&format!("{a_url}/v1/environments/e2/jobs"), json!({"kind": "train", "params": long})).await;
+    let long =
+        json!({"mode": "full", "epochs": 40, "input": "48x36", "batch_size": 8, "patience": 0});
+    let job = client
+        .post(
+            &format!("{a_url}/v1/environments/e2/jobs"),
+            json!({"kind": "train", "params": long}),
+        )
+        .await;
     let id = job["id"].as_i64().unwrap();
-    let holder = until(Duration::from_secs(60), "a trainer claiming the long job", &workers, || async {
-        trainers.iter().position(|t| t.claimed_jobs().contains(&id))
-    })
+    let holder = until(
+        Duration::from_secs(60),
+        "a trainer claiming the long job",
+        &workers,
+        || async { trainers.iter().position(|t| t.claimed_jobs().contains(&id)) },
+    )
     .await;
     tokio::time::sleep(Duration::from_secs(2)).await;
     let running = client.get(&format!("{a_url}/v1/jobs/{id}")).await;
     assert_eq!(running["status"], "running", "{running}");
     trainers[holder].signal("KILL");
-    trainers[holder].wait_exit(Duration::from_secs(10)).expect("SIGKILL ends it");
+    trainers[holder]
+        .wait_exit(Duration::from_secs(10))
+        .expect("SIGKILL ends it");
     let killed_at = Instant::now();
     let other = &trainers[1 - holder];
-    let finished = until(Duration::from_secs(180), "the other trainer finishing the job", &[other], || async {
-        let job = client.get(&format!("{a_url}/v1/jobs/{id}")).await;
-        (job["status"] == "succeeded").then_some(job)
-    })
+    let finished = until(
+        Duration::from_secs(180),
+        "the other trainer finishing the job",
+        &[other],
+        || async {
+            let job = client.get(&format!("{a_url}/v1/jobs/{id}")).await;
+            (job["status"] == "succeeded").then_some(job)
+        },
+    )
     .await;
-    eprintln!("the killed trainer's job was finished {:.1} s later", killed_at.elapsed().as_secs_f64());
+    eprintln!(
+        "the killed trainer's job was finished {:.1} s later",
+        killed_at.elapsed().as_secs_f64()
+    );
     assert_eq!(finished["attempts"], 2, "{finished}");
-    assert!(other.claimed_jobs().contains(&id), "the other trainer ran it");
-    let models = client.get(&format!("{a_url}/v1/environments/e2/models")).await;
-    let from_job: Vec<&Value> = models.as_array().unwrap().iter().filter(|m| m["trained_by_job"] == id).collect();
+    assert!(
+        other.claimed_jobs().contains(&id),
+        "the other trainer ran it"
+    );
+    let models = client
+        .get(&format!("{a_url}/v1/environments/e2/models"))
+        .await;
+    let from_job: Vec<&Value> = models
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|m| m["trained_by_job"] == id)
+        .collect();
     assert_eq!(from_job.len(), 1, "one version from the job: {models}");
     let trainer = trainers.remove(1 - holder);
 
@@ -456,7 +649,10 @@ async fn the_manifests_topology_retrains_swaps_models_and_survives_killed_and_st
     let stop_balancer = Arc::new(AtomicBool::new(false));
     let balancer = {
         let (http, targets, stop) = (http.clone(), targets.clone(), stop_balancer.clone());
-        let probes = vec![(a_url.clone(), a.readiness.clone().unwrap()), (b_url.clone(), b.readiness.clone().unwrap())];
+        let probes = vec![
+            (a_url.clone(), a.readiness.clone().unwrap()),
+            (b_url.clone(), b.readiness.clone().unwrap()),
+        ];
         tokio::spawn(async move {
             let mut seen_not_ready = HashSet::new();
             while !stop.load(Ordering::Relaxed) {
@@ -480,24 +676,42 @@ async fn the_manifests_topology_retrains_swaps_models_and_survives_killed_and_st
     let mut a = a;
     a.signal("TERM");
     let stopping = Instant::now();
-    let draining: Value = until(Duration::from_secs(2), "A reporting not ready", &[&a], || async {
-        let resp = http.get(a.readiness.clone().unwrap()).send().await.ok()?;
-        (resp.status() == 503).then_some(())?;
-        resp.json().await.ok()
-    })
+    let draining: Value = until(
+        Duration::from_secs(2),
+        "A reporting not ready",
+        &[&a],
+        || async {
+            let resp = http.get(a.readiness.clone().unwrap()).send().await.ok()?;
+            (resp.status() == 503).then_some(())?;
+            resp.json().await.ok()
+        },
+    )
     .await;
     assert_eq!(draining["draining"], true, "{draining}");
-    let status = a.wait_exit(Duration::from_secs(grace)).unwrap_or_else(|| panic!("A did not stop within its {grace} s grace\n{}", a.tail(30)));
+    let grace = a.termination_grace;
+    let status = a
+        .wait_exit(grace)
+        .unwrap_or_else(|| panic!("A did not stop within its {grace:?} grace\n{}", a.tail(30)));
     assert!(status.success(), "A exited with {status}\n{}", a.tail(30));
     let stopped_after = stopping.elapsed();
-    assert!(stopped_after >= Duration::from_millis(delay_ms), "A stopped after {stopped_after:?}, before its shutdown delay");
+    assert!(
+        stopped_after >= Duration::from_millis(delay_ms),
+        "A stopped after {stopped_after:?}, before its shutdown delay"
+    );
     tokio::time::sleep(Duration::from_millis(500)).await;
     stop_balancer.store(true, Ordering::Relaxed);
     let seen_not_ready = balancer.await.unwrap();
     let (sent, failures) = load.finish().await;
-    assert!(seen_not_ready.contains(&a_url), "the balancer saw A not ready");
+    assert!(
+        seen_not_ready.contains(&a_url),
+        "the balancer saw A not ready"
+    );
     assert!(sent > 20, "the load sent {sent} requests");
-    assert!(failures.is_empty(), "{} of {sent} requests failed while A stopped: {failures:?}", failures.len());
+    assert!(
+        failures.is_empty(),
+        "{} of {sent} requests failed while A stopped: {failures:?}",
+        failures.len()
+    );
     assert_eq!(client.localize(&b_url, "e1", &image).await, Ok(2));
     drop((b, renders, trainer));
 }

@@ -5,7 +5,7 @@
 //! as `squeezepose predict` on the downloaded model file. On SQLite always; on PostgreSQL when
 //! `SQUEEZEPOSE_TEST_POSTGRES` names a server (skipped loudly otherwise).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use squeezepose_proto::v1::localizer_client::LocalizerClient;

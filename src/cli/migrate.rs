@@ -5,7 +5,8 @@
 pub(crate) use squeezepose_infer_api::migrate::MigrateArgs;
 
 pub(crate) fn run(args: MigrateArgs) -> anyhow::Result<()> {
-    let report = tokio::runtime::Runtime::new()?.block_on(squeezepose_infer_api::migrate::run(&args))?;
+    let report =
+        tokio::runtime::Runtime::new()?.block_on(squeezepose_infer_api::migrate::run(&args))?;
     println!("{report}");
     Ok(())
 }

@@ -48,7 +48,10 @@ pub(crate) fn prepare(root: &Path, train: usize, test: usize) -> Prepared {
     // A small generated environment: a textured mesh, a training and a test flight rendered from it.
     let scene = squeezepose_demo::scene::generate(&root.join("scene"), 3, 0.25).unwrap();
     let camera = "40,40,24,18,48,36";
-    for (name, count, seed) in [("train", train.to_string(), "1"), ("test", test.to_string(), "2")] {
+    for (name, count, seed) in [
+        ("train", train.to_string(), "1"),
+        ("test", test.to_string(), "2"),
+    ] {
         ok(&[
             "render",
             "--scene",

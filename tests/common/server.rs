@@ -100,8 +100,9 @@ impl Drop for Server {
     }
 }
 
-/// The body of a plain `GET` on `base` (`http://HOST:PORT`) + `path`, over a raw HTTP/1.0 connection.
-pub(crate) fn http_get(base: &str, path: &str) -> String {
+/// The status and body of a plain `GET` on `base` (`http://HOST:PORT`) + `path`, over a raw
+/// HTTP/1.0 connection.
+pub(crate) fn http_get_status(base: &str, path: &str) -> (u16, String) {
     use std::io::{Read, Write};
     let host = base.trim_start_matches("http://");
     let mut stream = std::net::TcpStream::connect(host).unwrap();
@@ -109,9 +110,17 @@ pub(crate) fn http_get(base: &str, path: &str) -> String {
     let mut answer = String::new();
     stream.read_to_string(&mut answer).unwrap();
     let (head, body) = answer.split_once("\r\n\r\n").unwrap();
-    assert!(
-        head.starts_with("HTTP/1.0 200") || head.starts_with("HTTP/1.1 200"),
-        "{head}"
-    );
-    body.to_owned()
+    let status = head
+        .split(' ')
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or_else(|| panic!("not HTTP: {head}"));
+    (status, body.to_owned())
+}
+
+/// The body of a plain `GET` that must answer 200.
+pub(crate) fn http_get(base: &str, path: &str) -> String {
+    let (status, body) = http_get_status(base, path);
+    assert_eq!(status, 200, "GET {path}: {body}");
+    body
 }

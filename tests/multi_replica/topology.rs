@@ -36,9 +36,7 @@ fn yaml_documents(path: &Path) -> Vec<Value> {
     use serde::Deserialize;
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     serde_norway::Deserializer::from_str(&text)
-        .map(|doc| {
-            Value::deserialize(doc).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-        })
+        .map(|doc| Value::deserialize(doc).unwrap_or_else(|e| panic!("{}: {e}", path.display())))
         .filter(|v| !v.is_null())
         .collect()
 }
@@ -71,7 +69,10 @@ impl Manifests {
             .into_iter()
             .flatten()
         {
-            let name = g["name"].as_str().expect("a generator has a name").to_owned();
+            let name = g["name"]
+                .as_str()
+                .expect("a generator has a name")
+                .to_owned();
             let files = self.generated.entry(name).or_default();
             for f in g["files"].as_array().into_iter().flatten() {
                 let f = f.as_str().unwrap();
@@ -79,7 +80,12 @@ impl Manifests {
                 let (key, path) = match f.split_once('=') {
                     Some((k, p)) => (k.to_owned(), p),
                     None => (
-                        Path::new(f).file_name().unwrap().to_str().unwrap().to_owned(),
+                        Path::new(f)
+                            .file_name()
+                            .unwrap()
+                            .to_str()
+                            .unwrap()
+                            .to_owned(),
                         f,
                     ),
                 };
@@ -134,7 +140,6 @@ pub(crate) struct Cluster {
 pub(crate) struct Replica {
     pub(crate) name: String,
     pub(crate) child: Child,
-    pub(crate) env: BTreeMap<String, String>,
     lines: Arc<Mutex<Vec<String>>>,
     /// Container port name → loopback port.
     pub(crate) ports: HashMap<String, u16>,
@@ -223,10 +228,7 @@ impl Cluster {
         for p in container["ports"].as_array().into_iter().flatten() {
             let port = p["containerPort"].as_u64().unwrap();
             let host = free_port();
-            ports.insert(
-                p["name"].as_str().unwrap_or_default().to_owned(),
-                host,
-            );
+            ports.insert(p["name"].as_str().unwrap_or_default().to_owned(), host);
             ports.insert(port.to_string(), host);
             for v in env.values_mut() {
                 if v.ends_with(&format!(":{port}")) && v.parse::<std::net::SocketAddr>().is_ok() {
@@ -236,6 +238,7 @@ impl Cluster {
         }
 
         // Volumes at their mount paths, under the replica's folder.
+        let mut mounts = Vec::new();
         for m in container["volumeMounts"].as_array().into_iter().flatten() {
             let mount = m["mountPath"].as_str().unwrap();
             let at = home.join(mount.trim_start_matches('/'));
@@ -280,13 +283,22 @@ impl Cluster {
                     }
                 }
             } else if volume.get("emptyDir").is_none() {
-                panic!("{name}: volume {} is neither a ConfigMap nor an emptyDir", m["name"]);
+                panic!(
+                    "{name}: volume {} is neither a ConfigMap nor an emptyDir",
+                    m["name"]
+                );
             }
-            let at = at.display().to_string();
-            for v in env.values_mut() {
-                if v == mount || v.starts_with(&format!("{}/", mount.trim_end_matches('/'))) {
-                    *v = format!("{at}{}", &v[mount.len()..]);
-                }
+            mounts.push((mount.to_owned(), at.display().to_string()));
+        }
+        // Values under a mount path point into the replica's copy of it (the longest one).
+        for v in env.values_mut() {
+            let under = |m: &str| v == m || v.starts_with(&format!("{}/", m.trim_end_matches('/')));
+            if let Some((mount, at)) = mounts
+                .iter()
+                .filter(|(m, _)| under(m))
+                .max_by_key(|(m, _)| m.len())
+            {
+                *v = format!("{at}{}", &v[mount.len()..]);
             }
         }
 
@@ -316,8 +328,18 @@ impl Cluster {
         let lines = Arc::new(Mutex::new(Vec::new()));
         let stdout = child.stdout.take().unwrap();
         let stderr = child.stderr.take().unwrap();
-        collect(stdout, lines.clone(), replica, self.root.join(format!("{replica}.log")));
-        collect(stderr, lines.clone(), replica, self.root.join(format!("{replica}.err.log")));
+        collect(
+            stdout,
+            lines.clone(),
+            replica,
+            self.root.join(format!("{replica}.log")),
+        );
+        collect(
+            stderr,
+            lines.clone(),
+            replica,
+            self.root.join(format!("{replica}.err.log")),
+        );
 
         let probe = |p: &Value| -> Option<String> {
             let get = p.get("httpGet")?;
@@ -338,7 +360,6 @@ impl Cluster {
                 pod["terminationGracePeriodSeconds"].as_u64().unwrap_or(30),
             ),
             child,
-            env,
             lines,
             ports,
         }
@@ -378,7 +399,11 @@ impl Replica {
 
     /// Whether a line of its output contains `needle`.
     pub(crate) fn logged(&self, needle: &str) -> bool {
-        self.lines.lock().unwrap().iter().any(|l| l.contains(needle))
+        self.lines
+            .lock()
+            .unwrap()
+            .iter()
+            .any(|l| l.contains(needle))
     }
 
     /// The ids of the jobs it claimed (its `job claimed` log lines), in order.

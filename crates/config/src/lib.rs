@@ -30,7 +30,7 @@ use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 
 use clap::parser::ValueSource;
-use clap::{ArgAction, ArgMatches, Command, FromArgMatches};
+use clap::{ArgAction, ArgMatches, Command};
 
 /// The environment twin of `--config`.
 pub const CONFIG_ENV: &str = "SQUEEZEPOSE_CONFIG";
@@ -70,14 +70,17 @@ where
     let mut args: Vec<OsString> = args.into_iter().map(Into::into).collect();
     let mut command = C::command();
     let matches = command.try_get_matches_from_mut(args.clone())?;
-    let (leaf, leaf_matches) = leaf(&command, &matches);
-    let file = match leaf_matches.try_get_one::<PathBuf>("config") {
-        Ok(Some(path)) => path.clone(),
-        // No file given, or a subcommand that takes none.
-        _ => return C::from_arg_matches(&matches).map_err(|e| e.format(&mut command)),
+    let extra = {
+        let (leaf, leaf_matches) = leaf(&command, &matches);
+        match leaf_matches.try_get_one::<PathBuf>("config") {
+            Ok(Some(path)) => {
+                read(path, program).and_then(|layer| flags_from(&layer, leaf, leaf_matches, path))
+            }
+            // No file given, or a subcommand that takes none.
+            _ => return C::from_arg_matches(&matches).map_err(|e| e.format(&mut command)),
+        }
     };
-    let layer = read(&file, program).map_err(|m| invalid(&mut command, m))?;
-    let extra = flags_from(&layer, leaf, leaf_matches, &file).map_err(|m| invalid(&mut command, m))?;
+    let extra = extra.map_err(|m| invalid(&mut command, m))?;
     // Flags go after the leaf subcommand's name (the end), before a `--` if there is one.
     let at = args.iter().position(|a| a == "--").unwrap_or(args.len());
     args.splice(at..at, extra);

@@ -88,7 +88,11 @@ fn the_file_sets_what_flags_leave_at_their_default() {
 
 #[test]
 fn a_flag_wins_over_the_file() {
-    let cli = parse_with("infer_workers = 3\nengine = \"ort\"\n", &["--infer-workers", "7"]).unwrap();
+    let cli = parse_with(
+        "infer_workers = 3\nengine = \"ort\"\n",
+        &["--infer-workers", "7"],
+    )
+    .unwrap();
     assert_eq!(cli.infer_workers, 7);
     assert_eq!(cli.engine, "ort");
 }
@@ -105,21 +109,27 @@ fn the_programs_table_wins_over_the_top_level_and_other_tables_are_ignored() {
 
 #[test]
 fn an_unknown_key_is_an_error_that_names_it_and_the_known_keys() {
-    let e = parse_with("infer_wrokers = 3\n", &[]).unwrap_err().to_string();
+    let e = parse_with("infer_wrokers = 3\n", &[])
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("unknown key `infer_wrokers`"), "{e}");
     assert!(e.contains("infer_workers, engine, migrate, tag"), "{e}");
 }
 
 #[test]
 fn an_unknown_table_is_an_error() {
-    let e = parse_with("[infer_api]\ninfer_workers = 3\n", &[]).unwrap_err().to_string();
+    let e = parse_with("[infer_api]\ninfer_workers = 3\n", &[])
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("unknown table [infer_api]"), "{e}");
 }
 
 #[test]
 fn a_switch_takes_a_boolean_and_false_leaves_it_off() {
     assert!(!parse_with("migrate = false\n", &[]).unwrap().migrate);
-    let e = parse_with("migrate = \"yes\"\n", &[]).unwrap_err().to_string();
+    let e = parse_with("migrate = \"yes\"\n", &[])
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("`migrate` is a switch"), "{e}");
 }
 
@@ -139,7 +149,9 @@ fn a_value_the_flag_refuses_is_refused_as_from_the_command_line() {
 
 #[test]
 fn bad_toml_a_missing_file_and_an_oversized_file_are_errors_naming_the_file() {
-    let e = parse_with("infer_workers = \n", &[]).unwrap_err().to_string();
+    let e = parse_with("infer_workers = \n", &[])
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("is not valid TOML"), "{e}");
     let missing = std::env::temp_dir().join("squeezepose-config-test-missing.toml");
     let e = try_parse_from::<Cli, _, _>(
@@ -165,7 +177,10 @@ fn a_subcommand_reads_its_own_table() {
     let Sub::Serve(cli) = root.command else {
         panic!("not serve")
     };
-    assert_eq!((cli.engine.as_str(), cli.infer_workers, cli.migrate), ("ort", 4, true));
+    assert_eq!(
+        (cli.engine.as_str(), cli.infer_workers, cli.migrate),
+        ("ort", 4, true)
+    );
     // A subcommand without --config parses as usual.
     let root = try_parse_from::<Root, _, _>("serve", ["squeezepose", "other", "--n", "2"]).unwrap();
     assert!(matches!(root.command, Sub::Other { n: 2 }));
@@ -174,7 +189,10 @@ fn a_subcommand_reads_its_own_table() {
 #[test]
 fn keys_list_the_long_flags_but_config() {
     use clap::CommandFactory;
-    assert_eq!(keys(&Cli::command()), ["infer_workers", "engine", "migrate", "tag"]);
+    assert_eq!(
+        keys(&Cli::command()),
+        ["infer_workers", "engine", "migrate", "tag"]
+    );
 }
 
 /// The environment sits between the file and the flags. Setting a variable needs `unsafe` in

@@ -216,10 +216,10 @@ fn search_ort_library() -> Result<PathBuf, String> {
     if let Some(found) = find_ort_in(&dirs) {
         return Ok(found);
     }
-    if let Some(capi) = python_onnxruntime_dir() {
-        if let Some(found) = find_ort_in(&[capi.join("capi")]) {
-            return Ok(found);
-        }
+    if let Some(capi) = python_onnxruntime_dir()
+        && let Some(found) = find_ort_in(&[capi.join("capi")])
+    {
+        return Ok(found);
     }
     Err(format!(
         "no libonnxruntime.so in {} or in a Python onnxruntime package (set ORT_DYLIB_PATH)",

@@ -21,8 +21,8 @@ pub mod spec;
 pub mod weights;
 
 pub use engine::{
-    ChosenEngine, Engine, EngineError, EngineKind, EngineOptions, PoseModel, Prediction, choose_engine,
-    find_ort_in, find_ort_library, load_engine,
+    ChosenEngine, Engine, EngineError, EngineKind, EngineOptions, PoseModel, Prediction,
+    choose_engine, find_ort_in, find_ort_library, load_engine,
 };
 pub use onnx::{LoadedModel, TrunkImport, read_model, read_squeezenet_trunk, write_onnx};
 pub use preprocess::{ImageError, Preprocessor, RgbImage, preprocess};

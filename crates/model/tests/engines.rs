@@ -267,7 +267,10 @@ fn the_ort_library_is_found_by_its_plain_or_newest_versioned_name_in_folder_orde
 #[test]
 fn choosing_tract_looks_for_nothing_and_a_configured_library_is_taken_as_given() {
     let chosen = squeezepose_model::choose_engine(&tract(1, 2)).unwrap();
-    assert_eq!((chosen.name, chosen.detail.as_str()), ("tract", "requested"));
+    assert_eq!(
+        (chosen.name, chosen.detail.as_str()),
+        ("tract", "requested")
+    );
     assert_eq!(chosen.options.kind, EngineKind::Tract);
     assert_eq!(chosen.options.workers, 2);
     let given = std::path::Path::new("/somewhere/libonnxruntime.so");

@@ -2,7 +2,6 @@
 //! (`moto_server`, installed by `tests/setup_moto.sh`; the S3 test skips loudly when it cannot
 //! start one, or fails when `SQUEEZEPOSE_REQUIRE_S3=1`).
 
-
 use std::time::Duration;
 
 use bytes::Bytes;

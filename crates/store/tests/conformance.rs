@@ -558,8 +558,15 @@ async fn an_imported_key_verifies_once_and_importing_it_again_changes_nothing(db
     let plain = format!("sp_{}_{}", "ab12".repeat(3), "0f".repeat(20));
     assert!(keys.import(&plain, Role::Admin, "bootstrap").await.unwrap());
     assert!(!keys.import(&plain, Role::Admin, "bootstrap").await.unwrap());
-    let v = keys.verify(&plain).await.unwrap().expect("the imported key verifies");
-    assert_eq!((v.role, v.environment_id, v.label.as_str()), (Role::Admin, None, "bootstrap"));
+    let v = keys
+        .verify(&plain)
+        .await
+        .unwrap()
+        .expect("the imported key verifies");
+    assert_eq!(
+        (v.role, v.environment_id, v.label.as_str()),
+        (Role::Admin, None, "bootstrap")
+    );
     assert_eq!(keys.list().await.unwrap().len(), 1);
     for bad in [
         "sp_short",
@@ -568,7 +575,10 @@ async fn an_imported_key_verifies_once_and_importing_it_again_changes_nothing(db
         &format!("{}é", &plain[..54]),
     ] {
         assert!(
-            matches!(keys.import(bad, Role::Admin, "").await, Err(Error::InvalidArgument(_))),
+            matches!(
+                keys.import(bad, Role::Admin, "").await,
+                Err(Error::InvalidArgument(_))
+            ),
             "{bad:?}"
         );
     }

@@ -211,7 +211,10 @@ impl App {
             // replica out; then no new connections, and the requests in flight finish.
             draining.mark_draining();
             if !delay.is_zero() {
-                tracing::info!(delay_ms = delay.as_millis() as u64, "shutting down: not ready, still serving");
+                tracing::info!(
+                    delay_ms = delay.as_millis() as u64,
+                    "shutting down: not ready, still serving"
+                );
                 tokio::time::sleep(delay).await;
             }
             trigger.cancel();

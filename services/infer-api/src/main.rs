@@ -46,6 +46,8 @@ async fn serve() -> anyhow::Result<()> {
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
+        // Colours on a terminal only: a container's log collector gets plain lines.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stdout()))
         .init();
     let cli: Cli = squeezepose_config::parse("infer-api");
     match &cli.command {
@@ -54,7 +56,8 @@ async fn serve() -> anyhow::Result<()> {
             return Ok(());
         }
         Some(ApiCommand::Healthcheck { url }) => {
-            let status = squeezepose_infer_api::ops::probe(url, std::time::Duration::from_secs(3)).await?;
+            let status =
+                squeezepose_infer_api::ops::probe(url, std::time::Duration::from_secs(3)).await?;
             anyhow::ensure!(status == 200, "{url} answered {status}");
             return Ok(());
         }

@@ -44,6 +44,12 @@ struct EngineLabels {
     engine: String,
 }
 
+/// Labels of a per-environment value.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct EnvironmentLabels {
+    environment: String,
+}
+
 /// Labels of a shed or rejected localization.
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct ReasonLabels {
@@ -75,6 +81,7 @@ pub struct Metrics {
     jobs: Family<JobLabels, Gauge>,
     job_duration: Family<JobLabels, Histogram, fn() -> Histogram>,
     engine: Family<EngineLabels, Gauge>,
+    model_version: Family<EnvironmentLabels, Gauge>,
     /// The last job read into `job_duration`: `(finished_at, id)`. Starts at this instance's
     /// creation, so each replica counts the jobs that ended while it ran (a restart resets the
     /// histogram, as for every Prometheus counter). The async lock also keeps two concurrent
@@ -166,6 +173,12 @@ impl Metrics {
             "The inference engine this replica runs its models on (tract or onnxruntime): 1",
             engine.clone(),
         );
+        let model_version = Family::<EnvironmentLabels, Gauge>::default();
+        registry.register(
+            "model_version",
+            "The model version this replica serves per environment (absent: none loaded)",
+            model_version.clone(),
+        );
         let now_ms = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_millis() as i64);
@@ -182,6 +195,7 @@ impl Metrics {
             jobs,
             job_duration,
             engine,
+            model_version,
             job_watermark: tokio::sync::Mutex::new((now_ms, 0)),
         }
     }
@@ -193,6 +207,21 @@ impl Metrics {
                 engine: name.to_owned(),
             })
             .set(1);
+    }
+
+    /// Records the version `environment` is served with, or that it has none loaded.
+    pub fn set_model_version(&self, environment: &str, version: Option<i64>) {
+        let labels = EnvironmentLabels {
+            environment: environment.to_owned(),
+        };
+        match version {
+            Some(v) => {
+                self.model_version.get_or_create(&labels).set(v);
+            }
+            None => {
+                self.model_version.remove(&labels);
+            }
+        }
     }
 
     /// Counts one HTTP request.
@@ -317,7 +346,15 @@ mod tests {
         m.observe_http("/healthz", "GET", 200, Duration::from_millis(3));
         m.set_models_loaded(2);
         m.set_engine("onnxruntime");
+        m.set_model_version("atrium", Some(3));
+        m.set_model_version("puzzle", Some(1));
+        m.set_model_version("puzzle", None);
         let text = m.encode();
+        assert!(
+            text.contains(r#"squeezepose_model_version{environment="atrium"} 3"#),
+            "{text}"
+        );
+        assert!(!text.contains(r#"environment="puzzle""#), "{text}");
         assert!(
             text.contains(r#"squeezepose_engine{engine="onnxruntime"} 1"#),
             "{text}"

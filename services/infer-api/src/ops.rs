@@ -102,7 +102,7 @@ pub async fn probe(url: &str, timeout: std::time::Duration) -> anyhow::Result<u1
             .with_context(|| format!("connecting to {host}"))?;
         let request = format!("GET {path} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n");
         stream.write_all(request.as_bytes()).await?;
-        let mut head = vec![0u8; 64];
+        let mut head = [0u8; 64];
         let mut len = 0;
         while len < 12 {
             let n = stream.read(&mut head[len..]).await?;

@@ -170,6 +170,7 @@ impl ModelRegistry {
         let Some(env) = self.store.environments().get_by_name(name).await? else {
             if self.write().remove(name).is_some() {
                 self.metrics.set_models_loaded(self.models_loaded());
+                self.metrics.set_model_version(name, None);
             }
             return Err(crate::auth::environment_not_found(name));
         };
@@ -187,6 +188,8 @@ impl ModelRegistry {
             },
         );
         self.metrics.set_models_loaded(self.models_loaded());
+        self.metrics
+            .set_model_version(name, model.as_ref().map(|m| m.version));
         Ok(Resolved { env: info, model })
     }
 

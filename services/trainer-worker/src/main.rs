@@ -38,6 +38,8 @@ async fn serve() -> anyhow::Result<()> {
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
+        // Colours on a terminal only: a container's log collector gets plain lines.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stdout()))
         .init();
     let cli: Cli = squeezepose_config::parse("trainer-worker");
     let migrations = if cli.migrate {

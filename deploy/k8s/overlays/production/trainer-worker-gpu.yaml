@@ -69,8 +69,13 @@ spec:
                   key: s3-secret-access-key
             - name: RUST_LOG
               value: info
+            # Train on the pod's GPU (the -cuda image's candle with CUDA) instead of the CPU.
+            - name: SQUEEZEPOSE_TRAIN_GPU
+              value: "0"
             # Each job runs in a sandboxed child process limited to this much memory (default
-            # 16384 MiB, host memory): kept under the container's memory limit below.
+            # 16384 MiB, host memory): kept under the container's memory limit below. The limit is
+            # RLIMIT_DATA, which also counts the CUDA runtime's private mappings: if jobs fail at
+            # CUDA initialization, raise it (or set `none`). Not tried on a GPU node yet.
             - name: SQUEEZEPOSE_TRAIN_JOB_MEMORY_MB
               value: "12288"
           # Starting points, not measurements: size them for your GPU nodes and datasets with
