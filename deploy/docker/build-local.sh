@@ -13,6 +13,8 @@
 # Prints one JSON line: the image, its size (uncompressed, as `buildah images` counts it) and the
 # gzip-compressed size of its one layer (what a registry stores and a node pulls).
 set -euo pipefail
+# Docker format: OCI images have no HEALTHCHECK.
+export BUILDAH_FORMAT=docker
 svc=${1:?usage: build-local.sh infer-api|render-worker|trainer-worker [LIBONNXRUNTIME]}
 ort=${2:-${ORT_DYLIB_PATH:-}}
 target=${CARGO_TARGET_DIR:-target}
