@@ -101,6 +101,10 @@ pub(crate) fn run(args: DemoArgs) -> anyhow::Result<()> {
             ready.http
         );
         println!(
+            "or open the console at http://{}/console with that key (a reader: it sees, it cannot change)",
+            ready.http
+        );
+        println!(
             "(ctrl-c stops serving; `squeezepose serve` serves it again from ./squeezepose-data)"
         );
         Ok(())

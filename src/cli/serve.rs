@@ -224,6 +224,7 @@ pub(crate) async fn serve(
 pub(crate) fn print_ready(ready: &Ready) {
     println!("http: http://{}", ready.http);
     println!("grpc: http://{}", ready.grpc);
+    println!("console: http://{}/console", ready.http);
     if let Some(key) = &ready.admin_key {
         eprintln!("an admin key was created for this new store; it is shown only once:");
         println!("admin key: {key}");

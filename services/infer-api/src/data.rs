@@ -130,8 +130,52 @@ pub struct SceneBody {
     pub vertices: usize,
     /// Textures decoded.
     pub textures: usize,
+    /// The mesh's axis-aligned bounds in world metres: `{"min":{"x","y","z"},"max":{…}}`. An
+    /// environment without an `extent` (or with one from its previous scene) takes these bounds as
+    /// its extent, marked `"from": "scene"`.
+    #[schema(value_type = Object)]
+    pub bounds: Value,
     /// Upload time, epoch milliseconds.
     pub created_at: i64,
+}
+
+/// The environment's current scene, as `GET /v1/environments/{env}/scene` answers it.
+#[derive(Debug, Clone, Serialize, serde::Deserialize, ToSchema)]
+pub struct SceneStatus {
+    /// Its id.
+    pub id: i64,
+    /// `glb` or `zip`.
+    pub format: String,
+    /// The stored file's size in bytes.
+    pub size_bytes: u64,
+    /// Upload time, epoch milliseconds.
+    pub created_at: i64,
+    /// Scenes uploaded to this environment so far (the newest is current).
+    pub uploads: usize,
+}
+
+/// The media type of stored image bytes, from their first bytes.
+fn image_media_type(bytes: &[u8]) -> &'static str {
+    if bytes.starts_with(&[0xff, 0xd8, 0xff]) {
+        "image/jpeg"
+    } else if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
+        "image/png"
+    } else {
+        "application/octet-stream"
+    }
+}
+
+/// Headers for stored bytes served back: their type, no sniffing, and a policy under which the
+/// document cannot run anything if a browser opens it directly.
+pub(crate) fn file_headers(media_type: &str) -> [(header::HeaderName, String); 3] {
+    [
+        (header::CONTENT_TYPE, media_type.to_owned()),
+        (header::X_CONTENT_TYPE_OPTIONS, "nosniff".to_owned()),
+        (
+            header::CONTENT_SECURITY_POLICY,
+            "default-src 'none'; style-src 'unsafe-inline'; sandbox".to_owned(),
+        ),
+    ]
 }
 
 /// One image ready to store.
@@ -658,6 +702,59 @@ impl Manager {
             .collect()
     }
 
+    /// The environment's current scene.
+    pub async fn scene_status(
+        &self,
+        caller: &Principal,
+        env_name: &str,
+    ) -> Result<SceneStatus, ApiError> {
+        let env = self.environment(caller, env_name, Role::Reader).await?;
+        let scenes = self.store.scenes().list(env.id).await?;
+        let current = self.store.scenes().current(env.id).await?.ok_or_else(|| {
+            ApiError::new(
+                ErrorCode::NotFound,
+                format!("environment {env_name:?} has no scene yet (PUT one to /v1/environments/{env_name}/scene)"),
+            )
+        })?;
+        let size_bytes = self.blobs.size(&current.blob_key).await?.unwrap_or(0);
+        Ok(SceneStatus {
+            id: current.id,
+            format: current.format.as_str().to_owned(),
+            size_bytes,
+            created_at: current.created_at,
+            uploads: scenes.len(),
+        })
+    }
+
+    /// The stored bytes of one image of the environment, with their media type.
+    pub async fn image_file(
+        &self,
+        caller: &Principal,
+        env_name: &str,
+        id: &str,
+    ) -> Result<(Bytes, &'static str), ApiError> {
+        let env = self.environment(caller, env_name, Role::Reader).await?;
+        let not_found = || {
+            ApiError::new(
+                ErrorCode::NotFound,
+                format!("image {id:?} of environment {env_name:?} not found"),
+            )
+        };
+        let id: i64 = id
+            .parse()
+            .map_err(|_| invalid(format!("image id {id:?} is not a number")))?;
+        let image = self
+            .store
+            .images()
+            .get(id)
+            .await?
+            .filter(|i| i.environment_id == env.id)
+            .ok_or_else(not_found)?;
+        let bytes = self.blobs.get(&image.blob_key).await?;
+        let media_type = image_media_type(&bytes);
+        Ok((bytes, media_type))
+    }
+
     /// Stores a scene mesh after loading it.
     pub async fn put_scene(
         &self,
@@ -683,6 +780,20 @@ impl Manager {
             .create(env.id, &blob.key, format)
             .await?;
         self.store.staging().unstage(&batch).await?;
+        let xyz = |v: [f64; 3]| serde_json::json!({"x": v[0], "y": v[1], "z": v[2]});
+        let bounds = serde_json::json!({"min": xyz(stats.bounds[0]), "max": xyz(stats.bounds[1])});
+        let from_scene = |e: &Value| e.get("from").and_then(Value::as_str) == Some("scene");
+        if env.extent.as_ref().is_none_or(from_scene) {
+            // The footprint of the mapped area, for clients that draw it (the console); an
+            // extent the operator set is kept.
+            let mut extent = bounds.clone();
+            extent["from"] = "scene".into();
+            let fields = squeezepose_store::environments::EnvironmentFields {
+                extent: Some(extent),
+                ..Default::default()
+            };
+            self.store.environments().update(env.id, fields).await?;
+        }
         self.audit(
             caller,
             "scene.upload",
@@ -696,6 +807,7 @@ impl Manager {
             triangles: stats.triangles,
             vertices: stats.vertices,
             textures: stats.textures,
+            bounds,
             created_at: scene.created_at,
         })
     }
@@ -706,7 +818,55 @@ pub(crate) fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::default()
         .routes(routes!(import_dataset))
         .routes(routes!(add_image, list_images))
-        .routes(routes!(put_scene))
+        .routes(routes!(put_scene, get_scene))
+        .routes(routes!(image_file))
+}
+
+/// The stored pixels of one image (JPEG or PNG, as imported or rendered), e.g. for a gallery.
+#[utoipa::path(
+    get,
+    path = "/v1/environments/{env}/images/{id}/file",
+    tag = "data",
+    params(
+        ("env" = String, Path, description = "Environment name"),
+        ("id" = i64, Path, description = "Image id (from the image list)"),
+    ),
+    responses(
+        (status = 200, description = "The image file", content((Binary = "image/jpeg"), (Binary = "image/png"))),
+        (status = 400, description = "Id is not a number", body = ErrorBody),
+        (status = 401, description = "Missing or invalid key", body = ErrorBody),
+        (status = 404, description = "Unknown environment or image (or, for a scoped key, another environment)", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+pub(crate) async fn image_file(
+    State(state): State<AppState>,
+    caller: Principal,
+    UrlPath((env, id)): UrlPath<(String, String)>,
+) -> Result<Response, ApiError> {
+    let (bytes, media_type) = state.manager.image_file(&caller, &env, &id).await?;
+    Ok((file_headers(media_type), bytes).into_response())
+}
+
+/// The environment's current scene: its format, size and upload time.
+#[utoipa::path(
+    get,
+    path = "/v1/environments/{env}/scene",
+    tag = "data",
+    params(("env" = String, Path, description = "Environment name")),
+    responses(
+        (status = 200, description = "The current scene", body = SceneStatus),
+        (status = 401, description = "Missing or invalid key", body = ErrorBody),
+        (status = 404, description = "Unknown environment (or, for a scoped key, another one), or no scene yet", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+pub(crate) async fn get_scene(
+    State(state): State<AppState>,
+    caller: Principal,
+    UrlPath(env): UrlPath<String>,
+) -> Result<Json<SceneStatus>, ApiError> {
+    Ok(Json(state.manager.scene_status(&caller, &env).await?))
 }
 
 /// Imports a dataset archive (tar, tar.gz or zip) into a split, all or nothing.

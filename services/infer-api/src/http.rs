@@ -21,6 +21,7 @@ use crate::state::AppState;
 /// The whole HTTP API: every route of [`openapi::routes`], then the layers.
 pub fn router(state: AppState) -> Router {
     Router::from(openapi::routes())
+        .merge(crate::console::router())
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         // Bodies are read under our own limit (with a JSON error), not axum's default 2 MB.

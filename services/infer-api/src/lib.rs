@@ -25,6 +25,7 @@
 
 pub mod auth;
 pub mod config;
+pub mod console;
 pub mod data;
 pub mod error;
 pub mod extract;

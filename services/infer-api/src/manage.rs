@@ -370,6 +370,37 @@ impl Manager {
         let row = self.model_row(caller, name, version).await?;
         Ok(self.blobs.get(&row.blob_key).await?)
     }
+
+    /// One of a model version's report files (named in its metrics' `report_files`), with its
+    /// media type. Only names listed there are looked up: a name is never a path.
+    pub async fn model_file(
+        &self,
+        caller: &Principal,
+        name: &str,
+        version: i64,
+        file: &str,
+    ) -> Result<(Bytes, &'static str), ApiError> {
+        let row = self.model_row(caller, name, version).await?;
+        let key = row
+            .metrics
+            .get("report_files")
+            .and_then(|f| f.get(file))
+            .and_then(|k| k.as_str())
+            .ok_or_else(|| {
+                ApiError::new(
+                    ErrorCode::NotFound,
+                    format!("model version {version} of environment {name:?} has no report file {file:?}"),
+                )
+            })?;
+        let media_type = match file.rsplit_once('.').map(|(_, ext)| ext) {
+            Some("png") => "image/png",
+            Some("svg") => "image/svg+xml",
+            Some("json") => "application/json",
+            Some("csv") => "text/csv",
+            _ => "application/octet-stream",
+        };
+        Ok((self.blobs.get(key).await?, media_type))
+    }
 }
 
 /// The environment routes, each declared once with its documentation.
@@ -381,6 +412,45 @@ pub(crate) fn router() -> OpenApiRouter<AppState> {
             update_environment,
             delete_environment
         ))
+        .routes(routes!(whoami))
+}
+
+/// The answer of `GET /v1/me`: who the key is, so a client (the console) can offer only what the
+/// key may do.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Identity {
+    /// The key's public prefix (`sp_…`).
+    pub prefix: String,
+    /// `reader`, `operator` or `admin`.
+    pub role: String,
+    /// The environment the key is scoped to, by name; `null` for an unscoped key.
+    pub environment: Option<String>,
+}
+
+/// The caller's key: its prefix, role and scope.
+#[utoipa::path(
+    get,
+    path = "/v1/me",
+    tag = "environments",
+    responses(
+        (status = 200, description = "The key", body = Identity),
+        (status = 401, description = "Missing or invalid key", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+pub(crate) async fn whoami(
+    State(manager): State<Arc<Manager>>,
+    caller: Principal,
+) -> Result<Json<Identity>, ApiError> {
+    let environment = match caller.environment_id {
+        None => None,
+        Some(id) => manager.store.environments().get(id).await?.map(|e| e.name),
+    };
+    Ok(Json(Identity {
+        prefix: caller.prefix.clone(),
+        role: caller.role.as_str().to_owned(),
+        environment,
+    }))
 }
 
 /// Registers an environment (unscoped operators).

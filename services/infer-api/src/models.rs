@@ -33,6 +33,7 @@ pub(crate) fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(list_models))
         .routes(routes!(get_model))
         .routes(routes!(model_onnx))
+        .routes(routes!(model_file))
         .routes(routes!(activate_model))
 }
 
@@ -143,4 +144,33 @@ pub(crate) async fn model_onnx(
         bytes,
     )
         .into_response())
+}
+
+/// Downloads one of a model version's report files: `report.json` (per-image errors) and the
+/// evaluation plots (PNG and SVG), as named in the version's `metrics.report_files`.
+#[utoipa::path(
+    get,
+    path = "/v1/environments/{env}/models/{version}/files/{name}",
+    tag = "models",
+    params(
+        ("env" = String, Path, description = "Environment name"),
+        ("version" = i64, Path, description = "Model version"),
+        ("name" = String, Path, description = "A key of the version's `metrics.report_files`"),
+    ),
+    responses(
+        (status = 200, description = "The file (PNG, SVG or JSON)", content((Binary = "image/png"), (Binary = "image/svg+xml"), (Binary = "application/json"))),
+        (status = 400, description = "Version is not a number", body = ErrorBody),
+        (status = 401, description = "Missing or invalid key", body = ErrorBody),
+        (status = 404, description = "Unknown environment, version or file (or, for a scoped key, another environment)", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+pub(crate) async fn model_file(
+    State(manager): State<Arc<Manager>>,
+    caller: Principal,
+    Path((env, version, name)): Path<(String, String, String)>,
+) -> Result<Response, ApiError> {
+    let version = parse_version(&version)?;
+    let (bytes, media_type) = manager.model_file(&caller, &env, version, &name).await?;
+    Ok((crate::data::file_headers(media_type), bytes).into_response())
 }

@@ -9,11 +9,11 @@ use utoipa::OpenApi;
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa_axum::router::OpenApiRouter;
 
-use crate::data::{self, ImageBody, ImportSummary, SceneBody};
+use crate::data::{self, ImageBody, ImportSummary, SceneBody, SceneStatus};
 use crate::error::{ErrorBody, ErrorDetail};
 use crate::extract::Binary;
 use crate::jobs::{self, JobBody, NewJobBody};
-use crate::manage::{self, EnvironmentBody, EnvironmentPatch, NewEnvironment};
+use crate::manage::{self, EnvironmentBody, EnvironmentPatch, Identity, NewEnvironment};
 use crate::ops::{self, Health};
 use crate::service::{
     GeodeticBody, Localization, ModelSummary, Orientation, PoseBody, Position, Readiness,
@@ -49,7 +49,7 @@ impl Modify for BearerAuth {
     components(schemas(
         Localization, ModelSummary, PoseBody, Position, Orientation, GeodeticBody, Readiness, Health, ErrorBody,
         ErrorDetail, EnvironmentBody, NewEnvironment, EnvironmentPatch, ImportSummary, ImageBody,
-        SceneBody, NewJobBody, JobBody, Binary,
+        SceneBody, SceneStatus, NewJobBody, JobBody, Binary, Identity,
     )),
     modifiers(&BearerAuth),
     tags(

@@ -47,6 +47,8 @@ pub(crate) struct Checked {
     pub(crate) triangles: usize,
     pub(crate) vertices: usize,
     pub(crate) textures: usize,
+    /// Axis-aligned bounds of the triangles' vertices, `[min, max]` as `[x, y, z]`.
+    pub(crate) bounds: [[f64; 3]; 2],
 }
 
 fn validate(dir: &Path, _: &Reporter) -> Result<(), TaskError> {
@@ -57,6 +59,7 @@ fn validate(dir: &Path, _: &Reporter) -> Result<(), TaskError> {
         other => TaskError::permanent(other),
     })?;
     let stats = scene.stats();
+    let (lo, hi) = scene.bounds();
     squeezepose_sandbox::write_json(
         dir,
         RESULT_FILE,
@@ -64,6 +67,7 @@ fn validate(dir: &Path, _: &Reporter) -> Result<(), TaskError> {
             triangles: stats.triangles,
             vertices: stats.vertices,
             textures: stats.textures,
+            bounds: [[lo.x, lo.y, lo.z], [hi.x, hi.y, hi.z]],
         },
     )
 }

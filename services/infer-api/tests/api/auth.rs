@@ -26,7 +26,10 @@ fn the_matrix_covers_every_route_of_the_openapi_document() {
             format!(
                 "{} {}",
                 r.method,
-                r.path.replace("/1", "/{version}").replace("{job}", "{id}")
+                r.path
+                    .replace("/1", "/{version}")
+                    .replace("{job}", "{id}")
+                    .replace("{image}", "{id}")
             )
         })
         .collect();
@@ -93,6 +96,8 @@ const fn route(
 }
 
 const READER: Option<Role> = Some(Role::Reader);
+/// The report file of the site's model version 1.
+const REPORT_FILE: &str = "report.json";
 const OPERATOR: Option<Role> = Some(Role::Operator);
 
 /// Every route of the API.
@@ -105,6 +110,7 @@ const ROUTES: &[Route] = &[
         201,
     ),
     route("GET", "/v1/environments", Target::Collection, READER, 200),
+    route("GET", "/v1/me", Target::Collection, READER, 200),
     route("GET", "/v1/environments/{env}", Target::Site, READER, 200),
     route(
         "PATCH",
@@ -149,6 +155,13 @@ const ROUTES: &[Route] = &[
         200,
     ),
     route(
+        "GET",
+        "/v1/environments/{env}/models/1/files/{name}",
+        Target::Site,
+        READER,
+        200,
+    ),
+    route(
         "POST",
         "/v1/environments/{env}/models/1/activate",
         Target::Site,
@@ -177,11 +190,25 @@ const ROUTES: &[Route] = &[
         200,
     ),
     route(
+        "GET",
+        "/v1/environments/{env}/images/{image}/file",
+        Target::Site,
+        READER,
+        200,
+    ),
+    route(
         "PUT",
         "/v1/environments/{env}/scene",
         Target::Site,
         OPERATOR,
         201,
+    ),
+    route(
+        "GET",
+        "/v1/environments/{env}/scene",
+        Target::Site,
+        READER,
+        200,
     ),
     route(
         "POST",
@@ -228,11 +255,17 @@ fn expected(route: &Route, caller: Caller) -> (u16, Option<&'static str>) {
     }
 }
 
+/// What the routes of the site name: a job, an image and a report file of model version 1.
+struct Fixture {
+    job: i64,
+    image: i64,
+}
+
 async fn call(
     app: &TestApp,
     route: &Route,
     env: &str,
-    job: i64,
+    fixture: &Fixture,
     key: Option<&str>,
     image: &[u8],
     n: usize,
@@ -243,7 +276,9 @@ async fn call(
         route
             .path
             .replace("{env}", env)
-            .replace("{job}", &job.to_string())
+            .replace("{job}", &fixture.job.to_string())
+            .replace("{image}", &fixture.image.to_string())
+            .replace("{name}", REPORT_FILE)
     );
     let mut req = match route.method {
         "GET" => app.client.get(url),
@@ -258,7 +293,7 @@ async fn call(
     } else if route.path.ends_with("/images") && route.method == "POST" {
         let (ct, body) = crate::helpers::image_form(&format!("single-{n}.jpg"), image);
         req = req.header("content-type", ct).body(body);
-    } else if route.path.ends_with("/scene") {
+    } else if route.path.ends_with("/scene") && route.method == "PUT" {
         req = req.body(crate::helpers::plane_scene_zip());
     } else if route.path.ends_with("/jobs") && route.method == "POST" {
         req = req.json(&serde_json::json!({"kind": "train", "params": {"epochs": 1}}));
@@ -281,7 +316,20 @@ async fn every_route_answers_each_kind_of_key_as_its_role_and_scope_allow(db: Db
     let app = crate::helpers::spawn_app(db).await;
     let site = app.create_environment("site", None).await;
     let elsewhere = app.create_environment("elsewhere", None).await;
-    app.register_model(&site, &model_file(1), true).await;
+    // Version 1 with a report file, an image and a scene, for the routes that read them.
+    let report = app
+        .blobs
+        .put_bytes(bytes::Bytes::from_static(b"{\"images\":[]}"))
+        .await
+        .unwrap();
+    let metrics = serde_json::json!({"report_files": {REPORT_FILE: report.key}});
+    app.register_model_with_metrics(&site, &model_file(1), &metrics, true)
+        .await;
+    let image = app
+        .add_real_image(&site, "fixture.jpg", &jpeg(32, 24, 3))
+        .await;
+    app.put_scene_directly(&site, &crate::helpers::plane_scene_zip())
+        .await;
     let job = app
         .store
         .jobs()
@@ -296,6 +344,7 @@ async fn every_route_answers_each_kind_of_key_as_its_role_and_scope_allow(db: Db
         .unwrap()
         .job
         .id;
+    let fixture = Fixture { job, image };
     let image = jpeg(64, 48, 1);
     let mut callers = vec![Caller::NoKey];
     for role in [Role::Reader, Role::Operator, Role::Admin] {
@@ -327,7 +376,7 @@ async fn every_route_answers_each_kind_of_key_as_its_role_and_scope_allow(db: Db
                 &app,
                 route,
                 &target.name,
-                job,
+                &fixture,
                 key.as_deref(),
                 &image,
                 checked,

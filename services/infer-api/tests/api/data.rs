@@ -14,6 +14,7 @@ both_backends!(
     malformed_archives_are_refused_with_the_file_and_line,
     single_images_are_posted_as_forms_and_listed_with_filters,
     a_scene_is_stored_only_when_its_mesh_loads,
+    image_files_scene_status_and_report_files_are_read_back_only_by_their_names,
     jobs_are_started_followed_listed_and_cancelled,
     a_multipart_localize_answers_one_pose_per_image_part_in_order,
 );
@@ -282,6 +283,22 @@ async fn a_scene_is_stored_only_when_its_mesh_loads(db: Db) {
         (scene["format"].as_str(), scene["triangles"].as_i64()),
         (Some("zip"), Some(2))
     );
+    // Its bounds, which become the extent of an environment that had none.
+    let want = serde_json::json!({"min": {"x": 0.0, "y": 0.0, "z": 0.0}, "max": {"x": 1.0, "y": 1.0, "z": 0.0}});
+    assert_eq!(scene["bounds"], want);
+    let extent = app
+        .store
+        .environments()
+        .get(env.id)
+        .await
+        .unwrap()
+        .unwrap()
+        .extent
+        .unwrap();
+    assert_eq!(
+        (&extent["min"], &extent["max"], &extent["from"]),
+        (&want["min"], &want["max"], &serde_json::json!("scene"))
+    );
     let zip = squeezepose_dataset::archive::zip_of;
     for (body, status) in [
         (zip(&[("a.obj", b"# nothing here\n")]), 400),
@@ -298,6 +315,118 @@ async fn a_scene_is_stored_only_when_its_mesh_loads(db: Db) {
     let current = app.store.scenes().current(env.id).await.unwrap().unwrap();
     assert_eq!(current.id, scene["id"].as_i64().unwrap());
     assert_eq!(app.store.scenes().list(env.id).await.unwrap().len(), 1);
+    app.stop().await;
+}
+
+async fn get(app: &TestApp, key: &str, path: &str) -> reqwest::Response {
+    app.client
+        .get(format!("{}{path}", app.http))
+        .bearer_auth(key)
+        .send()
+        .await
+        .unwrap()
+}
+
+async fn image_files_scene_status_and_report_files_are_read_back_only_by_their_names(db: Db) {
+    let app = spawn_app(db).await;
+    let site = app.create_environment("site", None).await;
+    let other = app.create_environment("other", None).await;
+    let key = app.key(Role::Reader, None).await;
+    // Image bytes, as stored, with their type; another environment's image is not this one's.
+    let bytes = jpeg(40, 30, 7);
+    let id = app.add_real_image(&site, "a.jpg", &bytes).await;
+    let pixels = png(8, 6, 2);
+    let png_id = app.add_real_image(&site, "b.png", &pixels).await;
+    let theirs = app.add_real_image(&other, "c.jpg", &jpeg(8, 8, 1)).await;
+    let r = get(
+        &app,
+        &key,
+        &format!("/v1/environments/site/images/{id}/file"),
+    )
+    .await;
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "image/jpeg");
+    assert_eq!(r.headers()["x-content-type-options"], "nosniff");
+    assert_eq!(r.bytes().await.unwrap().as_ref(), bytes.as_slice());
+    let r = get(
+        &app,
+        &key,
+        &format!("/v1/environments/site/images/{png_id}/file"),
+    )
+    .await;
+    assert_eq!(r.headers()["content-type"], "image/png");
+    assert_eq!(r.bytes().await.unwrap().as_ref(), pixels.as_slice());
+    for (path, want) in [
+        (
+            format!("/v1/environments/site/images/{theirs}/file"),
+            (404, "not_found"),
+        ),
+        (
+            "/v1/environments/site/images/999999/file".into(),
+            (404, "not_found"),
+        ),
+        (
+            "/v1/environments/site/images/x/file".into(),
+            (400, "invalid_argument"),
+        ),
+        (
+            format!("/v1/environments/nowhere/images/{id}/file"),
+            (404, "not_found"),
+        ),
+    ] {
+        let r = get(&app, &key, &path).await;
+        assert_eq!(error_code(r).await, (want.0, want.1.to_owned()), "{path}");
+    }
+    // The scene status: none yet, then the newest upload.
+    let r = get(&app, &key, "/v1/environments/site/scene").await;
+    assert_eq!(error_code(r).await, (404, "not_found".to_owned()));
+    let zip = plane_scene_zip();
+    app.put_scene_directly(&site, &zip).await;
+    app.put_scene_directly(&site, &zip).await;
+    let r = get(&app, &key, "/v1/environments/site/scene").await;
+    assert_eq!(r.status(), 200);
+    let scene: serde_json::Value = r.json().await.unwrap();
+    let current = app.store.scenes().current(site.id).await.unwrap().unwrap();
+    assert_eq!(scene["id"].as_i64(), Some(current.id));
+    assert_eq!(scene["format"], "zip");
+    assert_eq!(scene["size_bytes"].as_u64(), Some(zip.len() as u64));
+    assert_eq!(scene["uploads"].as_u64(), Some(2));
+    // Report files: only the names the version lists, never a path.
+    let svg = b"<svg xmlns='http://www.w3.org/2000/svg'/>".to_vec();
+    let blob = app.blobs.put_bytes(svg.clone().into()).await.unwrap();
+    let metrics = serde_json::json!({"report_files": {"errors.svg": blob.key}});
+    app.register_model_with_metrics(&site, &model_file(1), &metrics, false)
+        .await;
+    let r = get(
+        &app,
+        &key,
+        "/v1/environments/site/models/1/files/errors.svg",
+    )
+    .await;
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "image/svg+xml");
+    let policy = r.headers()["content-security-policy"]
+        .to_str()
+        .unwrap()
+        .to_owned();
+    assert!(
+        policy.contains("default-src 'none'") && policy.contains("sandbox"),
+        "{policy}"
+    );
+    assert_eq!(r.bytes().await.unwrap().as_ref(), svg.as_slice());
+    for (path, want) in [
+        ("/v1/environments/site/models/1/files/report.json", 404),
+        (
+            "/v1/environments/site/models/1/files/..%2F..%2Fetc%2Fpasswd",
+            404,
+        ),
+        ("/v1/environments/site/models/2/files/errors.svg", 404),
+        ("/v1/environments/site/models/x/files/errors.svg", 400),
+        ("/v1/environments/other/models/1/files/errors.svg", 404),
+    ] {
+        let r = get(&app, &key, path).await;
+        assert_eq!(error_code(r).await.0, want, "{path}");
+    }
     app.stop().await;
 }
 

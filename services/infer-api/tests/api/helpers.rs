@@ -296,6 +296,18 @@ impl TestApp {
         onnx: &[u8],
         activate: bool,
     ) -> Model {
+        self.register_model_with_metrics(env, onnx, &serde_json::json!({}), activate)
+            .await
+    }
+
+    /// Stores a model version with these metrics (e.g. `report_files`), activated if asked.
+    pub(crate) async fn register_model_with_metrics(
+        &self,
+        env: &Environment,
+        onnx: &[u8],
+        metrics: &serde_json::Value,
+        activate: bool,
+    ) -> Model {
         let blob = self
             .blobs
             .put_bytes(Bytes::copy_from_slice(onnx))
@@ -304,7 +316,7 @@ impl TestApp {
         let model = self
             .store
             .models()
-            .create_for_job(env.id, &blob.key, &serde_json::json!({}), None)
+            .create_for_job(env.id, &blob.key, metrics, None)
             .await
             .unwrap();
         if activate {
@@ -316,6 +328,49 @@ impl TestApp {
         } else {
             model
         }
+    }
+
+    /// Stores a real training image of `env` (bytes as given), as an import would; its id.
+    pub(crate) async fn add_real_image(&self, env: &Environment, name: &str, bytes: &[u8]) -> i64 {
+        use squeezepose_store::images::{NewImage, Source, Split};
+        let blob = self
+            .blobs
+            .put_bytes(Bytes::copy_from_slice(bytes))
+            .await
+            .unwrap();
+        self.store
+            .images()
+            .create(&NewImage {
+                environment_id: env.id,
+                name: name.to_owned(),
+                split: Split::Train,
+                source: Source::Real,
+                pose: squeezepose_geom::Pose::identity(),
+                camera: None,
+                blob_key: blob.key,
+                produced_by_job: None,
+            })
+            .await
+            .unwrap()
+            .id
+    }
+
+    /// Stores a scene archive for `env` without the upload's checks (a fixture).
+    pub(crate) async fn put_scene_directly(&self, env: &Environment, zip: &[u8]) {
+        let blob = self
+            .blobs
+            .put_bytes(Bytes::copy_from_slice(zip))
+            .await
+            .unwrap();
+        self.store
+            .scenes()
+            .create(
+                env.id,
+                &blob.key,
+                squeezepose_store::scenes::SceneFormat::Zip,
+            )
+            .await
+            .unwrap();
     }
 
     /// A new API key.
