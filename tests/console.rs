@@ -120,7 +120,7 @@ fn an_operator_runs_the_whole_loop_in_the_console_and_a_reader_can_only_look() {
     );
     let report: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
     assert_eq!(report["ok"], true, "{report}");
-    assert_eq!(report["steps"].as_array().unwrap().len(), 11, "{report}");
+    assert_eq!(report["steps"].as_array().unwrap().len(), 12, "{report}");
     for name in [
         "environments",
         "environment",

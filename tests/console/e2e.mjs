@@ -117,6 +117,29 @@ try {
   await page.waitForSelector("td a:text('yard')");
   await shot(page, "environments");
 
+  // Accessible and responsive: every control of each page has a label, and at a tablet's width
+  // (768 px) no page scrolls sideways.
+  const unlabelled = [];
+  for (const hash of ["#/environments", "#/env/yard", "#/jobs", "#/try"]) {
+    for (const width of [1280, 768]) {
+      await page.setViewportSize({ width, height: 1024 });
+      await page.goto(`${base}/console${hash}`);
+      await page.waitForSelector("#view h2");
+      const found = await page.evaluate(() => ({
+        overflow: document.documentElement.scrollWidth - window.innerWidth,
+        unlabelled: [...document.querySelectorAll("input, select, textarea")]
+          .filter((e) => e.type !== "hidden" && !e.closest("[hidden]"))
+          .filter((e) => !(e.labels && e.labels.length) && !e.getAttribute("aria-label"))
+          .map((e) => e.outerHTML.slice(0, 80)),
+      }));
+      if (found.overflow > 0) throw new Error(`${hash} at ${width} px scrolls sideways by ${found.overflow} px`);
+      unlabelled.push(...found.unlabelled.map((u) => `${hash}: ${u}`));
+    }
+  }
+  if (unlabelled.length) throw new Error(`controls without a label: ${unlabelled.join("; ")}`);
+  await page.setViewportSize({ width: 1280, height: 800 });
+  step("every control labelled; no sideways scrolling at 768 px");
+
   await page.goto(`${base}/console#/try`);
   await page.selectOption("#try-env", "yard");
   await page.setInputFiles("#try-file", path.join(data, "image.jpg"));
