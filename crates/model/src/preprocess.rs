@@ -116,6 +116,27 @@ pub enum ImageFormat {
     Png,
 }
 
+impl ImageFormat {
+    /// The format of `bytes` from their signature, when it is one the preprocessing reads.
+    pub fn sniff(bytes: &[u8]) -> Option<Self> {
+        if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
+            Some(Self::Jpeg)
+        } else if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
+            Some(Self::Png)
+        } else {
+            None
+        }
+    }
+
+    /// Its media type (`image/jpeg`, `image/png`).
+    pub fn media_type(self) -> &'static str {
+        match self {
+            Self::Jpeg => "image/jpeg",
+            Self::Png => "image/png",
+        }
+    }
+}
+
 /// What [`Preprocessor::run_into`] did, for logs and benchmarks.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct PreprocessInfo {
@@ -461,13 +482,7 @@ fn read_frame(bytes: &[u8]) -> Result<Header, ImageError> {
     if bytes.is_empty() {
         return Err(ImageError::Empty);
     }
-    let format = if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
-        ImageFormat::Jpeg
-    } else if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
-        ImageFormat::Png
-    } else {
-        return Err(ImageError::UnsupportedFormat);
-    };
+    let format = ImageFormat::sniff(bytes).ok_or(ImageError::UnsupportedFormat)?;
     let (width, height, components) = match format {
         ImageFormat::Jpeg => jpeg_frame(bytes)?,
         ImageFormat::Png => png_frame(bytes)?,

@@ -154,17 +154,6 @@ pub struct SceneStatus {
     pub uploads: usize,
 }
 
-/// The media type of stored image bytes, from their first bytes.
-fn image_media_type(bytes: &[u8]) -> &'static str {
-    if bytes.starts_with(&[0xff, 0xd8, 0xff]) {
-        "image/jpeg"
-    } else if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
-        "image/png"
-    } else {
-        "application/octet-stream"
-    }
-}
-
 /// Headers for stored bytes served back: their type, no sniffing, and a policy under which the
 /// document cannot run anything if a browser opens it directly.
 pub(crate) fn file_headers(media_type: &str) -> [(header::HeaderName, String); 3] {
@@ -709,8 +698,9 @@ impl Manager {
         env_name: &str,
     ) -> Result<SceneStatus, ApiError> {
         let env = self.environment(caller, env_name, Role::Reader).await?;
+        // Newest first: the first is the current one.
         let scenes = self.store.scenes().list(env.id).await?;
-        let current = self.store.scenes().current(env.id).await?.ok_or_else(|| {
+        let current = scenes.first().ok_or_else(|| {
             ApiError::new(
                 ErrorCode::NotFound,
                 format!("environment {env_name:?} has no scene yet (PUT one to /v1/environments/{env_name}/scene)"),
@@ -751,7 +741,8 @@ impl Manager {
             .filter(|i| i.environment_id == env.id)
             .ok_or_else(not_found)?;
         let bytes = self.blobs.get(&image.blob_key).await?;
-        let media_type = image_media_type(&bytes);
+        let media_type = squeezepose_model::preprocess::ImageFormat::sniff(&bytes)
+            .map_or("application/octet-stream", |f| f.media_type());
         Ok((bytes, media_type))
     }
 

@@ -317,12 +317,8 @@ async fn every_route_answers_each_kind_of_key_as_its_role_and_scope_allow(db: Db
     let site = app.create_environment("site", None).await;
     let elsewhere = app.create_environment("elsewhere", None).await;
     // Version 1 with a report file, an image and a scene, for the routes that read them.
-    let report = app
-        .blobs
-        .put_bytes(bytes::Bytes::from_static(b"{\"images\":[]}"))
-        .await
-        .unwrap();
-    let metrics = serde_json::json!({"report_files": {REPORT_FILE: report.key}});
+    let report = app.put_blob(b"{\"images\":[]}").await;
+    let metrics = serde_json::json!({"report_files": {REPORT_FILE: report}});
     app.register_model_with_metrics(&site, &model_file(1), &metrics, true)
         .await;
     let image = app

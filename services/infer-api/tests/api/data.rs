@@ -393,8 +393,8 @@ async fn image_files_scene_status_and_report_files_are_read_back_only_by_their_n
     assert_eq!(scene["uploads"].as_u64(), Some(2));
     // Report files: only the names the version lists, never a path.
     let svg = b"<svg xmlns='http://www.w3.org/2000/svg'/>".to_vec();
-    let blob = app.blobs.put_bytes(svg.clone().into()).await.unwrap();
-    let metrics = serde_json::json!({"report_files": {"errors.svg": blob.key}});
+    let blob = app.put_blob(&svg).await;
+    let metrics = serde_json::json!({"report_files": {"errors.svg": blob}});
     app.register_model_with_metrics(&site, &model_file(1), &metrics, false)
         .await;
     let r = get(

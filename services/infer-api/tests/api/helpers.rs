@@ -308,15 +308,11 @@ impl TestApp {
         metrics: &serde_json::Value,
         activate: bool,
     ) -> Model {
-        let blob = self
-            .blobs
-            .put_bytes(Bytes::copy_from_slice(onnx))
-            .await
-            .unwrap();
+        let key = self.put_blob(onnx).await;
         let model = self
             .store
             .models()
-            .create_for_job(env.id, &blob.key, metrics, None)
+            .create_for_job(env.id, &key, metrics, None)
             .await
             .unwrap();
         if activate {
@@ -330,14 +326,19 @@ impl TestApp {
         }
     }
 
+    /// Stores `bytes` in the service's blob store; their key.
+    pub(crate) async fn put_blob(&self, bytes: &[u8]) -> String {
+        self.blobs
+            .put_bytes(Bytes::copy_from_slice(bytes))
+            .await
+            .unwrap()
+            .key
+    }
+
     /// Stores a real training image of `env` (bytes as given), as an import would; its id.
     pub(crate) async fn add_real_image(&self, env: &Environment, name: &str, bytes: &[u8]) -> i64 {
         use squeezepose_store::images::{NewImage, Source, Split};
-        let blob = self
-            .blobs
-            .put_bytes(Bytes::copy_from_slice(bytes))
-            .await
-            .unwrap();
+        let blob_key = self.put_blob(bytes).await;
         self.store
             .images()
             .create(&NewImage {
@@ -347,7 +348,7 @@ impl TestApp {
                 source: Source::Real,
                 pose: squeezepose_geom::Pose::identity(),
                 camera: None,
-                blob_key: blob.key,
+                blob_key,
                 produced_by_job: None,
             })
             .await
@@ -357,18 +358,10 @@ impl TestApp {
 
     /// Stores a scene archive for `env` without the upload's checks (a fixture).
     pub(crate) async fn put_scene_directly(&self, env: &Environment, zip: &[u8]) {
-        let blob = self
-            .blobs
-            .put_bytes(Bytes::copy_from_slice(zip))
-            .await
-            .unwrap();
+        let key = self.put_blob(zip).await;
         self.store
             .scenes()
-            .create(
-                env.id,
-                &blob.key,
-                squeezepose_store::scenes::SceneFormat::Zip,
-            )
+            .create(env.id, &key, squeezepose_store::scenes::SceneFormat::Zip)
             .await
             .unwrap();
     }
