@@ -40,7 +40,8 @@ pub(crate) struct AccuracyArgs {
     /// atrium).
     #[arg(long)]
     renders: Option<usize>,
-    /// A shorter run (a third of the epochs and renders).
+    /// A shorter run (a quarter of the training steps, a third of the renders, half the Atrium's
+    /// flights).
     #[arg(long)]
     quick: bool,
     /// Regenerate environments and flights that already exist under --dir.

@@ -16,7 +16,8 @@ const ENVIRONMENT: &str = "demo-atrium";
 /// Flags of `squeezepose demo`.
 #[derive(Debug, Args)]
 pub(crate) struct DemoArgs {
-    /// A smaller run (a third of the epochs and renders).
+    /// A smaller run (a quarter of the training steps, a third of the renders, half the Atrium's
+    /// flights).
     #[arg(long, env = "SQUEEZEPOSE_DEMO_QUICK")]
     quick: bool,
     /// Stop after the report instead of serving the trained model (with rendered views) as

@@ -80,7 +80,8 @@ pub(crate) struct TrainArgs {
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_EPOCHS", conflicts_with = "steps")]
     epochs: Option<usize>,
     /// Budget of optimizer steps (mini-batches): as many epochs as that takes (default: the
-    /// recipe's, which costs the same on a small set as on a large one).
+    /// recipe's 2000, which costs the same on a small set as on a large one, but at most 500
+    /// epochs, by which a small set has fit; a budget given here is taken whole).
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_STEPS")]
     steps: Option<usize>,
     /// The paper's fixed β of the PoseNet loss (metres per unit of quaternion distance, e.g. 500).
@@ -210,6 +211,10 @@ pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
     if let Some(e) = args.epochs {
         t.epochs = e;
         t.steps = None;
+    }
+    if args.steps.is_some() {
+        // A budget given explicitly is taken whole.
+        t.max_epochs = None;
     }
     t.steps = args.steps.or(t.steps);
     t.batch_size = args.batch_size.unwrap_or(t.batch_size);

@@ -12,7 +12,8 @@ use crate::protocol::{self, Protocol, ProtocolConfig, ProtocolReport};
 pub struct DemoConfig {
     /// Where everything is written (`./squeezepose-data/demo` by default).
     pub dir: PathBuf,
-    /// The smaller run (a third of the epochs and renders, half the Atrium's flights).
+    /// The smaller run (a quarter of the training steps, a third of the renders, half the Atrium's
+    /// flights).
     pub quick: bool,
     /// Regenerate everything instead of reusing what exists.
     pub fresh: bool,

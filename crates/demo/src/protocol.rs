@@ -87,7 +87,8 @@ pub struct ProtocolConfig {
     pub seeds: Vec<u64>,
     /// Views rendered for the augmented model (default: [`Protocol::default_renders`]).
     pub renders: Option<usize>,
-    /// A shorter run (fewer epochs and renders; for the quick demo and tests).
+    /// A shorter run (a quarter of the steps, a third of the renders; for the quick demo and
+    /// tests).
     pub quick: bool,
     /// Regenerate the environment and flights instead of reusing them.
     pub fresh: bool,
@@ -192,6 +193,8 @@ pub struct ProtocolReport {
     pub input: [usize; 2],
     /// Optimizer steps of each training (`None`: [`ProtocolReport::epochs`] epochs).
     pub steps: Option<usize>,
+    /// With a step budget, the most epochs a training takes (a small set stops there).
+    pub max_epochs: Option<usize>,
     /// Epochs of each training when there is no step budget.
     pub epochs: usize,
     /// Mini-batch size.
@@ -326,18 +329,24 @@ fn environment(
     })
 }
 
-/// The recipe a protocol trains with: the defaults, with fewer epochs in quick mode.
+/// The recipe a protocol trains with: the defaults, with a quarter of the steps (epochs) in quick
+/// mode.
 pub fn recipe(config: &ProtocolConfig, seed: u64) -> Recipe {
     let mut recipe = Recipe::default();
     recipe.train.seed = seed;
     recipe.train.progress = config.progress;
     recipe.train.checkpoint = None;
     if config.quick {
-        recipe.train.epochs = recipe.train.epochs.div_ceil(3);
-        recipe.train.steps = recipe.train.steps.map(|s| s.div_ceil(3));
+        recipe.train.epochs = recipe.train.epochs.div_ceil(QUICK_STEPS_DIVISOR);
+        recipe.train.steps = recipe.train.steps.map(|s| s.div_ceil(QUICK_STEPS_DIVISOR));
     }
     recipe
 }
+
+/// Quick mode trains for this fraction of the recipe's steps (measured: the quick demo on 2 cores
+/// took 14 min at a third; the augmented models still beat the plain ones where coverage is
+/// missing at a quarter).
+const QUICK_STEPS_DIVISOR: usize = 4;
 
 /// Runs one seed: environment, plain and augmented training, evaluation.
 fn run_seed(config: &ProtocolConfig, seed: u64) -> anyhow::Result<SeedRun> {
@@ -462,6 +471,10 @@ pub fn run(config: &ProtocolConfig) -> anyhow::Result<ProtocolReport> {
         protocol: config.protocol,
         input: [recipe.input.0, recipe.input.1],
         steps: recipe.train.steps,
+        max_epochs: recipe
+            .train
+            .max_epochs
+            .filter(|_| recipe.train.steps.is_some()),
         epochs: recipe.train.epochs,
         batch_size: recipe.train.batch_size,
         runs,
@@ -479,9 +492,10 @@ pub fn run(config: &ProtocolConfig) -> anyhow::Result<ProtocolReport> {
 /// The report as the paper's Table 3: per split, plain and augmented mean / median errors, the
 /// improvement, and the paper's figures where it has them.
 pub fn format_report(r: &ProtocolReport) -> String {
-    let length = match r.steps {
-        Some(n) => format!("{n} steps of {}", r.batch_size),
-        None => format!("{} epochs", r.epochs),
+    let length = match (r.steps, r.max_epochs) {
+        (Some(n), Some(e)) => format!("{n} steps of {} (at most {e} epochs)", r.batch_size),
+        (Some(n), None) => format!("{n} steps of {}", r.batch_size),
+        (None, _) => format!("{} epochs", r.epochs),
     };
     let mut s = format!(
         "{} protocol, {} seed(s) (mean over seeds), input {}×{}, {length}, {} rendered views\n",

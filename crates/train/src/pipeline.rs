@@ -42,6 +42,7 @@ impl Default for Recipe {
             photometric: true,
             train: TrainConfig {
                 steps: Some(2000),
+                max_epochs: Some(500),
                 batch_size: 16,
                 patience: None,
                 real_share: 0.25,
@@ -230,6 +231,31 @@ mod tests {
         let fov = |c: &Camera| (c.width as f64 / 2.0 / c.focal().0).atan();
         assert!((fov(&c) - fov(&r)).abs() < 1e-9);
         assert_eq!(render_camera(&c, 400), c);
+    }
+
+    #[test]
+    fn the_step_budget_stops_a_small_set_at_the_epoch_cap() {
+        let t = Recipe::default().train;
+        let (steps, cap) = (t.steps.unwrap(), t.max_epochs.unwrap());
+        // 19 images take 2 batches an epoch: the budget alone would be 1000 epochs.
+        assert_eq!(t.batches_per_epoch(19), 2);
+        assert_eq!(t.planned_epochs(19), cap);
+        // 498 images (the Puzzle with 479 renders) take 32 an epoch: the budget decides.
+        assert_eq!(t.planned_epochs(498), steps.div_ceil(32));
+        assert!(t.planned_epochs(498) < cap);
+        // Without the cap the budget is taken whole.
+        let whole = TrainConfig {
+            max_epochs: None,
+            ..t.clone()
+        };
+        assert_eq!(whole.planned_epochs(19), steps / 2);
+        // An epoch budget ignores the cap.
+        let epochs = TrainConfig {
+            steps: None,
+            epochs: 900,
+            ..t
+        };
+        assert_eq!(epochs.planned_epochs(19), 900);
     }
 
     #[test]

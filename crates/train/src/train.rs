@@ -107,6 +107,11 @@ pub struct TrainConfig {
     /// gets many epochs, a large one few). `None`: [`TrainConfig::epochs`].
     #[serde(default)]
     pub steps: Option<usize>,
+    /// With a step budget, at most this many epochs (`None`: the budget alone): a small set fits
+    /// long before it has taken the budget's steps (19 images at 16 a batch take 2 steps an
+    /// epoch, so 2000 steps would be 1000 epochs).
+    #[serde(default)]
+    pub max_epochs: Option<usize>,
     /// Images per mini-batch (capped at the training set's size).
     pub batch_size: usize,
     /// β of the paper's fixed PoseNet weighting, metres per unit of quaternion distance; `None`
@@ -157,6 +162,7 @@ impl Default for TrainConfig {
             mode: Mode::Full,
             epochs: 60,
             steps: None,
+            max_epochs: None,
             batch_size: 32,
             beta: None,
             lr: 1e-3,
@@ -191,10 +197,13 @@ impl TrainConfig {
     }
 
     /// Epochs a run over `n` training images takes: [`TrainConfig::epochs`], or as many as the
-    /// step budget needs.
+    /// step budget needs, capped at [`TrainConfig::max_epochs`].
     pub fn planned_epochs(&self, n: usize) -> usize {
         match self.steps {
-            Some(steps) => steps.div_ceil(self.batches_per_epoch(n).max(1)),
+            Some(steps) => {
+                let epochs = steps.div_ceil(self.batches_per_epoch(n).max(1));
+                self.max_epochs.map_or(epochs, |m| epochs.min(m.max(1)))
+            }
             None => self.epochs,
         }
     }
