@@ -45,7 +45,9 @@ impl Default for Recipe {
                 max_epochs: Some(500),
                 batch_size: 16,
                 patience: None,
-                real_share: 0.25,
+                // Real and rendered images as they come: repeating the real ones (a 25 % share)
+                // pulled oblique views towards the real flight's nadir poses (README).
+                real_share: 0.0,
                 ..TrainConfig::default()
             },
         }
