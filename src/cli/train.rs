@@ -208,15 +208,7 @@ pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
     };
     let t = &mut recipe.train;
     t.mode = args.mode;
-    if let Some(e) = args.epochs {
-        t.epochs = e;
-        t.steps = None;
-    }
-    if args.steps.is_some() {
-        // A budget given explicitly is taken whole.
-        t.max_epochs = None;
-    }
-    t.steps = args.steps.or(t.steps);
+    t.set_length(args.epochs, args.steps);
     t.batch_size = args.batch_size.unwrap_or(t.batch_size);
     t.beta = args.beta;
     t.lr = args.lr.unwrap_or(t.lr);

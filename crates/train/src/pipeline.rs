@@ -251,6 +251,12 @@ mod tests {
             ..t.clone()
         };
         assert_eq!(whole.planned_epochs(19), steps / 2);
+        // A budget given by the user (`--steps`, a job's `steps`) is taken whole too.
+        let mut given = t.clone();
+        given.set_length(None, Some(3000));
+        assert_eq!(given.planned_epochs(19), 1500);
+        given.set_length(Some(7), None);
+        assert_eq!(given.planned_epochs(19), 7);
         // An epoch budget ignores the cap.
         let epochs = TrainConfig {
             steps: None,

@@ -196,6 +196,20 @@ impl TrainConfig {
         }
     }
 
+    /// Applies a run length a user gave (`--epochs` / `--steps`, a job's `epochs` / `steps`):
+    /// epochs replace the step budget; a step budget given explicitly is taken whole (no
+    /// [`TrainConfig::max_epochs`] cap).
+    pub fn set_length(&mut self, epochs: Option<usize>, steps: Option<usize>) {
+        if let Some(e) = epochs {
+            self.epochs = e;
+            self.steps = None;
+        }
+        if let Some(s) = steps {
+            self.steps = Some(s);
+            self.max_epochs = None;
+        }
+    }
+
     /// Epochs a run over `n` training images takes: [`TrainConfig::epochs`], or as many as the
     /// step budget needs, capped at [`TrainConfig::max_epochs`].
     pub fn planned_epochs(&self, n: usize) -> usize {

@@ -52,15 +52,7 @@ pub fn recipe(params: &TrainParams) -> Result<Recipe, String> {
         TrainMode::Head => Mode::Head,
         TrainMode::Full => Mode::Full,
     };
-    if let Some(e) = params.epochs {
-        t.epochs = e;
-        t.steps = None;
-    }
-    if params.steps.is_some() {
-        // A budget given explicitly is taken whole.
-        t.max_epochs = None;
-    }
-    t.steps = params.steps.or(t.steps);
+    t.set_length(params.epochs, params.steps);
     t.batch_size = params.batch_size.unwrap_or(t.batch_size);
     t.lr = params.lr.unwrap_or(t.lr);
     t.beta = params.beta;
