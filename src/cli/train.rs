@@ -6,9 +6,18 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 use squeezepose_dataset::LoadOptions;
-use squeezepose_model::{ModelSpec, Preprocessor, ResizePolicy};
+use squeezepose_model::{Preprocessor, ResizePolicy};
 use squeezepose_train::pipeline::rendered_views;
 use squeezepose_train::{Init, Mode, Recipe, load_init, load_samples};
+
+/// What the descriptor FC reads (`--descriptor`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum Descriptor {
+    /// The last feature map's global average.
+    Global,
+    /// The last feature map, flattened.
+    Spatial,
+}
 
 /// Flags of `squeezepose train`.
 #[derive(Debug, Args)]
@@ -89,6 +98,11 @@ pub(crate) struct TrainArgs {
     /// homoscedastic weighting), which suits a scene of any size.
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_BETA")]
     beta: Option<f64>,
+    /// What the descriptor FC reads: `global` (the last feature map averaged over the image, as
+    /// SqueezeNet pools) or `spatial` (the whole map flattened: keeps where features are; its FC
+    /// is tied to the input size). Default: the recipe's.
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_DESCRIPTOR", value_enum)]
+    descriptor: Option<Descriptor>,
     /// Network input size WxH (default: the recipe's).
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_INPUT", value_parser = parse_size)]
     input: Option<(usize, usize)>,
@@ -177,7 +191,10 @@ pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
     let (w, h) = args.input.unwrap_or(recipe.input);
     recipe.input = (w, h);
     recipe.photometric = !args.no_augment;
-    let spec = ModelSpec::squeezenet11(w, h);
+    if let Some(d) = args.descriptor {
+        recipe.spatial_descriptor = d == Descriptor::Spatial;
+    }
+    let spec = recipe.spec();
     spec.validate()
         .map_err(anyhow::Error::msg)
         .context("--input")?;

@@ -18,7 +18,7 @@ use anyhow::Context;
 use serde::Serialize;
 use squeezepose_dataset::{Dataset, LoadOptions};
 use squeezepose_geom::{Camera, Pose};
-use squeezepose_model::{ModelSpec, Preprocessor, ResizePolicy};
+use squeezepose_model::{Preprocessor, ResizePolicy};
 use squeezepose_render::{LoadOptions as MeshOptions, Scene, load_scene};
 use squeezepose_train::pipeline::{default_sampler, rendered_views};
 use squeezepose_train::{EvalReport, Init, Recipe, evaluate_file, load_samples};
@@ -358,7 +358,7 @@ fn run_seed(config: &ProtocolConfig, seed: u64) -> anyhow::Result<SeedRun> {
 
     let recipe = recipe(config, seed);
     let (w, h) = recipe.input;
-    let spec = ModelSpec::squeezenet11(w, h);
+    let spec = recipe.spec();
     let pre = Preprocessor::new(w as u32, h as u32, ResizePolicy::CoverCenterCrop);
     let real = load_samples(&env.train, &pre)?;
     let training: Vec<Pose> = env.train.images.iter().map(|i| i.pose).collect();

@@ -154,6 +154,7 @@ pub fn build_model_proto(
                 let p = g.node("GlobalAveragePool", "gap", &[&x], vec![]);
                 g.node("Flatten", "gap.flatten", &[&p], vec![int("axis", 1)])
             }
+            Layer::Flatten => g.node("Flatten", "flatten", &[&x], vec![int("axis", 1)]),
             Layer::Fc(f) => g.fc(f, &x, spec),
         };
         hw = [shape[1], shape[2]];

@@ -182,6 +182,9 @@ pub enum Layer {
     Fire(FireLayer),
     /// Global average pooling over H×W, then flattening to `[N, C]`.
     GlobalAvgPool,
+    /// Flattening `[N, C, H, W]` to `[N, C·H·W]` (channel-major, as ONNX `Flatten`): a descriptor
+    /// that keeps where in the image each feature fired (see [`ModelSpec::with_spatial_descriptor`]).
+    Flatten,
     /// Fully connected layer.
     Fc(FcLayer),
 }
@@ -340,7 +343,7 @@ impl ModelSpec {
             match layer {
                 Layer::Conv(c) => out.push(c.clone()),
                 Layer::Fire(f) => out.extend(f.convs()),
-                Layer::MaxPool(_) | Layer::GlobalAvgPool | Layer::Fc(_) => {}
+                Layer::MaxPool(_) | Layer::GlobalAvgPool | Layer::Flatten | Layer::Fc(_) => {}
             }
         }
         out
@@ -415,6 +418,7 @@ impl ModelSpec {
                 Layer::MaxPool(p) => [shape[0], p.output_size(shape[1]), p.output_size(shape[2])],
                 Layer::Fire(f) => [f.out_channels(), shape[1], shape[2]],
                 Layer::GlobalAvgPool => [shape[0], 1, 1],
+                Layer::Flatten => [shape[0] * shape[1] * shape[2], 1, 1],
                 Layer::Fc(f) => [f.out_features, 1, 1],
             };
             out.push(shape);
@@ -433,6 +437,46 @@ impl ModelSpec {
                 _ => None,
             })
             .unwrap_or(3)
+    }
+
+    /// Width of the pooled trunk output (the input of the descriptor FC): the trunk's channels
+    /// after global average pooling, channels × H × W after [`Layer::Flatten`].
+    pub fn pooled_features(&self) -> usize {
+        self.layers
+            .iter()
+            .zip(self.activation_shapes())
+            .find(|(l, _)| matches!(l, Layer::GlobalAvgPool | Layer::Flatten))
+            .map_or_else(|| self.trunk_channels(), |(_, shape)| shape[0])
+    }
+
+    /// Whether the trunk output is flattened (a spatial descriptor) rather than averaged.
+    pub fn spatial_descriptor(&self) -> bool {
+        self.layers.iter().any(|l| matches!(l, Layer::Flatten))
+    }
+
+    /// The same network with the global average pooling replaced by [`Layer::Flatten`]: the
+    /// descriptor FC reads every position of the last feature map (`C·H·W` inputs, e.g. 512 × 4 × 3
+    /// at 80 × 60) instead of their mean, so the pose regression sees where in the image the
+    /// features are (perspective, the horizon's place) rather than only which are present. The FC
+    /// then depends on the input size.
+    pub fn with_spatial_descriptor(mut self) -> Self {
+        let Some(at) = self
+            .layers
+            .iter()
+            .position(|l| matches!(l, Layer::GlobalAvgPool))
+        else {
+            return self;
+        };
+        let before = if at == 0 {
+            [3, self.input_height, self.input_width]
+        } else {
+            self.activation_shapes()[at - 1]
+        };
+        self.layers[at] = Layer::Flatten;
+        if let Some(Layer::Fc(f)) = self.layers.get_mut(at + 1) {
+            f.in_features = before[0] * before[1] * before[2];
+        }
+        self
     }
 
     /// Total number of scalar parameters (BatchNorm statistics included).
@@ -459,7 +503,7 @@ impl ModelSpec {
                         total += conv_macs(&c, hw[0], hw[1]);
                     }
                 }
-                Layer::GlobalAvgPool => hw = [1, 1],
+                Layer::GlobalAvgPool | Layer::Flatten => hw = [1, 1],
                 Layer::Fc(f) => total += (f.in_features * f.out_features) as u64,
             }
         }
@@ -518,7 +562,19 @@ impl ModelSpec {
                     }
                     channels = f.out_channels();
                 }
-                Layer::GlobalAvgPool => flat = true,
+                Layer::GlobalAvgPool => {
+                    if flat {
+                        return Err("the trunk output is pooled twice".into());
+                    }
+                    flat = true;
+                }
+                Layer::Flatten => {
+                    if flat {
+                        return Err("the trunk output is pooled twice".into());
+                    }
+                    flat = true;
+                    channels *= hw[0] * hw[1];
+                }
                 Layer::Fc(f) => {
                     if !flat || f.in_features != channels {
                         return Err(format!(
@@ -531,7 +587,7 @@ impl ModelSpec {
             }
         }
         if !flat {
-            return Err("the layer list has no global average pooling".into());
+            return Err("the layer list has no pooling (global average or flatten)".into());
         }
         for (head, outs) in [(&self.position_head, 3), (&self.rotation_head, 4)] {
             if head.in_features != channels || head.out_features != outs {
@@ -563,6 +619,26 @@ mod tests {
         assert_eq!(shapes[12], [512, 1, 1]);
         assert_eq!(shapes[13], [500, 1, 1]);
         assert_eq!(spec.trunk_channels(), 512);
+    }
+
+    #[test]
+    fn the_spatial_descriptor_reads_every_position_of_the_last_feature_map() {
+        // 80 x 60: conv1 39 x 29, pools 19 x 14, 9 x 7, 4 x 3.
+        let spec = ModelSpec::squeezenet11(80, 60).with_spatial_descriptor();
+        spec.validate().unwrap();
+        assert!(spec.spatial_descriptor());
+        assert_eq!(spec.activation_shapes()[11], [512, 3, 4]);
+        assert_eq!(spec.pooled_features(), 512 * 3 * 4);
+        assert_eq!(ModelSpec::squeezenet11(80, 60).pooled_features(), 512);
+        let fc = spec.params().into_iter().find(|p| p.name == "fc.weight");
+        assert_eq!(fc.unwrap().shape, vec![500, 512 * 12]);
+        // The FC's width is tied to the input size: another size is another network.
+        let mut other = spec.clone();
+        other.input_width = 96;
+        assert!(other.validate().unwrap_err().contains("fc"));
+        // Applying it twice changes nothing; the conv trunk is the same as the global one's.
+        assert_eq!(spec.clone().with_spatial_descriptor(), spec);
+        assert_eq!(spec.convs(), ModelSpec::squeezenet11(80, 60).convs());
     }
 
     #[test]

@@ -37,7 +37,18 @@ fn tract(threads: usize, workers: usize) -> EngineOptions {
 #[test]
 fn tract_matches_an_independent_forward_pass() {
     // Odd sizes exercise the ceil-mode pooling pads: 75 -> 37 -> 18 -> 9 -> 4, 67 -> 33 -> 16 -> 8 -> 4.
-    let spec = ModelSpec::squeezenet11(75, 67);
+    tract_matches_the_reference(ModelSpec::squeezenet11(75, 67));
+}
+
+#[test]
+fn tract_matches_an_independent_forward_pass_with_the_spatial_descriptor() {
+    // A non-square last map (80 x 60 -> 4 x 3) catches a transposed flattening order.
+    let spec = ModelSpec::squeezenet11(80, 60).with_spatial_descriptor();
+    assert_eq!(spec.pooled_features(), 512 * 12);
+    tract_matches_the_reference(spec);
+}
+
+fn tract_matches_the_reference(spec: ModelSpec) {
     let weights = common::busy_weights(&spec, 11);
     let meta = common::test_meta();
     let bytes = write_onnx(&spec, &weights, &meta).unwrap();

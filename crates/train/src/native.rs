@@ -362,6 +362,10 @@ enum Tape<T> {
         channels: usize,
         hw: usize,
     },
+    Flatten {
+        channels: usize,
+        hw: usize,
+    },
 }
 
 struct FcTape<T> {
@@ -639,6 +643,29 @@ impl<'a, T: Real> Engine<'a, T> {
                     inputs.push(Vec::new());
                     return Ok((f, tapes, inputs));
                 }
+                Layer::Flatten => {
+                    // `[C, N·HW]` → `[C·HW, N]`: feature `c·HW + p` of image `b` is
+                    // `x[c][b·HW + p]` (ONNX Flatten's order on NCHW).
+                    let plane = hw.0 * hw.1;
+                    let channels = x.len() / (n * plane);
+                    let mut f = self.ws.take(x.len());
+                    f.par_chunks_mut(n * plane)
+                        .zip(x.par_chunks(n * plane))
+                        .for_each(|(out, row)| {
+                            for (b, img) in row.chunks(plane).enumerate() {
+                                for (p, &v) in img.iter().enumerate() {
+                                    out[p * n + b] = v;
+                                }
+                            }
+                        });
+                    tapes.push(Tape::Flatten {
+                        channels,
+                        hw: plane,
+                    });
+                    self.ws.give(x);
+                    inputs.push(Vec::new());
+                    return Ok((f, tapes, inputs));
+                }
                 Layer::Fc(_) => unreachable!("validated specs pool before any FC layer"),
             };
             // Backward passes read the input of 1×1 convolutions (their columns): of fire
@@ -646,7 +673,7 @@ impl<'a, T: Real> Engine<'a, T> {
             let needed = match &tape {
                 Tape::Conv(t) => t.pointwise(),
                 Tape::Fire { .. } => true,
-                Tape::Pool { .. } | Tape::Gap { .. } => false,
+                Tape::Pool { .. } | Tape::Gap { .. } | Tape::Flatten { .. } => false,
             };
             tapes.push(tape);
             let prev = std::mem::replace(&mut x, next);
@@ -658,7 +685,7 @@ impl<'a, T: Real> Engine<'a, T> {
             }
         }
         Err(TrainError::Config(
-            "the spec has no global average pooling".into(),
+            "the spec has no pooling (global average or flatten)".into(),
         ))
     }
 
@@ -706,7 +733,7 @@ impl<'a, T: Real> Engine<'a, T> {
         let mut after_pool = false;
         for layer in &spec.layers {
             match layer {
-                Layer::GlobalAvgPool => after_pool = true,
+                Layer::GlobalAvgPool | Layer::Flatten => after_pool = true,
                 Layer::Fc(f) if after_pool => {
                     let (y, t) = self.fc(f, x)?;
                     tapes.push(t);
@@ -898,6 +925,19 @@ impl<'a, T: Real> Engine<'a, T> {
                         });
                     dx
                 }
+                Tape::Flatten { channels, hw } => {
+                    let mut dx = self.ws.take(channels * n * hw);
+                    dx.par_chunks_mut(n * hw)
+                        .zip(dfeatures.par_chunks(n * hw))
+                        .for_each(|(row, df)| {
+                            for (b, img) in row.chunks_mut(*hw).enumerate() {
+                                for (p, v) in img.iter_mut().enumerate() {
+                                    *v = df[p * n + b];
+                                }
+                            }
+                        });
+                    dx
+                }
                 Tape::Pool {
                     channels,
                     in_len,
@@ -974,7 +1014,7 @@ impl<'a, T: Real> Engine<'a, T> {
                         self.recycle_conv(ct);
                     }
                 }
-                Tape::Pool { .. } | Tape::Gap { .. } => {}
+                Tape::Pool { .. } | Tape::Gap { .. } | Tape::Flatten { .. } => {}
             }
         }
     }
@@ -1286,11 +1326,11 @@ fn check<T: Real>(net: &Net, images: usize, n: usize) -> Result<(), TrainError> 
 }
 
 fn check_features<T: Real>(net: &Net, features: usize, n: usize) -> Result<(), TrainError> {
-    if net.dtype() != T::DTYPE || n == 0 || features != n * net.spec().trunk_channels() {
+    if net.dtype() != T::DTYPE || n == 0 || features != n * net.spec().pooled_features() {
         return Err(TrainError::Config(format!(
             "{features} {:?} values are not {n} feature vectors of {} for a {:?} network",
             T::DTYPE,
-            net.spec().trunk_channels(),
+            net.spec().pooled_features(),
             net.dtype()
         )));
     }

@@ -211,7 +211,7 @@ impl Net {
         let mut after_pool = false;
         for layer in &self.spec.layers {
             match layer {
-                Layer::GlobalAvgPool => after_pool = true,
+                Layer::GlobalAvgPool | Layer::Flatten => after_pool = true,
                 Layer::Fc(f) if after_pool => x = self.fc(f, &x)?,
                 _ => {}
             }
@@ -239,11 +239,12 @@ impl Net {
                     Tensor::cat(&[&e1, &e3], 1)?
                 }
                 Layer::GlobalAvgPool => return Ok(x.mean((2, 3))?),
+                Layer::Flatten => return Ok(x.flatten_from(1)?),
                 Layer::Fc(_) => unreachable!("validated specs pool before any FC layer"),
             };
         }
         Err(TrainError::Config(
-            "the spec has no global average pooling".into(),
+            "the spec has no pooling (global average or flatten)".into(),
         ))
     }
 

@@ -7,6 +7,7 @@ use std::collections::BTreeMap;
 
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Tensor, Var, WithDType};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// Adam hyper-parameters.
@@ -158,6 +159,9 @@ struct Hyper {
 /// One element-wise Adam update on the CPU, in `T`, as the candle-op formulation computes it:
 /// `m = β1 m + (1 − β1) g`, `v = β2 v + (1 − β2) g²`, `w −= (lr / bc1) m / (sqrt(v / bc2) + ε)`,
 /// then `w −= lr · wd · w_old`.
+/// Elements of one parallel chunk of the Adam update.
+const UPDATE_CHUNK: usize = 1 << 14;
+
 fn update<T: WithDType>(
     w: &Tensor,
     g: &Tensor,
@@ -180,22 +184,36 @@ fn update<T: WithDType>(
     let c = T::from_f64;
     let (b1, b1c, b2, b2c) = (c(h.beta1), c(1.0 - h.beta1), c(h.beta2), c(1.0 - h.beta2));
     let (step, inv_bc2, eps, decay) = (c(h.step), c(h.inv_bc2), c(h.eps), c(h.decay));
-    let mut next = Vec::with_capacity(wv.len());
-    let mut m_out = Vec::with_capacity(wv.len());
-    let mut v_out = Vec::with_capacity(wv.len());
-    for i in 0..wv.len() {
-        let g = gv[i];
-        let m = mv[i] * b1 + g * b1c;
-        let v = vv[i] * b2 + g * g * b2c;
-        let denom = T::from_f64((v * inv_bc2).to_f64().sqrt()) + eps;
-        let mut x = wv[i] - m * step / denom;
-        if h.decay > 0.0 {
-            x -= wv[i] * decay;
+    // Element-wise, so the chunks (in parallel) give the same numbers as one pass whatever the
+    // thread count.
+    let mut next = vec![c(0.0); wv.len()];
+    let mut m_out = vec![c(0.0); wv.len()];
+    let mut v_out = vec![c(0.0); wv.len()];
+    let update_chunk = |k: usize, (next, (m_out, v_out)): (&mut [T], (&mut [T], &mut [T]))| {
+        let at = k * UPDATE_CHUNK;
+        for (i, (x, (m, v))) in next
+            .iter_mut()
+            .zip(m_out.iter_mut().zip(v_out.iter_mut()))
+            .enumerate()
+        {
+            let (w, g) = (wv[at + i], gv[at + i]);
+            *m = mv[at + i] * b1 + g * b1c;
+            *v = vv[at + i] * b2 + g * g * b2c;
+            let denom = T::from_f64((*v * inv_bc2).to_f64().sqrt()) + eps;
+            *x = w - *m * step / denom;
+            if h.decay > 0.0 {
+                *x -= w * decay;
+            }
         }
-        next.push(x);
-        m_out.push(m);
-        v_out.push(v);
-    }
+    };
+    next.par_chunks_mut(UPDATE_CHUNK)
+        .zip(
+            m_out
+                .par_chunks_mut(UPDATE_CHUNK)
+                .zip(v_out.par_chunks_mut(UPDATE_CHUNK)),
+        )
+        .enumerate()
+        .for_each(|(k, c)| update_chunk(k, c));
     let shape = w.shape();
     Ok((
         Tensor::from_vec(next, shape, w.device())?,

@@ -7,7 +7,7 @@
 use std::sync::Arc;
 
 use squeezepose_geom::{Camera, Pose};
-use squeezepose_model::{IMAGENET_MEAN, IMAGENET_STD, Preprocessor};
+use squeezepose_model::{IMAGENET_MEAN, IMAGENET_STD, ModelSpec, Preprocessor};
 use squeezepose_render::envelope::{Envelope, EnvelopeConfig};
 use squeezepose_render::sampler::Sampler;
 use squeezepose_render::{PhotometricConfig, PhotometricParams, RenderOptions, Renderer, Scene};
@@ -30,6 +30,9 @@ pub struct Recipe {
     pub val_fraction: f64,
     /// Photometric augmentation of every training batch (real and rendered images alike).
     pub photometric: bool,
+    /// The descriptor FC reads the flattened last feature map instead of its global average
+    /// ([`ModelSpec::with_spatial_descriptor`]).
+    pub spatial_descriptor: bool,
     /// Training hyper-parameters (epochs, learning rate, weighting, mixing).
     pub train: TrainConfig,
 }
@@ -40,6 +43,7 @@ impl Default for Recipe {
             input: (80, 60),
             val_fraction: 0.1,
             photometric: true,
+            spatial_descriptor: false,
             train: TrainConfig {
                 steps: Some(2000),
                 max_epochs: Some(500),
@@ -55,6 +59,17 @@ impl Default for Recipe {
 }
 
 impl Recipe {
+    /// The network this recipe trains: SqueezePoseNet at [`Recipe::input`], with the spatial
+    /// descriptor when [`Recipe::spatial_descriptor`] is set.
+    pub fn spec(&self) -> ModelSpec {
+        let spec = ModelSpec::squeezenet11(self.input.0, self.input.1);
+        if self.spatial_descriptor {
+            spec.with_spatial_descriptor()
+        } else {
+            spec
+        }
+    }
+
     /// The validation fraction for a set of `real` training images: [`Recipe::val_fraction`], or 0
     /// below [`MIN_REAL_FOR_VALIDATION`].
     pub fn val_fraction_for(&self, real: usize) -> f64 {

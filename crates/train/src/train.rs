@@ -556,95 +556,122 @@ pub fn train_observed(
             epoch_seed(config.seed, epoch),
         );
         let mut loss_sum = 0.0;
-        for b in 0..batches_per_epoch {
-            let idx = &order[b * batch_size..((b + 1) * batch_size).min(n)];
-            let progress = (epoch - 1) as f64 + b as f64 / batches_per_epoch as f64;
-            lr = config.schedule.rate(config.lr, progress, epochs);
-            let ids = Tensor::from_vec(
-                idx.iter().map(|&i| i as u32).collect::<Vec<_>>(),
-                idx.len(),
-                &dev,
-            )?;
-            let pos_gt = train_split.positions.index_select(&ids, 0)?;
-            let rot_gt = train_split.rotations.index_select(&ids, 0)?;
-            let weights = match (&learned, config.beta) {
-                (Some(l), _) => l.weights(),
-                (None, beta) => LossWeights::from(beta.unwrap_or_default() / scale as f64),
-            };
-            let (value, terms, grads, stats) = if native {
-                let pg = pos_gt.flatten_all()?.to_vec1::<f32>()?;
-                let rg = rot_gt.flatten_all()?.to_vec1::<f32>()?;
-                let step = match &train_split.features {
-                    Some(f) => {
-                        let fb = f.index_select(&ids, 0)?.flatten_all()?.to_vec1::<f32>()?;
-                        native::head_step(&net, &fb, idx.len(), &pg, &rg, weights)?
+        // Full mode: the next batches are copied and augmented on their own thread while this
+        // one trains (the engine leaves part of the cores idle); the same buffers, in the same
+        // order, as computing them in the loop.
+        std::thread::scope(|scope| -> Result<(), TrainError> {
+            let batch_idx = |b: usize| &order[b * batch_size..((b + 1) * batch_size).min(n)];
+            let (tx, prefetched) = std::sync::mpsc::sync_channel::<Vec<f32>>(1);
+            if train_split.features.is_none() {
+                scope.spawn(move || {
+                    for b in 0..batches_per_epoch {
+                        let x = batch_buffer(data, batch_idx(b), epoch, b + 1, config.seed);
+                        if tx.send(x).is_err() {
+                            break;
+                        }
                     }
-                    None => {
-                        let x = batch_buffer(data, idx, epoch, b + 1, config.seed);
-                        native::train_step_with(
-                            &mut workspace,
-                            &net,
-                            &x,
-                            idx.len(),
-                            &pg,
-                            &rg,
-                            weights,
-                        )?
-                    }
-                };
-                (
-                    step.loss as f32,
-                    step.terms,
-                    StepGrads::Named(step.grads),
-                    step.batch_stats,
-                )
-            } else {
-                let (pos, rot, stats) = match &train_split.features {
-                    Some(f) => {
-                        let (p, r) = net.head(&f.index_select(&ids, 0)?)?;
-                        (p, r, Vec::new())
-                    }
-                    None => {
-                        let x = batch_tensor(data, idx, epoch, b + 1, config.seed, &dev)?;
-                        let fw = net.forward(&x, BnMode::Train)?;
-                        (fw.position, fw.rotation, fw.batch_stats)
-                    }
-                };
-                let (lp, lq) = posenet_terms(&pos, &rot, &pos_gt, &rot_gt)?;
-                let loss =
-                    (lp.affine(weights.position, 0.0)? + lq.affine(weights.rotation, 0.0)?)?;
-                let value = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
-                let terms = [
-                    lp.to_dtype(DType::F64)?.to_scalar::<f64>()?,
-                    lq.to_dtype(DType::F64)?.to_scalar::<f64>()?,
-                ];
-                (value, terms, StepGrads::Candle(loss), stats)
-            };
-            if !value.is_finite() {
-                bar.abandon_with_message(format!("epoch {epoch}: loss is {value}"));
-                return Err(TrainError::NonFinite {
-                    epoch,
-                    batch: b + 1,
-                    value,
-                    checkpoint: config.checkpoint.clone().filter(|p| p.exists()),
                 });
             }
-            loss_sum += match &learned {
-                Some(l) => l.loss(terms[0], terms[1]),
-                None => value as f64,
+            let next_batch = || {
+                prefetched
+                    .recv()
+                    .map_err(|_| TrainError::Config("the batch preparation thread stopped".into()))
             };
-            if let Some(l) = &mut learned {
-                l.step(terms[0], terms[1], WEIGHTING_LR_FACTOR * lr);
+            for b in 0..batches_per_epoch {
+                let idx = batch_idx(b);
+                let progress = (epoch - 1) as f64 + b as f64 / batches_per_epoch as f64;
+                lr = config.schedule.rate(config.lr, progress, epochs);
+                let ids = Tensor::from_vec(
+                    idx.iter().map(|&i| i as u32).collect::<Vec<_>>(),
+                    idx.len(),
+                    &dev,
+                )?;
+                let pos_gt = train_split.positions.index_select(&ids, 0)?;
+                let rot_gt = train_split.rotations.index_select(&ids, 0)?;
+                let weights = match (&learned, config.beta) {
+                    (Some(l), _) => l.weights(),
+                    (None, beta) => LossWeights::from(beta.unwrap_or_default() / scale as f64),
+                };
+                let (value, terms, grads, stats) = if native {
+                    let pg = pos_gt.flatten_all()?.to_vec1::<f32>()?;
+                    let rg = rot_gt.flatten_all()?.to_vec1::<f32>()?;
+                    let step = match &train_split.features {
+                        Some(f) => {
+                            let fb = f.index_select(&ids, 0)?.flatten_all()?.to_vec1::<f32>()?;
+                            native::head_step(&net, &fb, idx.len(), &pg, &rg, weights)?
+                        }
+                        None => {
+                            let x = next_batch()?;
+                            native::train_step_with(
+                                &mut workspace,
+                                &net,
+                                &x,
+                                idx.len(),
+                                &pg,
+                                &rg,
+                                weights,
+                            )?
+                        }
+                    };
+                    (
+                        step.loss as f32,
+                        step.terms,
+                        StepGrads::Named(step.grads),
+                        step.batch_stats,
+                    )
+                } else {
+                    let (pos, rot, stats) = match &train_split.features {
+                        Some(f) => {
+                            let (p, r) = net.head(&f.index_select(&ids, 0)?)?;
+                            (p, r, Vec::new())
+                        }
+                        None => {
+                            let x = Tensor::from_vec(
+                                next_batch()?,
+                                (idx.len(), 3, data.height, data.width),
+                                &dev,
+                            )?;
+                            let fw = net.forward(&x, BnMode::Train)?;
+                            (fw.position, fw.rotation, fw.batch_stats)
+                        }
+                    };
+                    let (lp, lq) = posenet_terms(&pos, &rot, &pos_gt, &rot_gt)?;
+                    let loss =
+                        (lp.affine(weights.position, 0.0)? + lq.affine(weights.rotation, 0.0)?)?;
+                    let value = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
+                    let terms = [
+                        lp.to_dtype(DType::F64)?.to_scalar::<f64>()?,
+                        lq.to_dtype(DType::F64)?.to_scalar::<f64>()?,
+                    ];
+                    (value, terms, StepGrads::Candle(loss), stats)
+                };
+                if !value.is_finite() {
+                    bar.abandon_with_message(format!("epoch {epoch}: loss is {value}"));
+                    return Err(TrainError::NonFinite {
+                        epoch,
+                        batch: b + 1,
+                        value,
+                        checkpoint: config.checkpoint.clone().filter(|p| p.exists()),
+                    });
+                }
+                loss_sum += match &learned {
+                    Some(l) => l.loss(terms[0], terms[1]),
+                    None => value as f64,
+                };
+                if let Some(l) = &mut learned {
+                    l.step(terms[0], terms[1], WEIGHTING_LR_FACTOR * lr);
+                }
+                match grads {
+                    StepGrads::Named(g) => adam.step_named(&vars, &g, lr)?,
+                    StepGrads::Candle(loss) => adam.step(&vars, &loss.backward()?, lr)?,
+                }
+                if !stats.is_empty() {
+                    net.update_running_stats(&stats, config.bn_momentum)?;
+                }
+                bar.inc(1);
             }
-            match grads {
-                StepGrads::Named(g) => adam.step_named(&vars, &g, lr)?,
-                StepGrads::Candle(loss) => adam.step(&vars, &loss.backward()?, lr)?,
-            }
-            if !stats.is_empty() {
-                net.update_running_stats(&stats, config.bn_momentum)?;
-            }
-            bar.inc(1);
-        }
+            Ok(())
+        })?;
         let train_seconds = t0.elapsed().as_secs_f64();
         let val = if data.val.is_empty() {
             None
@@ -804,23 +831,6 @@ fn describe(r: &EpochRecord, epochs: usize) -> String {
 enum StepGrads {
     Named(native::Grads),
     Candle(Tensor),
-}
-
-/// Copies the samples `idx` into one `[n, 3, H, W]` tensor and applies the augmentation.
-fn batch_tensor(
-    data: &TrainData,
-    idx: &[usize],
-    epoch: usize,
-    batch: usize,
-    seed: u64,
-    dev: &Device,
-) -> Result<Tensor, TrainError> {
-    let buf = batch_buffer(data, idx, epoch, batch, seed);
-    Ok(Tensor::from_vec(
-        buf,
-        (idx.len(), 3, data.height, data.width),
-        dev,
-    )?)
 }
 
 /// The samples `idx` as one `[n, 3, H, W]` buffer, augmented.

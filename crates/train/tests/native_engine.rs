@@ -281,6 +281,16 @@ fn the_native_engine_matches_candle_autograd_on_squeezenet11_in_f32() {
 }
 
 #[test]
+fn the_native_engine_matches_candle_autograd_with_the_spatial_descriptor() {
+    // 56 x 40 ends on a 3 x 2 map (W x H): a transposed flattening would be caught.
+    let spec = ModelSpec::squeezenet11(56, 40).with_spatial_descriptor();
+    assert_eq!(spec.activation_shapes()[11], [512, 2, 3]);
+    assert_eq!(spec.pooled_features(), 512 * 6);
+    let worst = compare::<f32>(&spec, 3, DType::F32, 1e-3);
+    eprintln!("f32 worst relative error {worst:e}");
+}
+
+#[test]
 fn the_native_engine_matches_candle_autograd_on_squeezenet11_in_f64() {
     let spec = ModelSpec::squeezenet11(32, 32);
     let worst = compare::<f64>(&spec, 3, DType::F64, 1e-9);
@@ -326,7 +336,18 @@ fn tiny_spec() -> ModelSpec {
 
 #[test]
 fn the_native_gradient_matches_finite_differences_in_f64() {
-    let spec = tiny_spec();
+    gradient_matches_finite_differences(tiny_spec());
+}
+
+#[test]
+fn the_native_gradient_matches_finite_differences_with_the_spatial_descriptor() {
+    let spec = tiny_spec().with_spatial_descriptor();
+    // 33 -> conv 17 -> pool 8: the FC reads 8 channels x 8 x 8.
+    assert_eq!(spec.pooled_features(), 8 * 8 * 8);
+    gradient_matches_finite_differences(spec);
+}
+
+fn gradient_matches_finite_differences(spec: ModelSpec) {
     let weights = perturbed_weights(&spec, 3);
     let net = Net::new(&spec, &weights, &Device::Cpu, DType::F64).unwrap();
     let b = batch(&spec, 3, 4);

@@ -29,7 +29,7 @@ use serde_json::{Value, json};
 use squeezepose_geom::{ErrorSummary, Pose, PoseError};
 use squeezepose_jobs::isolation::{self, job_error as task_error, run_sandboxed};
 use squeezepose_jobs::{EvaluateParams, TrainMode, TrainParams};
-use squeezepose_model::{EngineOptions, ModelSpec, PoseModel, Preprocessor, ResizePolicy};
+use squeezepose_model::{EngineOptions, PoseModel, Preprocessor, ResizePolicy};
 use squeezepose_sandbox::{Limits, Reporter, Sandbox, Task, TaskError};
 use squeezepose_store::Store;
 use squeezepose_store::blobs::BlobStore;
@@ -688,7 +688,7 @@ fn train_task(dir: &Path, reporter: &Reporter) -> Result<(), TaskError> {
     let params = &request.params;
     let recipe = recipe(params).map_err(TaskError::permanent)?;
     let (w, h) = recipe.input;
-    let spec = ModelSpec::squeezenet11(w, h);
+    let spec = recipe.spec();
     let pre = Preprocessor::new(w as u32, h as u32, ResizePolicy::CoverCenterCrop);
     let samples = preprocess(&train_images, &pre)?;
     let (real, rendered): (Vec<Sample>, Vec<Sample>) =

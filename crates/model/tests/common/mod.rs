@@ -221,6 +221,8 @@ pub fn reference_forward(
                         .collect(),
                 );
             }
+            // Channel-major, as the activations are stored.
+            Layer::Flatten => flat = Some(x.v.clone()),
             Layer::Fc(f) => {
                 let y = fc(flat.as_ref().unwrap(), &f.name, w);
                 flat = Some(if f.leaky_relu {
