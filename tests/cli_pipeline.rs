@@ -82,7 +82,7 @@ fn render_train_eval_predict_pipeline() {
 
     // 3. Training with views rendered on the fly from the mesh, then evaluation and prediction.
     let model = root.join("m.onnx");
-    let train_err = squeezepose(&[
+    let train_args = [
         "train",
         "--train",
         p(&sampled),
@@ -101,7 +101,8 @@ fn render_train_eval_predict_pipeline() {
         "--quiet",
         "--out",
         p(&model),
-    ]);
+    ];
+    let train_err = squeezepose(&train_args);
     assert!(
         train_err.status.success(),
         "{}",
@@ -123,6 +124,20 @@ fn render_train_eval_predict_pipeline() {
     assert!((1..12).contains(&val_n), "{line}");
     assert_eq!(train_n + val_n, 20, "{line}");
     assert!(model.is_file());
+    assert!(!log.contains("resuming"), "{log}");
+    // The same command again continues from the checkpoint beside the model and says so; without
+    // the augmentation it is another run, whose checkpoint is refused rather than taken.
+    let resumed = squeezepose(&train_args);
+    let log = String::from_utf8_lossy(&resumed.stderr);
+    assert!(resumed.status.success(), "{log}");
+    assert!(log.contains("resuming from the checkpoint"), "{log}");
+    let other = squeezepose(&[&train_args[..], &["--no-augment"]].concat());
+    let log = String::from_utf8_lossy(&other.stderr);
+    assert!(!other.status.success(), "{log}");
+    assert!(
+        log.contains("m.ckpt") && log.contains("different run"),
+        "{log}"
+    );
 
     let json = root.join("eval.json");
     let plots = root.join("plots");

@@ -181,6 +181,11 @@ pub(crate) fn parse_size(s: &str) -> Result<(usize, usize), String> {
     Ok((w, h))
 }
 
+/// Whether the run will continue from the checkpoint `path` (it exists and `--no-resume` is off).
+fn resumes(args: &TrainArgs, path: &std::path::Path) -> bool {
+    !args.no_resume && path.is_file()
+}
+
 fn parse_policy(s: &str) -> Result<ResizePolicy, String> {
     ResizePolicy::parse(s)
         .ok_or_else(|| format!("unknown resize policy {s:?} (cover_center_crop or stretch)"))
@@ -291,6 +296,17 @@ pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
         }
         None => Init::Scratch,
     };
+    if let Some(ck) = recipe
+        .train
+        .checkpoint
+        .as_ref()
+        .filter(|p| resumes(&args, p))
+    {
+        eprintln!(
+            "resuming from the checkpoint {} (--no-resume starts afresh)",
+            ck.display()
+        );
+    }
     let outcome = squeezepose_train::train(&spec, &recipe.train, &data, &init)?;
     let bytes = outcome.to_onnx()?;
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {

@@ -87,7 +87,7 @@ pub fn format_report(r: &DemoReport) -> String {
     s.push_str(&protocol::format_report(&r.puzzle));
     s.push('\n');
     s.push_str(&protocol::format_report(&r.atrium));
-    s.push_str("\ntime per step:");
+    s.push_str("\ntime per stage:");
     for (name, report) in [("puzzle", &r.puzzle), ("atrium", &r.atrium)] {
         for run in &report.runs {
             for (step, secs) in &run.seconds {

@@ -385,10 +385,11 @@ fn run_seed(config: &ProtocolConfig, seed: u64) -> anyhow::Result<SeedRun> {
 
     let models_dir = dir.join("models");
     std::fs::create_dir_all(&models_dir)?;
-    let mut models = Vec::new();
-    for (label, extra) in [("plain", Vec::new()), ("augmented", rendered.clone())] {
-        let t = Instant::now();
-        if config.progress {
+    // The two models train at the same time: one training leaves part of the cores idle (its
+    // serial steps), the other fills them; each run's numbers are those it gives alone.
+    let trainings = [("plain", Vec::new()), ("augmented", rendered.clone())];
+    if config.progress {
+        for (label, extra) in &trainings {
             eprintln!(
                 "{} seed {seed}: training the {label} model ({} real + {} rendered images)",
                 config.protocol.as_str(),
@@ -396,15 +397,42 @@ fn run_seed(config: &ProtocolConfig, seed: u64) -> anyhow::Result<SeedRun> {
                 extra.len()
             );
         }
-        let data = recipe.data(&pre, real.clone(), None, extra, None)?;
-        let mut train_config = recipe.train.clone();
-        train_config.version = label.into();
-        train_config.environment = format!("bench-{}", config.protocol.as_str());
-        let outcome = squeezepose_train::train(&spec, &train_config, &data, &Init::Scratch)?;
+    }
+    let outcomes: Vec<anyhow::Result<(f64, squeezepose_train::TrainOutcome)>> =
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = trainings
+                .into_iter()
+                .map(|(label, extra)| {
+                    let (recipe, pre, real, spec) = (&recipe, &pre, &real, &spec);
+                    let handle = scope.spawn(move || {
+                        let t = Instant::now();
+                        let data = recipe.data(pre, real.clone(), None, extra, None)?;
+                        let mut train_config = recipe.train.clone();
+                        train_config.version = label.into();
+                        train_config.environment = format!("bench-{}", config.protocol.as_str());
+                        let outcome =
+                            squeezepose_train::train(spec, &train_config, &data, &Init::Scratch)?;
+                        Ok((t.elapsed().as_secs_f64(), outcome))
+                    });
+                    (label, handle)
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|(label, h)| {
+                    h.join().unwrap_or_else(|_| {
+                        Err(anyhow::anyhow!("training the {label} model panicked"))
+                    })
+                })
+                .collect()
+        });
+    let mut models = Vec::new();
+    for (label, outcome) in ["plain", "augmented"].into_iter().zip(outcomes) {
+        let (secs, outcome) = outcome?;
         let path = models_dir.join(format!("{label}.onnx"));
         std::fs::write(&path, outcome.to_onnx()?)?;
         models.push(path);
-        seconds.push((format!("train {label}"), t.elapsed().as_secs_f64()));
+        seconds.push((format!("train {label} (concurrently)"), secs));
     }
 
     let t = Instant::now();

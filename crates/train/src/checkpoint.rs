@@ -31,6 +31,18 @@ pub struct Fingerprint {
     pub position_centre: [f32; 3],
     /// Position normalization scale.
     pub position_scale: f32,
+    /// The descriptor flattens the last feature map ([`squeezepose_model::ModelSpec::with_spatial_descriptor`]).
+    #[serde(default)]
+    pub spatial_descriptor: bool,
+    /// Batches are augmented on the fly.
+    #[serde(default)]
+    pub augment: bool,
+    /// Least share of real images per epoch.
+    #[serde(default)]
+    pub real_share: f64,
+    /// The fixed β (`None`: learned weighting).
+    #[serde(default)]
+    pub beta: Option<f64>,
 }
 
 /// The state of a run after an epoch.

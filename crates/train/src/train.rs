@@ -496,6 +496,10 @@ pub fn train_observed(
         val_images: data.val.len(),
         position_centre: centre,
         position_scale: scale,
+        spatial_descriptor: spec.spatial_descriptor(),
+        augment: data.augment.is_some() && !head_only,
+        real_share: config.real_share,
+        beta: config.beta,
     };
 
     let mut adam = Adam::new(config.adam);

@@ -279,12 +279,30 @@ fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     };
     assert_eq!(losses(&resumed.history), losses(&straight.history));
     assert_eq!(resumed.weights, straight.weights);
-    // A checkpoint of another run is refused.
-    let other = TrainConfig {
-        seed: 99,
-        ..with_ck
+    // A checkpoint of another run is refused: another seed, another loss weighting, another
+    // real/rendered mix, or the same run without its augmentation.
+    for other in [
+        TrainConfig {
+            seed: 99,
+            ..with_ck.clone()
+        },
+        TrainConfig {
+            beta: Some(3.0),
+            ..with_ck.clone()
+        },
+        TrainConfig {
+            real_share: 0.5,
+            ..with_ck.clone()
+        },
+    ] {
+        let err = train(&spec(), &other, &data, &Init::Scratch).unwrap_err();
+        assert!(matches!(err, TrainError::Checkpoint { .. }), "{err}");
+    }
+    let augmented = TrainData {
+        augment: Some(Arc::new(squeezepose_train::pipeline::Photometric::default())),
+        ..data.clone()
     };
-    let err = train(&spec(), &other, &data, &Init::Scratch).unwrap_err();
+    let err = train(&spec(), &with_ck, &augmented, &Init::Scratch).unwrap_err();
     assert!(matches!(err, TrainError::Checkpoint { .. }), "{err}");
 }
 
