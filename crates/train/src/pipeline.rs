@@ -52,6 +52,9 @@ impl Default for Recipe {
                 // Real and rendered images as they come: repeating the real ones (a 25 % share)
                 // pulled oblique views towards the real flight's nadir poses (README).
                 real_share: 0.0,
+                // Puzzle seed 1, `train --render 479 --seed 1`, oblique test flight: 5e-4
+                // 0.124 m / 7.21°, 1e-3 0.103 m / 6.14°, 2e-3 0.091 m / 4.66° (README).
+                lr: 2e-3,
                 ..TrainConfig::default()
             },
         }
