@@ -104,6 +104,13 @@ fn the_same_scene_at_1_10_and_100_times_gives_the_same_errors_in_scene_units() {
     };
     recipe.train.steps = None;
     recipe.train.epochs = 40;
+    // The step size acts on normalized positions and unit quaternions, so it cannot depend on the
+    // scene's size; but at the recipe's 2e-3 these short runs amplify the renders' float rounding
+    // into a spread of 1.6× between the scales (train 0.156 / 0.099 / 0.093 scene units at 1× /
+    // 10× / 100×, rotation within 20 %), which would hide the multiples a size-dependent default
+    // causes. At 1e-3 the rounding spread stays under 1.3× (train 0.147 / 0.119 / 0.138, not
+    // ordered by scale, as noise is not).
+    recipe.train.lr = 1e-3;
     let mut results = Vec::new();
     for scale in [1.0, 10.0, 100.0] {
         let tmp = tempfile::tempdir().unwrap();
