@@ -181,11 +181,6 @@ pub(crate) fn parse_size(s: &str) -> Result<(usize, usize), String> {
     Ok((w, h))
 }
 
-/// Whether the run will continue from the checkpoint `path` (it exists and `--no-resume` is off).
-fn resumes(args: &TrainArgs, path: &std::path::Path) -> bool {
-    !args.no_resume && path.is_file()
-}
-
 fn parse_policy(s: &str) -> Result<ResizePolicy, String> {
     ResizePolicy::parse(s)
         .ok_or_else(|| format!("unknown resize policy {s:?} (cover_center_crop or stretch)"))
@@ -300,7 +295,7 @@ pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
         .train
         .checkpoint
         .as_ref()
-        .filter(|p| resumes(&args, p))
+        .filter(|p| recipe.train.resume && p.is_file())
     {
         eprintln!(
             "resuming from the checkpoint {} (--no-resume starts afresh)",
