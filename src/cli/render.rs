@@ -72,7 +72,8 @@ pub(crate) struct RenderArgs {
     /// default: the training flight's widened by 50°).
     #[arg(long, value_parser = parse_range, env = "SQUEEZEPOSE_TILT")]
     tilt: Option<(f64, f64)>,
-    /// envelope: largest heading offset from a training camera's heading, degrees (180: any).
+    /// envelope: largest heading offset from the heading of the training camera nearest to the
+    /// view (where it looks or stands), degrees (180: any).
     #[arg(long, default_value_t = 45.0, env = "SQUEEZEPOSE_HEADING_SPREAD")]
     heading_spread: f64,
     /// volume, envelope: least share of the image that must show the mesh (volume: default 0.5;

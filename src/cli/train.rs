@@ -55,8 +55,8 @@ pub(crate) struct TrainArgs {
     /// horizontal; default: the training flight's range widened by 50° each way).
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_TILT", value_parser = super::render::parse_range)]
     tilt: Option<(f64, f64)>,
-    /// envelope: largest heading offset from a training camera's heading, degrees (180: any
-    /// heading).
+    /// envelope: largest heading offset from the heading of the training camera nearest to the
+    /// view (where it looks or stands), degrees (180: any heading).
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_HEADING_SPREAD", default_value_t = 45.0)]
     heading_spread: f64,
     /// Camera of the rendered views, `fx,fy,cx,cy,width,height` or a DATASET (default: the training

@@ -398,7 +398,7 @@ fn run_seed(config: &ProtocolConfig, seed: u64) -> anyhow::Result<SeedRun> {
             );
         }
     }
-    let outcomes: Vec<anyhow::Result<(f64, squeezepose_train::TrainOutcome)>> =
+    let outcomes: Vec<(&str, anyhow::Result<(f64, squeezepose_train::TrainOutcome)>)> =
         std::thread::scope(|scope| {
             let handles: Vec<_> = trainings
                 .into_iter()
@@ -420,14 +420,15 @@ fn run_seed(config: &ProtocolConfig, seed: u64) -> anyhow::Result<SeedRun> {
             handles
                 .into_iter()
                 .map(|(label, h)| {
-                    h.join().unwrap_or_else(|_| {
+                    let outcome = h.join().unwrap_or_else(|_| {
                         Err(anyhow::anyhow!("training the {label} model panicked"))
-                    })
+                    });
+                    (label, outcome)
                 })
                 .collect()
         });
     let mut models = Vec::new();
-    for (label, outcome) in ["plain", "augmented"].into_iter().zip(outcomes) {
+    for (label, outcome) in outcomes {
         let (secs, outcome) = outcome?;
         let path = models_dir.join(format!("{label}.onnx"));
         std::fs::write(&path, outcome.to_onnx()?)?;

@@ -15,8 +15,10 @@
 //! - **tilt**: the training range widened by [`EnvelopeConfig::tilt_margin_deg`] on both sides
 //!   (clamped to 0°–90°, or the training maximum when it looks up), so a nadir flight gets oblique
 //!   views and a horizontal flight gets views looking down;
-//! - **heading**: a random training camera's heading plus up to ±[`EnvelopeConfig::heading_spread_deg`],
-//!   so headings stay within the training heading spread plus a margin;
+//! - **heading**: the heading of the training camera nearest to where the view looks (aimed views)
+//!   or stands, plus up to ±[`EnvelopeConfig::heading_spread_deg`], so headings stay within the
+//!   training heading spread plus a margin and follow how the survey looked at each place (a flight
+//!   that looks outwards from its laps gets renders looking outwards, not every way);
 //! - **footprint**: the training cameras' horizontal bounding box grown by a quarter of the mesh's
 //!   extent or by how far the highest, most oblique view reaches sideways, whichever is more
 //!   (views from outside an enclosing mesh see its back faces and are rejected);
@@ -53,8 +55,8 @@ pub struct EnvelopeConfig {
     pub tilt_deg: Option<(f64, f64)>,
     /// How far the default tilt range reaches beyond the training flight's, degrees.
     pub tilt_margin_deg: f64,
-    /// Largest heading offset from a training camera's heading, degrees (`--heading-spread`;
-    /// 180 allows every heading).
+    /// Largest heading offset from the heading of the training camera nearest to a view, degrees
+    /// (`--heading-spread`; 180 allows every heading).
     pub heading_spread_deg: f64,
     /// Horizontal camera positions `(x range, y range)`; default: the training footprint grown by
     /// a quarter of the mesh's extent, inside the mesh's bounds.
@@ -105,7 +107,7 @@ pub struct Envelope {
     pub altitude: (f64, f64),
     /// Tilt from nadir of rendered views, degrees.
     pub tilt_deg: (f64, f64),
-    /// Largest heading offset from a training heading, degrees.
+    /// Largest heading offset from the heading of the training camera nearest to a view, degrees.
     pub heading_spread_deg: f64,
     /// Horizontal x range of camera centres.
     pub x: (f64, f64),
@@ -122,8 +124,9 @@ pub struct Envelope {
     pub min_coverage: f64,
     /// The mesh's lowest level: the ground beyond its outline.
     ground: f64,
-    /// Headings of the training cameras, radians (drawn from per view).
-    headings: Vec<f64>,
+    /// Training cameras as `(x, y, heading in radians)`, at most [`MAX_HEADED_CAMERAS`] of them
+    /// (evenly thinned): a view takes the heading of the one nearest to where it looks.
+    headed: Vec<(f64, f64, f64)>,
 }
 
 impl fmt::Display for Envelope {
@@ -133,7 +136,7 @@ impl fmt::Display for Envelope {
             f,
             "training flight: altitude {:.3}–{:.3} m, tilt {:.0}–{:.0}°, heading {:.0}° ± {:.0}°; \
              rendered views: altitude {:.3}–{:.3} m, tilt {:.0}–{:.0}°, heading ± {:.0}° of the \
-             training headings, x {:.3}–{:.3}, y {:.3}–{:.3}, seeing ≥ {:.0} % of the mesh (scene \
+             nearest training camera's, x {:.3}–{:.3}, y {:.3}–{:.3}, seeing ≥ {:.0} % of the mesh (scene \
              extent {:.3} m)",
             t.altitude.0,
             t.altitude.1,
@@ -315,7 +318,11 @@ impl Envelope {
             .map(|p| p.position.z - probe.below(&p.position).unwrap_or(lo.z))
             .collect();
         let tilts: Vec<f64> = finite.iter().map(|p| tilt_deg(p)).collect();
-        let headings: Vec<f64> = finite.iter().filter_map(|p| heading(p)).collect();
+        let headed: Vec<(f64, f64, f64)> = finite
+            .iter()
+            .filter_map(|p| heading(p).map(|h| (p.position.x, p.position.y, h)))
+            .collect();
+        let headings: Vec<f64> = headed.iter().map(|h| h.2).collect();
         let range = |v: &[f64]| {
             v.iter()
                 .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| {
@@ -407,45 +414,63 @@ impl Envelope {
             extent,
             min_coverage,
             ground: lo.z,
-            headings: if headings.is_empty() {
-                vec![0.0]
+            headed: if headed.is_empty() {
+                vec![(0.0, 0.0, 0.0)]
             } else {
-                headings
+                let step = headed.len().div_ceil(MAX_HEADED_CAMERAS);
+                headed.into_iter().step_by(step).collect()
             },
         })
+    }
+
+    /// Heading of the training camera nearest to `(x, y)` horizontally, radians.
+    fn heading_near(&self, (x, y): (f64, f64)) -> f64 {
+        let d = |&(a, b, _): &(f64, f64, f64)| (a - x).powi(2) + (b - y).powi(2);
+        self.headed
+            .iter()
+            .min_by(|p, q| d(p).total_cmp(&d(q)))
+            .map_or(0.0, |p| p.2)
     }
 
     /// Draws one candidate pose (not yet checked for coverage); `None` when the drawn position has
     /// no surface below it or breaks the height cap.
     ///
-    /// With `aim`, a view tilted less than [`AIM_TILT_DEG`] is aimed: a point is drawn in [`Envelope::aim`]
-    /// and the camera placed behind it along its heading, `altitude · tan(tilt)` away, so that its
-    /// optical axis meets the ground near that point (a view at a random place and heading mostly
+    /// With `aim`, a view tilted less than [`AIM_TILT_DEG`] is aimed: a point is drawn in
+    /// [`Envelope::aim`], the view takes the heading of the training camera nearest to that point
+    /// (plus up to ± the heading spread), and the camera is placed behind the point along that
+    /// heading, `altitude · tan(tilt)` away, so that its optical axis meets the ground near it and
+    /// it looks the way the survey looked there (a view at a random place and heading mostly
     /// looks past the scene). A near-horizontal view, or an aimed one that would stand outside
-    /// the footprint, stands at a random place of the footprint.
+    /// the footprint, stands at a random place of the footprint with the heading of the training
+    /// camera nearest to it.
     fn candidate(&self, probe: &SurfaceProbe<'_>, aim: bool, rng: &mut impl Rng) -> Option<Pose> {
-        let base = self.headings[rng.random_range(0..self.headings.len())];
         let spread = self.heading_spread_deg.to_radians();
-        let heading = base
-            + if spread > 0.0 {
-                rng.random_range(-spread..=spread)
-            } else {
-                0.0
-            };
+        let offset = if spread > 0.0 {
+            rng.random_range(-spread..=spread)
+        } else {
+            0.0
+        };
         let tilt_deg = uniform(rng, self.tilt_deg);
         let altitude = uniform(rng, self.altitude);
         let inside = |(x, y): (f64, f64)| {
             (self.x.0..=self.x.1).contains(&x) && (self.y.0..=self.y.1).contains(&y)
         };
-        let aimed = (aim && tilt_deg < AIM_TILT_DEG).then(|| {
-            let back = altitude * tilt_deg.to_radians().tan();
-            let (tx, ty) = (uniform(rng, self.aim.0), uniform(rng, self.aim.1));
-            (tx - back * heading.cos(), ty - back * heading.sin())
+        let aimed = (aim && tilt_deg < AIM_TILT_DEG)
+            .then(|| {
+                let back = altitude * tilt_deg.to_radians().tan();
+                let target = (uniform(rng, self.aim.0), uniform(rng, self.aim.1));
+                let heading = self.heading_near(target) + offset;
+                let eye = (
+                    target.0 - back * heading.cos(),
+                    target.1 - back * heading.sin(),
+                );
+                (eye, heading)
+            })
+            .filter(|&(eye, _)| inside(eye));
+        let ((x, y), heading) = aimed.unwrap_or_else(|| {
+            let eye = (uniform(rng, self.x), uniform(rng, self.y));
+            (eye, self.heading_near(eye) + offset)
         });
-        let (x, y) = match aimed {
-            Some(p) if inside(p) => p,
-            _ => (uniform(rng, self.x), uniform(rng, self.y)),
-        };
         let above = Vector3::new(x, y, f64::INFINITY);
         let top = probe.below(&above);
         let ground = top.unwrap_or(self.ground);
@@ -479,6 +504,10 @@ pub fn envelope(
 
 /// [`EnvelopeConfig::min_coverage`]'s default ceiling.
 const DEFAULT_COVERAGE: f64 = 0.5;
+
+/// At most this many training cameras are searched for the one nearest a view (a larger flight is
+/// evenly thinned to it): bounds the work per candidate whatever the training set's size.
+pub const MAX_HEADED_CAMERAS: usize = 4096;
 
 /// Views tilted less than this from nadir (degrees) are aimed at a point of the training
 /// footprint; the default footprint reaches as far as such a view stands back from it.

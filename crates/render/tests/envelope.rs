@@ -185,6 +185,46 @@ fn views_stay_in_the_envelope_above_the_surface_and_outside_the_mesh() {
     );
 }
 
+/// A view takes the heading the survey flew where it looks or stands: two groups of training
+/// cameras, the western one heading east and the eastern one heading west, give renders that head
+/// east over the west of the town and west over its east (an aimed view stands back from its
+/// target against its heading, so it stays on its target's side). Drawing a random training
+/// camera's heading instead would break this for about half the views.
+#[test]
+fn headings_follow_the_training_flight_where_the_view_is() {
+    let scene = town(1.0);
+    let mut train = Vec::new();
+    for (i, &x) in [10.0, 20.0, 30.0, 70.0, 80.0, 90.0].iter().enumerate() {
+        for &y in &[10.0, 30.0, 50.0] {
+            let h: f64 = if i < 3 { 0.0 } else { 180.0 };
+            let eye = Vector3::new(x, y, 25.0);
+            train.push(pose_from_heading_tilt(eye, h.to_radians(), 0.3));
+        }
+    }
+    let config = EnvelopeConfig {
+        heading_spread_deg: 20.0,
+        ..EnvelopeConfig::default()
+    };
+    let poses = envelope::envelope(&scene, &camera(), &train, 120, &config, 5).unwrap();
+    let (mut west, mut east) = (0, 0);
+    for p in &poses {
+        let h = heading(p).unwrap();
+        if p.position.x < 35.0 {
+            west += 1;
+            let off = angle_diff_deg(h, 0.0);
+            assert!(off.abs() <= 20.0 + 1e-6, "west, heading {off}° off east");
+        } else if p.position.x > 65.0 {
+            east += 1;
+            let off = angle_diff_deg(h, std::f64::consts::PI);
+            assert!(off.abs() <= 20.0 + 1e-6, "east, heading {off}° off west");
+        }
+    }
+    assert!(
+        west >= 10 && east >= 10,
+        "views on both sides: {west} west, {east} east"
+    );
+}
+
 #[test]
 fn a_camera_inside_a_closed_object_or_under_a_plane_is_never_chosen() {
     let scene = town(1.0);

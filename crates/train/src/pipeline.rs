@@ -53,7 +53,9 @@ impl Default for Recipe {
                 // pulled oblique views towards the real flight's nadir poses (README).
                 real_share: 0.0,
                 // Puzzle seed 1, `train --render 479 --seed 1`, oblique test flight: 5e-4
-                // 0.124 m / 7.21°, 1e-3 0.103 m / 6.14°, 2e-3 0.091 m / 4.66° (README).
+                // 0.124 m / 7.21°, 1e-3 0.103 m / 6.14°, 2e-3 0.091 m / 4.66°, 3e-3 0.072 m /
+                // 4.09°; but at 3e-3 the Atrium's medium flight went 3.19 m / 9.95° -> 3.51 m /
+                // 13.1° plain (README).
                 lr: 2e-3,
                 ..TrainConfig::default()
             },
