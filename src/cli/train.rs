@@ -291,12 +291,7 @@ pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
         }
         None => Init::Scratch,
     };
-    if let Some(ck) = recipe
-        .train
-        .checkpoint
-        .as_ref()
-        .filter(|p| recipe.train.resume && p.is_file())
-    {
+    if let Some(ck) = recipe.train.resume_from() {
         eprintln!(
             "resuming from the checkpoint {} (--no-resume starts afresh)",
             ck.display()

@@ -387,7 +387,8 @@ fn run_seed(config: &ProtocolConfig, seed: u64) -> anyhow::Result<SeedRun> {
     std::fs::create_dir_all(&models_dir)?;
     // The two models train at the same time: one training leaves part of the cores idle (its
     // serial steps), the other fills them; each run's numbers are those it gives alone.
-    let trainings = [("plain", Vec::new()), ("augmented", rendered.clone())];
+    let rendered_images = rendered.len();
+    let trainings = [("plain", Vec::new()), ("augmented", rendered)];
     if config.progress {
         for (label, extra) in &trainings {
             eprintln!(
@@ -465,7 +466,7 @@ fn run_seed(config: &ProtocolConfig, seed: u64) -> anyhow::Result<SeedRun> {
     Ok(SeedRun {
         seed,
         train_images: env.train.len(),
-        rendered_images: rendered.len(),
+        rendered_images,
         envelope: envelope.map(|e| e.to_string()),
         splits,
         models,

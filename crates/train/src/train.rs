@@ -13,7 +13,7 @@
 //! models keeps that model's normalization.
 
 use std::ops::ControlFlow;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
@@ -208,6 +208,14 @@ impl TrainConfig {
             self.steps = Some(s);
             self.max_epochs = None;
         }
+    }
+
+    /// The checkpoint a run continues from: [`TrainConfig::checkpoint`] when resuming is on and
+    /// the file exists.
+    pub fn resume_from(&self) -> Option<&Path> {
+        self.checkpoint
+            .as_deref()
+            .filter(|p| self.resume && p.exists())
     }
 
     /// Epochs a run over `n` training images takes: [`TrainConfig::epochs`], or as many as the
@@ -509,13 +517,11 @@ pub fn train_observed(
     let mut history: Vec<EpochRecord> = Vec::new();
     let mut best: Option<(usize, f64, Weights)> = None;
     let mut start_epoch = 1;
-    if let (Some(path), true) = (&config.checkpoint, config.resume)
-        && path.exists()
-    {
+    if let Some(path) = config.resume_from() {
         let ck = checkpoint::load(path, &dev)?;
         if ck.fingerprint != fingerprint {
             return Err(TrainError::Checkpoint {
-                path: path.clone(),
+                path: path.to_path_buf(),
                 message: format!(
                     "was written by a different run ({:?}), this run is {:?}; delete it or pass another path",
                     ck.fingerprint, fingerprint
