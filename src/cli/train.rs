@@ -89,8 +89,9 @@ pub(crate) struct TrainArgs {
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_EPOCHS", conflicts_with = "steps")]
     epochs: Option<usize>,
     /// Budget of optimizer steps (mini-batches): as many epochs as that takes (default: the
-    /// recipe's 2000, which costs the same on a small set as on a large one, but at most 500
-    /// epochs, by which a small set has fit; a budget given here is taken whole).
+    /// recipe's 2000, but at least 32 epochs, so that a large set such as many renders beside the
+    /// real images is seen often enough, and at most 500, by which a small set has fit; a budget
+    /// given here is taken whole).
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_STEPS")]
     steps: Option<usize>,
     /// The paper's fixed β of the PoseNet loss (metres per unit of quaternion distance, e.g. 500).

@@ -56,12 +56,12 @@ impl Protocol {
         }
     }
 
-    /// Views rendered for the augmented model by default: the paper's 479 for the Puzzle, 600 for
+    /// Views rendered for the augmented model by default: the paper's 479 for the Puzzle, 1800 for
     /// the Atrium.
     pub fn default_renders(self) -> usize {
         match self {
             Self::Puzzle => 479,
-            Self::Atrium => 600,
+            Self::Atrium => 1800,
         }
     }
 
@@ -195,6 +195,8 @@ pub struct ProtocolReport {
     pub steps: Option<usize>,
     /// With a step budget, the most epochs a training takes (a small set stops there).
     pub max_epochs: Option<usize>,
+    /// With a step budget, the fewest epochs a training takes (a large set takes more steps).
+    pub min_epochs: Option<usize>,
     /// Epochs of each training when there is no step budget.
     pub epochs: usize,
     /// Mini-batch size.
@@ -339,6 +341,10 @@ pub fn recipe(config: &ProtocolConfig, seed: u64) -> Recipe {
     if config.quick {
         recipe.train.epochs = recipe.train.epochs.div_ceil(QUICK_STEPS_DIVISOR);
         recipe.train.steps = recipe.train.steps.map(|s| s.div_ceil(QUICK_STEPS_DIVISOR));
+        recipe.train.min_epochs = recipe
+            .train
+            .min_epochs
+            .map(|e| e.div_ceil(QUICK_STEPS_DIVISOR));
     }
     recipe
 }
@@ -505,6 +511,10 @@ pub fn run(config: &ProtocolConfig) -> anyhow::Result<ProtocolReport> {
             .train
             .max_epochs
             .filter(|_| recipe.train.steps.is_some()),
+        min_epochs: recipe
+            .train
+            .min_epochs
+            .filter(|_| recipe.train.steps.is_some()),
         epochs: recipe.train.epochs,
         batch_size: recipe.train.batch_size,
         runs,
@@ -522,10 +532,17 @@ pub fn run(config: &ProtocolConfig) -> anyhow::Result<ProtocolReport> {
 /// The report as the paper's Table 3: per split, plain and augmented mean / median errors, the
 /// improvement, and the paper's figures where it has them.
 pub fn format_report(r: &ProtocolReport) -> String {
-    let length = match (r.steps, r.max_epochs) {
-        (Some(n), Some(e)) => format!("{n} steps of {} (at most {e} epochs)", r.batch_size),
-        (Some(n), None) => format!("{n} steps of {}", r.batch_size),
-        (None, _) => format!("{} epochs", r.epochs),
+    let length = match (r.steps, r.min_epochs, r.max_epochs) {
+        (Some(n), Some(lo), Some(hi)) => format!(
+            "{n} steps of {} (at least {lo} and at most {hi} epochs)",
+            r.batch_size
+        ),
+        (Some(n), None, Some(e)) => format!("{n} steps of {} (at most {e} epochs)", r.batch_size),
+        (Some(n), Some(e), None) => {
+            format!("{n} steps of {} (at least {e} epochs)", r.batch_size)
+        }
+        (Some(n), None, None) => format!("{n} steps of {}", r.batch_size),
+        (None, ..) => format!("{} epochs", r.epochs),
     };
     let mut s = format!(
         "{} protocol, {} seed(s) (mean over seeds), input {}×{}, {length}, {} rendered views\n",

@@ -21,19 +21,18 @@
 //! two passes per row, the LeakyReLU mask, max pooling scattered to the argmax, global pooling
 //! broadcast, the FC products and the PoseNet loss's gradient.
 //!
-//! Matrix products: `ndarray`'s `general_mat_mul` (matrixmultiply, with its AVX-512/FMA kernels)
-//! into buffers of a reusable [`Workspace`] (no page faults for fresh multi-megabyte allocations
-//! every step), parallel over column blocks, row blocks or a fixed four-way split of long inner
-//! dimensions summed in a fixed order. The other kernels are parallel over rows with rayon and every
+//! Matrix products: [`squeezepose_kernels`] (the `gemm` crate's AVX-512 or AVX2 kernels, chosen at
+//! run time) into buffers of a reusable [`Workspace`] (no page faults for fresh multi-megabyte
+//! allocations every step), parallel over output tiles, row blocks or a fixed four-way split of
+//! long inner dimensions summed in a fixed order. The other kernels are parallel over rows with rayon and every
 //! reduction runs sequentially inside one row (in f64): results do not depend on scheduling, and
 //! the same inputs give bit-identical outputs.
 
 use std::collections::BTreeMap;
 
 use candle_core::{Device, Storage, Tensor, WithDType};
-use ndarray::linalg::general_mat_mul;
-use ndarray::{ArrayView2, ArrayViewMut2, Axis};
 use rayon::prelude::*;
+use squeezepose_kernels::{MatMut, MatRef, Threads, matmul};
 use squeezepose_model::{ConvLayer, FcLayer, Layer, MaxPoolLayer};
 
 use crate::TrainError;
@@ -41,7 +40,10 @@ use crate::loss::{LossWeights, NORM_EPSILON};
 use crate::net::{BatchStat, BnMode, Net};
 
 /// The element types the engine computes in: f32 (training) and f64 (gradient checks).
-pub trait Real: WithDType + ndarray::LinalgScalar + std::ops::Neg<Output = Self> {}
+pub trait Real:
+    WithDType + squeezepose_kernels::Element + std::ops::Neg<Output = Self> + std::ops::AddAssign
+{
+}
 impl Real for f32 {}
 impl Real for f64 {}
 
@@ -215,83 +217,77 @@ impl<'a, T: Real> Mat<'a, T> {
         Self { t: !self.t, ..self }
     }
 
-    fn view(self) -> ArrayView2<'a, T> {
-        let v = ArrayView2::from_shape((self.rows, self.cols), self.data).expect("matrix shape");
-        if self.t { v.reversed_axes() } else { v }
+    fn view(self) -> MatRef<'a, T> {
+        let v = MatRef::row_major(self.data, self.rows, self.cols).expect("matrix shape");
+        if self.t { v.t() } else { v }
     }
 }
 
-/// Splits `v` along `axis` into pieces of `w` (the last one shorter).
-fn pieces<V>(mut v: V, len: usize, w: usize, split: impl Fn(V, usize) -> (V, V)) -> Vec<V> {
-    let mut out = Vec::new();
-    let mut left = len;
-    while left > w {
-        let (a, b) = split(v, w);
-        out.push(a);
-        v = b;
-        left -= w;
-    }
-    out.push(v);
-    out
-}
+/// Products at least this large (multiply-adds) use the kernels' own threads when no split below
+/// applies.
+const THREADED_PRODUCT: usize = 1 << 18;
 
-/// `C = A · B + beta · C` with `C` row-major `[m, n]` in `out`, threaded with rayon: over column
-/// blocks of C for wide products, over a fixed four-way split of the inner dimension (partial
-/// products summed in a fixed order) for long thin ones, over row blocks otherwise. Every split is
-/// fixed or aligned so that each element's arithmetic is the same whatever the thread count.
+/// `C = A · B + beta · C` with `C` row-major `[m, n]` in `out`: a fixed four-way split of long
+/// inner dimensions (partial products on rayon threads, summed in a fixed order), row blocks of
+/// tall products on rayon threads, otherwise one call that the kernels thread themselves over
+/// output tiles. No split changes the order of any element's sum with the thread count (the
+/// inner split is fixed, the kernels' blocking depends on the shapes only), so the same inputs
+/// give the same bits on any machine of the same CPU features.
 fn gemm<T: Real>(a: Mat<'_, T>, b: Mat<'_, T>, beta: T, out: &mut [T]) {
     let (av, bv) = (a.view(), b.view());
     let ((m, k), (k2, n)) = (av.dim(), bv.dim());
     assert_eq!(k, k2, "inner dimensions");
-    let one: T = c(1.0);
-    let mut cv = ArrayViewMut2::from_shape((m, n), out).expect("output shape");
+    let cv = MatMut::row_major(out, m, n).expect("output shape");
     let threads = rayon::current_num_threads();
     if m == 0 || n == 0 {
         return;
     }
-    if k == 0 {
-        cv.map_inplace(|v| *v *= beta);
-        return;
-    }
-    if n >= 1024 && threads > 1 {
-        let w = n.div_ceil(4 * threads).max(256).div_ceil(64) * 64;
-        let bs = pieces(bv, n, w, |v, i| v.split_at(Axis(1), i));
-        let cs = pieces(cv, n, w, |v, i| v.split_at(Axis(1), i));
-        cs.into_par_iter()
-            .zip(bs)
-            .for_each(|(mut cc, bb)| general_mat_mul(one, &av, &bb, beta, &mut cc));
-    } else if k >= 4096 {
+    if k >= 4096 {
         const PARTS: usize = 4;
         let w = k.div_ceil(PARTS);
-        let as_ = pieces(av, k, w, |v, i| v.split_at(Axis(1), i));
-        let bs = pieces(bv, k, w, |v, i| v.split_at(Axis(0), i));
-        let partial: Vec<Vec<T>> = as_
+        let partial: Vec<Vec<T>> = (0..k.div_ceil(w))
             .into_par_iter()
-            .zip(bs)
-            .map(|(aa, bb)| {
+            .map(|i| {
+                let (k0, kw) = (i * w, w.min(k - i * w));
                 let mut p = vec![c::<T>(0.0); m * n];
-                let mut pv = ArrayViewMut2::from_shape((m, n), p.as_mut_slice()).expect("shape");
-                general_mat_mul(one, &aa, &bb, c(0.0), &mut pv);
+                matmul(
+                    av.block(0, k0, m, kw),
+                    bv.block(k0, 0, kw, n),
+                    c(0.0),
+                    MatMut::row_major(&mut p, m, n).expect("shape"),
+                    Threads::One,
+                );
                 p
             })
             .collect();
         let zero = beta == c(0.0);
-        for (i, v) in cv.iter_mut().enumerate() {
+        for (i, v) in out.iter_mut().enumerate() {
             let mut s = if zero { c(0.0) } else { *v * beta };
             for p in &partial {
                 s += p[i];
             }
             *v = s;
         }
-    } else if m >= 128 && threads > 1 {
+    } else if m >= 128 && n < 1024 && threads > 1 {
         let h = m.div_ceil(2 * threads).div_ceil(16) * 16;
-        let as_ = pieces(av, m, h, |v, i| v.split_at(Axis(0), i));
-        let cs = pieces(cv, m, h, |v, i| v.split_at(Axis(0), i));
-        cs.into_par_iter()
-            .zip(as_)
-            .for_each(|(mut cc, aa)| general_mat_mul(one, &aa, &bv, beta, &mut cc));
+        let mut blocks = Vec::new();
+        let mut rest = cv;
+        for r0 in (0..m).step_by(h) {
+            let (top, bottom) = rest.split_rows(h.min(m - r0));
+            blocks.push((r0, top));
+            rest = bottom;
+        }
+        blocks.into_par_iter().for_each(|(r0, cc)| {
+            let rows = cc.dim().0;
+            matmul(av.block(r0, 0, rows, k), bv, beta, cc, Threads::One);
+        });
     } else {
-        general_mat_mul(one, &av, &bv, beta, &mut cv);
+        let threads = if m * n * k >= THREADED_PRODUCT {
+            Threads::Rayon(threads)
+        } else {
+            Threads::One
+        };
+        matmul(av, bv, beta, cv, threads);
     }
 }
 
@@ -1121,8 +1117,7 @@ fn col2im<T: Real>(
 
 /// Ceil-mode max pooling of `x` `[C, N·H·W]` into `y` `[C, N·OH·OW]` and, when `arg` is not
 /// empty, the index of each maximum within its input row (the first one in row-major window order
-/// on ties). Windows are visited element by element across a whole output row at a time, with
-/// selects rather than branches.
+/// on ties).
 fn max_pool<T: Real>(
     x: &[T],
     channels: usize,
@@ -1133,68 +1128,92 @@ fn max_pool<T: Real>(
     arg: &mut [u32],
 ) {
     let (oh, ow) = (p.output_size(h), p.output_size(w));
-    let (k, s) = (p.kernel, p.stride);
     let out_len = n * oh * ow;
     debug_assert_eq!(y.len(), channels * out_len);
-    let keep = !arg.is_empty();
-    // Output columns whose window column `ox·s + dx` is inside the row.
-    let valid: Vec<usize> = (0..k)
-        .map(|dx| {
-            if w > dx {
-                (w - dx).div_ceil(s).min(ow)
-            } else {
-                0
-            }
-        })
-        .collect();
-    let pool_row = |yr: &mut [T], ar: &mut [u32], xr: &[T]| {
-        for b in 0..n {
-            for oy in 0..oh {
-                let o = (b * oh + oy) * ow;
-                let (bv, ba) = (
-                    &mut yr[o..o + ow],
-                    &mut ar[if keep { o..o + ow } else { 0..0 }],
-                );
-                let (y0, y1) = (oy * s, (oy * s + k).min(h));
-                for iy in y0..y1 {
-                    let base = (b * h + iy) * w;
-                    let src = &xr[base..base + w];
-                    for (dx, &count) in valid.iter().enumerate() {
-                        let col = src[dx..].iter().step_by(s).take(count);
-                        if iy == y0 && dx == 0 {
-                            for (ox, (d, &v)) in bv.iter_mut().zip(col).enumerate() {
-                                *d = v;
-                                if keep {
-                                    ba[ox] = (base + ox * s) as u32;
-                                }
-                            }
-                        } else if keep {
-                            for (ox, ((d, a), &v)) in
-                                bv.iter_mut().zip(ba.iter_mut()).zip(col).enumerate()
-                            {
-                                let gt = v > *d;
-                                *d = if gt { v } else { *d };
-                                *a = if gt { (base + ox * s + dx) as u32 } else { *a };
-                            }
-                        } else {
-                            for (d, &v) in bv.iter_mut().zip(col) {
-                                *d = if v > *d { v } else { *d };
-                            }
-                        }
-                    }
-                }
-            }
-        }
+    let geometry = PoolGeometry {
+        n,
+        h,
+        w,
+        oh,
+        ow,
+        k: p.kernel,
+        s: p.stride,
     };
-    if keep {
+    if arg.is_empty() {
+        y.par_chunks_mut(out_len)
+            .zip(x.par_chunks(n * h * w))
+            .for_each(|(yr, xr)| pool_plane::<T, false>(&geometry, xr, yr, &mut []));
+    } else {
         y.par_chunks_mut(out_len)
             .zip(arg.par_chunks_mut(out_len))
             .zip(x.par_chunks(n * h * w))
-            .for_each(|((yr, ar), xr)| pool_row(yr, ar, xr));
-    } else {
-        y.par_chunks_mut(out_len)
-            .zip(x.par_chunks(n * h * w))
-            .for_each(|(yr, xr)| pool_row(yr, &mut [], xr));
+            .for_each(|((yr, ar), xr)| pool_plane::<T, true>(&geometry, xr, yr, ar));
+    }
+}
+
+/// The shape of one max pooling: batch, input and output size, window and stride.
+struct PoolGeometry {
+    n: usize,
+    h: usize,
+    w: usize,
+    oh: usize,
+    ow: usize,
+    k: usize,
+    s: usize,
+}
+
+/// Max pooling of one channel's planes `xr` `[N·H·W]` into `yr` `[N·OH·OW]` (and the argmax into
+/// `ar` when `KEEP`). Per output row, a vertical pass over the window's input rows keeps each
+/// column's maximum and the first row holding it (contiguous, so it vectorizes), then each output
+/// takes the best of its window's columns, preferring the lower row on equal values: the first
+/// maximum in row-major window order, as visiting the window element by element would find.
+fn pool_plane<T: Real, const KEEP: bool>(g: &PoolGeometry, xr: &[T], yr: &mut [T], ar: &mut [u32]) {
+    let (h, w, k, s) = (g.h, g.w, g.k, g.s);
+    let mut vmax: Vec<T> = vec![c(0.0); w];
+    let mut vrow = vec![0u32; if KEEP { w } else { 0 }];
+    for b in 0..g.n {
+        for oy in 0..g.oh {
+            let (y0, y1) = (oy * s, (oy * s + k).min(h));
+            vmax.copy_from_slice(&xr[(b * h + y0) * w..][..w]);
+            if KEEP {
+                vrow.fill(y0 as u32);
+            }
+            for iy in y0 + 1..y1 {
+                let row = &xr[(b * h + iy) * w..][..w];
+                if KEEP {
+                    for ((m, r), &v) in vmax.iter_mut().zip(vrow.iter_mut()).zip(row) {
+                        let gt = v > *m;
+                        *m = if gt { v } else { *m };
+                        *r = if gt { iy as u32 } else { *r };
+                    }
+                } else {
+                    for (m, &v) in vmax.iter_mut().zip(row) {
+                        *m = if v > *m { v } else { *m };
+                    }
+                }
+            }
+            let o = (b * g.oh + oy) * g.ow;
+            for (ox, out) in yr[o..o + g.ow].iter_mut().enumerate() {
+                let (x0, x1) = (ox * s, (ox * s + k).min(w));
+                let mut best = vmax[x0];
+                if KEEP {
+                    let (mut row, mut col) = (vrow[x0], x0);
+                    for ix in x0 + 1..x1 {
+                        let (v, r) = (vmax[ix], vrow[ix]);
+                        let better = v > best || (v == best && r < row);
+                        best = if better { v } else { best };
+                        row = if better { r } else { row };
+                        col = if better { ix } else { col };
+                    }
+                    ar[o + ox] = ((b * h + row as usize) * w + col) as u32;
+                } else {
+                    for &v in &vmax[x0 + 1..x1] {
+                        best = if v > best { v } else { best };
+                    }
+                }
+                *out = best;
+            }
+        }
     }
 }
 
@@ -1576,36 +1595,48 @@ mod tests {
 
     #[test]
     fn max_pool_picks_the_window_maximum_in_ceil_mode() {
-        let p = MaxPoolLayer {
-            name: "p".into(),
-            kernel: 3,
-            stride: 2,
-        };
-        let (h, w, n) = (6, 8, 2);
-        let x: Vec<f32> = (0..2 * n * h * w)
-            .map(|i| ((i * 7919) % 101) as f32)
-            .collect();
-        let (oh, ow) = (p.output_size(h), p.output_size(w));
-        assert_eq!((oh, ow), (3, 4));
-        let mut y = vec![f32::NAN; 2 * n * oh * ow];
-        let mut arg = vec![u32::MAX; y.len()];
-        max_pool(&x, 2, n, (h, w), &p, &mut y, &mut arg);
-        let mut y2 = vec![f32::NAN; y.len()];
-        max_pool(&x, 2, n, (h, w), &p, &mut y2, &mut []);
-        assert_eq!(y, y2);
-        for ci in 0..2 {
-            for b in 0..n {
-                for oy in 0..oh {
-                    for ox in 0..ow {
-                        let mut m = f32::NEG_INFINITY;
-                        for iy in oy * 2..(oy * 2 + 3).min(h) {
-                            for ix in ox * 2..(ox * 2 + 3).min(w) {
-                                m = m.max(x[((ci * n + b) * h + iy) * w + ix]);
+        // Windows of 3 with stride 2 and 2 with stride 2, on sizes that leave a short last
+        // window (ceil mode); values from a few levels, so most windows hold ties.
+        for (kernel, stride, h, w, levels) in [(3, 2, 6, 8, 101), (3, 2, 7, 9, 3), (2, 2, 5, 5, 2)]
+        {
+            let p = MaxPoolLayer {
+                name: "p".into(),
+                kernel,
+                stride,
+            };
+            let n = 2;
+            let x: Vec<f32> = (0..2 * n * h * w)
+                .map(|i| ((i * 7919) % levels) as f32)
+                .collect();
+            let (oh, ow) = (p.output_size(h), p.output_size(w));
+            assert_eq!(oh, (h - kernel).div_ceil(stride) + 1);
+            let mut y = vec![f32::NAN; 2 * n * oh * ow];
+            let mut arg = vec![u32::MAX; y.len()];
+            max_pool(&x, 2, n, (h, w), &p, &mut y, &mut arg);
+            let mut y2 = vec![f32::NAN; y.len()];
+            max_pool(&x, 2, n, (h, w), &p, &mut y2, &mut []);
+            assert_eq!(y, y2);
+            for ci in 0..2 {
+                for b in 0..n {
+                    for oy in 0..oh {
+                        for ox in 0..ow {
+                            // The window element by element in row-major order: the first maximum.
+                            let (mut m, mut at) = (f32::NEG_INFINITY, usize::MAX);
+                            for iy in oy * stride..(oy * stride + kernel).min(h) {
+                                for ix in ox * stride..(ox * stride + kernel).min(w) {
+                                    let i = (b * h + iy) * w + ix;
+                                    if x[ci * n * h * w + i] > m {
+                                        (m, at) = (x[ci * n * h * w + i], i);
+                                    }
+                                }
                             }
+                            let o = ci * n * oh * ow + (b * oh + oy) * ow + ox;
+                            assert_eq!(y[o], m);
+                            assert_eq!(
+                                arg[o] as usize, at,
+                                "{kernel}/{stride} {h}x{w} ({oy}, {ox})"
+                            );
                         }
-                        let o = ci * n * oh * ow + (b * oh + oy) * ow + ox;
-                        assert_eq!(y[o], m);
-                        assert_eq!(x[ci * n * h * w + arg[o] as usize], m);
                     }
                 }
             }

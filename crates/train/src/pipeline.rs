@@ -47,6 +47,11 @@ impl Default for Recipe {
             train: TrainConfig {
                 steps: Some(2000),
                 max_epochs: Some(500),
+                // Atrium seed 1 (160 real images), low flight, augmented: 1800 renders and 2000
+                // steps (17 epochs) 4.95 m / 14.3°, with 4000 steps (32 epochs) 3.48 m / 7.87°
+                // (600 renders: 2000 steps 5.30 m / 17.8°, 4000 steps 5.96 m / 14.5°): more views
+                // need more passes over them (README).
+                min_epochs: Some(32),
                 batch_size: 16,
                 patience: None,
                 // Real and rendered images as they come: repeating the real ones (a 25 % share)
@@ -258,7 +263,16 @@ mod tests {
     #[test]
     fn the_step_budget_stops_a_small_set_at_the_epoch_cap() {
         let t = Recipe::default().train;
-        let (steps, cap) = (t.steps.unwrap(), t.max_epochs.unwrap());
+        let (steps, cap, floor) = (
+            t.steps.unwrap(),
+            t.max_epochs.unwrap(),
+            t.min_epochs.unwrap(),
+        );
+        // A large set (the Atrium's 144 real images and 1800 renders: 122 batches an epoch) gets
+        // more steps than the budget: the epoch floor decides.
+        assert_eq!(t.batches_per_epoch(1944), 122);
+        assert!(steps.div_ceil(122) < floor);
+        assert_eq!(t.planned_epochs(1944), floor);
         // 19 images take 2 batches an epoch: the budget alone would be 1000 epochs.
         assert_eq!(t.batches_per_epoch(19), 2);
         assert_eq!(t.planned_epochs(19), cap);
@@ -268,6 +282,7 @@ mod tests {
         // Without the cap the budget is taken whole.
         let whole = TrainConfig {
             max_epochs: None,
+            min_epochs: None,
             ..t.clone()
         };
         assert_eq!(whole.planned_epochs(19), steps / 2);
@@ -275,6 +290,7 @@ mod tests {
         let mut given = t.clone();
         given.set_length(None, Some(3000));
         assert_eq!(given.planned_epochs(19), 1500);
+        assert_eq!(given.planned_epochs(1944), 3000usize.div_ceil(122));
         given.set_length(Some(7), None);
         assert_eq!(given.planned_epochs(19), 7);
         // An epoch budget ignores the cap.

@@ -112,6 +112,11 @@ pub struct TrainConfig {
     /// epoch, so 2000 steps would be 1000 epochs).
     #[serde(default)]
     pub max_epochs: Option<usize>,
+    /// With a step budget, at least this many epochs (`None`: the budget alone): a large set
+    /// (hundreds of renders beside the real images) gets more steps than the budget, so that
+    /// each image is seen this many times.
+    #[serde(default)]
+    pub min_epochs: Option<usize>,
     /// Images per mini-batch (capped at the training set's size).
     pub batch_size: usize,
     /// β of the paper's fixed PoseNet weighting, metres per unit of quaternion distance; `None`
@@ -163,6 +168,7 @@ impl Default for TrainConfig {
             epochs: 60,
             steps: None,
             max_epochs: None,
+            min_epochs: None,
             batch_size: 32,
             beta: None,
             lr: 1e-3,
@@ -198,7 +204,7 @@ impl TrainConfig {
 
     /// Applies a run length a user gave (`--epochs` / `--steps`, a job's `epochs` / `steps`):
     /// epochs replace the step budget; a step budget given explicitly is taken whole (no
-    /// [`TrainConfig::max_epochs`] cap).
+    /// [`TrainConfig::max_epochs`] cap, no [`TrainConfig::min_epochs`] floor).
     pub fn set_length(&mut self, epochs: Option<usize>, steps: Option<usize>) {
         if let Some(e) = epochs {
             self.epochs = e;
@@ -207,6 +213,7 @@ impl TrainConfig {
         if let Some(s) = steps {
             self.steps = Some(s);
             self.max_epochs = None;
+            self.min_epochs = None;
         }
     }
 
@@ -219,11 +226,13 @@ impl TrainConfig {
     }
 
     /// Epochs a run over `n` training images takes: [`TrainConfig::epochs`], or as many as the
-    /// step budget needs, capped at [`TrainConfig::max_epochs`].
+    /// step budget needs, at least [`TrainConfig::min_epochs`] and at most
+    /// [`TrainConfig::max_epochs`].
     pub fn planned_epochs(&self, n: usize) -> usize {
         match self.steps {
             Some(steps) => {
                 let epochs = steps.div_ceil(self.batches_per_epoch(n).max(1));
+                let epochs = self.min_epochs.map_or(epochs, |m| epochs.max(m));
                 self.max_epochs.map_or(epochs, |m| epochs.min(m.max(1)))
             }
             None => self.epochs,
