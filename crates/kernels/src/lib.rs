@@ -66,8 +66,12 @@ fn check(
     row_stride: usize,
     col_stride: usize,
 ) -> Result<(), ShapeError> {
+    // Strides travel to the kernels as `isize`.
+    let fits = |v: usize| isize::try_from(v).is_ok();
     match reach(rows, cols, row_stride, col_stride) {
-        Some(r) if rows == 0 || cols == 0 || r < len => Ok(()),
+        Some(r) if fits(row_stride) && fits(col_stride) && (rows == 0 || cols == 0 || r < len) => {
+            Ok(())
+        }
         _ => Err(ShapeError(format!(
             "a {rows}×{cols} view with strides ({row_stride}, {col_stride}) does not fit in {len} elements"
         ))),
@@ -426,6 +430,8 @@ mod tests {
         assert!(MatRef::strided(&a, 3, 4, 5, 1).is_err());
         assert!(MatRef::strided(&a, 4, 3, 1, 4).is_ok());
         assert!(MatRef::strided(&a, usize::MAX, 2, usize::MAX, 1).is_err());
+        // One row reaches no further than its columns, but a stride beyond `isize` is refused.
+        assert!(MatRef::strided(&a, 1, 4, usize::MAX, 1).is_err());
         assert!(MatRef::strided(&a, 0, 100, 100, 100).is_ok());
         let mut b = [0f32; 12];
         assert!(MatMut::row_major(&mut b, 4, 4).is_err());
