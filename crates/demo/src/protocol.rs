@@ -532,17 +532,21 @@ pub fn run(config: &ProtocolConfig) -> anyhow::Result<ProtocolReport> {
 /// The report as the paper's Table 3: per split, plain and augmented mean / median errors, the
 /// improvement, and the paper's figures where it has them.
 pub fn format_report(r: &ProtocolReport) -> String {
-    let length = match (r.steps, r.min_epochs, r.max_epochs) {
-        (Some(n), Some(lo), Some(hi)) => format!(
-            "{n} steps of {} (at least {lo} and at most {hi} epochs)",
-            r.batch_size
+    let bounds: Vec<String> = [
+        r.min_epochs.map(|e| format!("at least {e}")),
+        r.max_epochs.map(|e| format!("at most {e}")),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
+    let length = match r.steps {
+        Some(n) if bounds.is_empty() => format!("{n} steps of {}", r.batch_size),
+        Some(n) => format!(
+            "{n} steps of {} ({} epochs)",
+            r.batch_size,
+            bounds.join(" and ")
         ),
-        (Some(n), None, Some(e)) => format!("{n} steps of {} (at most {e} epochs)", r.batch_size),
-        (Some(n), Some(e), None) => {
-            format!("{n} steps of {} (at least {e} epochs)", r.batch_size)
-        }
-        (Some(n), None, None) => format!("{n} steps of {}", r.batch_size),
-        (None, ..) => format!("{} epochs", r.epochs),
+        None => format!("{} epochs", r.epochs),
     };
     let mut s = format!(
         "{} protocol, {} seed(s) (mean over seeds), input {}×{}, {length}, {} rendered views\n",

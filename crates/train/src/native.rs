@@ -24,9 +24,9 @@
 //! Matrix products: [`squeezepose_kernels`] (the `gemm` crate's AVX-512 or AVX2 kernels, chosen at
 //! run time) into buffers of a reusable [`Workspace`] (no page faults for fresh multi-megabyte
 //! allocations every step), parallel over output tiles, row blocks or a fixed four-way split of
-//! long inner dimensions summed in a fixed order. The other kernels are parallel over rows with rayon and every
-//! reduction runs sequentially inside one row (in f64): results do not depend on scheduling, and
-//! the same inputs give bit-identical outputs.
+//! long inner dimensions summed in a fixed order. The other kernels are parallel over rows with
+//! rayon and every reduction runs sequentially inside one row (in f64): results do not depend on
+//! scheduling, and the same inputs give bit-identical outputs.
 
 use std::collections::BTreeMap;
 
@@ -40,10 +40,7 @@ use crate::loss::{LossWeights, NORM_EPSILON};
 use crate::net::{BatchStat, BnMode, Net};
 
 /// The element types the engine computes in: f32 (training) and f64 (gradient checks).
-pub trait Real:
-    WithDType + squeezepose_kernels::Element + std::ops::Neg<Output = Self> + std::ops::AddAssign
-{
-}
+pub trait Real: WithDType + squeezepose_kernels::Element + std::ops::Neg<Output = Self> {}
 impl Real for f32 {}
 impl Real for f64 {}
 
@@ -237,7 +234,7 @@ fn gemm<T: Real>(a: Mat<'_, T>, b: Mat<'_, T>, beta: T, out: &mut [T]) {
     let (av, bv) = (a.view(), b.view());
     let ((m, k), (k2, n)) = (av.dim(), bv.dim());
     assert_eq!(k, k2, "inner dimensions");
-    let cv = MatMut::row_major(out, m, n).expect("output shape");
+    assert_eq!(out.len(), m * n, "output shape");
     let threads = rayon::current_num_threads();
     if m == 0 || n == 0 {
         return;
@@ -271,7 +268,7 @@ fn gemm<T: Real>(a: Mat<'_, T>, b: Mat<'_, T>, beta: T, out: &mut [T]) {
     } else if m >= 128 && n < 1024 && threads > 1 {
         let h = m.div_ceil(2 * threads).div_ceil(16) * 16;
         let mut blocks = Vec::new();
-        let mut rest = cv;
+        let mut rest = MatMut::row_major(out, m, n).expect("output shape");
         for r0 in (0..m).step_by(h) {
             let (top, bottom) = rest.split_rows(h.min(m - r0));
             blocks.push((r0, top));
@@ -287,6 +284,7 @@ fn gemm<T: Real>(a: Mat<'_, T>, b: Mat<'_, T>, beta: T, out: &mut [T]) {
         } else {
             Threads::One
         };
+        let cv = MatMut::row_major(out, m, n).expect("output shape");
         matmul(av, bv, beta, cv, threads);
     }
 }
@@ -861,8 +859,8 @@ impl<'a, T: Real> Engine<'a, T> {
             channel(sums.iter().map(|s| s.2).collect())?,
         );
         // dW = dY · colsᵀ, with both operands stored k-major ([M, O] and [M, C·k·k]): the layout
-        // matrixmultiply packs with vector copies (row-major [O, M] operands make it gather
-        // element by element, several times slower for these long, thin products).
+        // matrixmultiply needed for speed. The gemm kernels pack either layout, but taking the
+        // row-major buffers directly measured no faster (README), so the transposes stay.
         let mut dyt = self.ws.take(o * m);
         transpose_into(&dy, o, m, &mut dyt);
         let mut colst = self.ws.take(ck * m);
@@ -1659,10 +1657,10 @@ mod tests {
 
     #[test]
     fn the_threaded_products_match_a_direct_product() {
-        // Shapes that take each path of `gemm`: column blocks, the split inner dimension, row
+        // Shapes that take each path of `gemm`: one threaded call, the split inner dimension, row
         // blocks and a single call; with transposed operands and beta = 0 and 1.
         for (m, k, n, ta, tb) in [
-            (5, 7, 3000, false, false),
+            (5, 70, 3000, false, false),
             (6, 9000, 5, false, true),
             (300, 20, 40, true, false),
             (4, 5, 6, true, true),
