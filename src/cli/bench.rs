@@ -36,7 +36,7 @@ pub(crate) struct AccuracyArgs {
     /// First seed.
     #[arg(long, default_value_t = 1)]
     first_seed: u64,
-    /// Views rendered for the augmented model (default: 479 for puzzle, as the paper, 600 for
+    /// Views rendered for the augmented model (default: 479 for puzzle, as the paper, 1800 for
     /// atrium).
     #[arg(long)]
     renders: Option<usize>,

@@ -20,7 +20,7 @@ pub use camera::{Camera, CameraModel, MAX_CAMERA_PIXELS, MAX_CAMERA_SIDE};
 pub use geodetic::{EnuFrame, Geodetic};
 pub use metrics::{ErrorSummary, PoseError, Stats};
 pub use nalgebra::{Matrix3, Matrix4, Point2, Quaternion, UnitQuaternion, Vector2, Vector3};
-pub use pose::{Pose, unit_quaternion_checked};
+pub use pose::{Pose, rotation_from_columns, unit_quaternion_checked};
 
 /// What can go wrong when building geometric objects from untrusted numbers.
 #[derive(Debug, thiserror::Error, PartialEq)]

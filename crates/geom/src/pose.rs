@@ -28,6 +28,24 @@ pub fn canonical(q: UnitQuaternion<f64>) -> UnitQuaternion<f64> {
     }
 }
 
+/// The rotation whose first two columns are `a` and `b` made orthonormal by Gram–Schmidt, the
+/// third their cross product (the continuous 6-number representation of Zhou et al., CVPR 2019):
+/// `c1 = a / ‖a‖`, `c2 = (b − (c1·b) c1) / ‖…‖`, `c3 = c1 × c2`. Canonical (`w ≥ 0`); `None` when
+/// `a` is zero, `b` is parallel to it or a value is not finite.
+pub fn rotation_from_columns(a: [f64; 3], b: [f64; 3]) -> Option<UnitQuaternion<f64>> {
+    let a = Vector3::from(a);
+    let b = Vector3::from(b);
+    let c1 = a.try_normalize(1e-12)?;
+    let c2 = (b - c1 * c1.dot(&b)).try_normalize(1e-12)?;
+    let c3 = c1.cross(&c2);
+    let m = Matrix3::from_columns(&[c1, c2, c3]);
+    if !m.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let r = Rotation3::from_matrix_unchecked(m);
+    Some(canonical(UnitQuaternion::from_rotation_matrix(&r)))
+}
+
 /// Builds a unit quaternion from `w, x, y, z` read from a file.
 ///
 /// A norm within `tolerance` of 1 is renormalized (the returned flag says whether the norm was off by
@@ -281,6 +299,35 @@ mod tests {
     fn assert_same_pose(a: &Pose, b: &Pose) {
         assert_relative_eq!(a.position, b.position, epsilon = 1e-9);
         assert_relative_eq!(a.orientation.coords, b.orientation.coords, epsilon = 1e-9);
+    }
+
+    #[test]
+    fn two_columns_give_back_their_rotation_near_and_at_half_turns() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut rotations: Vec<UnitQuaternion<f64>> = (0..200)
+            .map(|_| random_pose(&mut rng).orientation)
+            .collect();
+        // Half turns (w = 0) and rotations within 1e-9 of them: where the w ≥ 0 labels flip.
+        for axis in [Vector3::x(), Vector3::y(), Vector3::new(0.3, -0.5, 0.8)] {
+            for angle in [std::f64::consts::PI, std::f64::consts::PI - 1e-9] {
+                let axis = nalgebra::Unit::new_normalize(axis);
+                rotations.push(UnitQuaternion::from_axis_angle(&axis, angle));
+            }
+        }
+        for q in rotations {
+            let m = q.to_rotation_matrix().into_inner();
+            // Any length, and any part of the second column along the first, is undone.
+            let k = rng.random_range(0.1..10.0);
+            let along = rng.random_range(-3.0..3.0);
+            let a = m.column(0) * k;
+            let b = m.column(1) * rng.random_range(0.1..10.0) + a * along;
+            let got = rotation_from_columns([a.x, a.y, a.z], [b.x, b.y, b.z]).unwrap();
+            assert!(got.w >= 0.0);
+            assert!(got.angle_to(&q) < 1e-7, "{q:?} -> {got:?}");
+        }
+        assert!(rotation_from_columns([0.0; 3], [0.0, 1.0, 0.0]).is_none());
+        assert!(rotation_from_columns([1.0, 0.0, 0.0], [2.0, 0.0, 0.0]).is_none());
+        assert!(rotation_from_columns([f64::NAN, 0.0, 0.0], [0.0, 1.0, 0.0]).is_none());
     }
 
     #[test]

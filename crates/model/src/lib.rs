@@ -29,7 +29,7 @@ pub use preprocess::{ImageError, Preprocessor, RgbImage, preprocess};
 
 pub use spec::{
     ConvLayer, FcLayer, FireLayer, IMAGENET_MEAN, IMAGENET_STD, Layer, MaxPoolLayer, ModelSpec,
-    ParamKind, ParamSpec,
+    ParamKind, ParamSpec, RotationOutput,
 };
 pub use weights::{ModelMeta, ResizePolicy, Tensor, Weights};
 

@@ -3,7 +3,8 @@
 //! [`write_onnx`] builds the graph from a [`ModelSpec`] (opset 13): input `image` `[N, 3, H, W]`
 //! float32 (RGB, ImageNet-normalized), outputs `position` `[N, 3]` in world metres
 //! (`centre + scale * raw`, computed in the graph) and `orientation` `[N, 4]` (w, x, y, z, unit
-//! norm, computed in the graph). Every convolution is `Conv → BatchNormalization (inference) →
+//! norm, computed in the graph; a six-output rotation head's two matrix columns are turned into it
+//! in the graph too, by standard operators only). Every convolution is `Conv → BatchNormalization (inference) →
 //! LeakyRelu`; initializers carry the canonical parameter names, so [`read_model`] gets the exact
 //! weights back. `metadata_props` record the spec, input size, resize policy, normalization,
 //! environment, version and training summary under the `squeezepose.*` keys.
@@ -19,7 +20,9 @@ use tract_onnx::pb::attribute_proto::AttributeType;
 use tract_onnx::pb::tensor_proto::DataType;
 
 use crate::ModelError;
-use crate::spec::{ConvLayer, FcLayer, IMAGENET_MEAN, IMAGENET_STD, Layer, ModelSpec};
+use crate::spec::{
+    ConvLayer, FcLayer, IMAGENET_MEAN, IMAGENET_STD, Layer, ModelSpec, RotationOutput,
+};
 use crate::weights::{ModelMeta, ResizePolicy, Tensor, Weights};
 
 /// ONNX opset the writer targets.
@@ -176,8 +179,12 @@ pub fn build_model_proto(
         POSITION_OUTPUT,
         vec![],
     );
-    // Orientation: q / max(|q|, eps).
-    let q = g.fc(&spec.rotation_head, &x, spec);
+    // Orientation: q / max(|q|, eps), q the head's quaternion or the one its two columns give.
+    let raw = g.fc(&spec.rotation_head, &x, spec);
+    let q = match spec.rotation_output() {
+        RotationOutput::Quaternion => raw,
+        RotationOutput::Columns => g.columns_to_quaternion(&raw),
+    };
     let norm = g.node(
         "ReduceL2",
         "rotation.norm",
@@ -662,6 +669,161 @@ impl GraphBuilder {
             y
         }
     }
+    /// The unit quaternion (up to sign) of the rotation the head's six outputs `r` `[N, 6]`
+    /// encode ([`RotationOutput::Columns`]): Gram–Schmidt on the two columns, their cross product,
+    /// then `q qᵀ` (linear in the matrix) and the sum of its rows, each signed to agree with the
+    /// sum so far (so no row that vanishes, nor one whose sign is lost in rounding, can cancel the
+    /// others). Returns `[N, 4]`, not yet normalized.
+    fn columns_to_quaternion(&mut self, r: &str) -> String {
+        let k = "rotation.columns";
+        let name = |s: &str| format!("{k}.{s}");
+        let select = |from: usize| -> Vec<f32> {
+            let mut m = vec![0.0; 18];
+            for i in 0..3 {
+                m[(from + i) * 3 + i] = 1.0;
+            }
+            m
+        };
+        self.initializer(&name("select_a"), &[6, 3], &select(0));
+        self.initializer(&name("select_b"), &[6, 3], &select(3));
+        // (v P)_j = v_(j+s) mod 3: s = 1 gives (y, z, x), s = 2 gives (z, x, y).
+        let shift = |s: usize| -> Vec<f32> {
+            let mut m = vec![0.0; 9];
+            for j in 0..3 {
+                m[((j + s) % 3) * 3 + j] = 1.0;
+            }
+            m
+        };
+        self.initializer(&name("yzx"), &[3, 3], &shift(1));
+        self.initializer(&name("zxy"), &[3, 3], &shift(2));
+        self.initializer(&name("ones3"), &[3, 1], &[1.0; 3]);
+        self.initializer(&name("ones4"), &[4, 1], &[1.0; 4]);
+        self.initializer(&name("one"), &[1], &[1.0]);
+        self.initializer(&name("eps"), &[1], &[1e-12]);
+        let (ones3, ones4, one, eps) = (name("ones3"), name("ones4"), name("one"), name("eps"));
+        let unit = |g: &mut Self, v: &str, label: &str| -> String {
+            let n = g.node(
+                "ReduceL2",
+                &name(&format!("{label}_norm")),
+                &[v],
+                vec![ints("axes", &[1]), int("keepdims", 1)],
+            );
+            let n = g.node("Max", &name(&format!("{label}_clamp")), &[&n, &eps], vec![]);
+            g.node("Div", &name(label), &[v, &n], vec![])
+        };
+        let a = self.node("MatMul", &name("a"), &[r, &name("select_a")], vec![]);
+        let b = self.node("MatMul", &name("b"), &[r, &name("select_b")], vec![]);
+        let c1 = unit(self, &a, "c1");
+        let c1b = self.node("Mul", &name("c1b"), &[&c1, &b], vec![]);
+        let dot = self.node("MatMul", &name("c1_dot_b"), &[&c1b, &ones3], vec![]);
+        let along = self.node("Mul", &name("b_along_c1"), &[&c1, &dot], vec![]);
+        let u = self.node("Sub", &name("u"), &[&b, &along], vec![]);
+        let c2 = unit(self, &u, "c2");
+        let perm = |g: &mut Self, v: &str, p: &str| {
+            g.node("MatMul", &name(&format!("{v}_{p}")), &[v, &name(p)], vec![])
+        };
+        let (c1_yzx, c1_zxy) = (perm(self, &c1, "yzx"), perm(self, &c1, "zxy"));
+        let (c2_yzx, c2_zxy) = (perm(self, &c2, "yzx"), perm(self, &c2, "zxy"));
+        let l = self.node("Mul", &name("cross_l"), &[&c1_yzx, &c2_zxy], vec![]);
+        let rr = self.node("Mul", &name("cross_r"), &[&c1_zxy, &c2_yzx], vec![]);
+        let c3 = self.node("Sub", &name("c3"), &[&l, &rr], vec![]);
+        let m = self.node(
+            "Concat",
+            &name("matrix"),
+            &[&c1, &c2, &c3],
+            vec![int("axis", 1)],
+        );
+        // 4 q qᵀ from R (R_ij at 3j + i): each row is a linear map of the 9 entries plus 1 on
+        // the diagonal.
+        let mut s = String::new();
+        for (row, (w, bias)) in quaternion_outer_rows().into_iter().enumerate() {
+            self.initializer(&name(&format!("row{row}_weight")), &[9, 4], &w);
+            self.initializer(&name(&format!("row{row}_bias")), &[4], &bias);
+            let v = self.node(
+                "MatMul",
+                &name(&format!("row{row}_linear")),
+                &[&m, &name(&format!("row{row}_weight"))],
+                vec![],
+            );
+            let v = self.node(
+                "Add",
+                &name(&format!("row{row}")),
+                &[&v, &name(&format!("row{row}_bias"))],
+                vec![],
+            );
+            if row == 0 {
+                s = v;
+                continue;
+            }
+            let sv = self.node(
+                "Mul",
+                &name(&format!("agree{row}_product")),
+                &[&s, &v],
+                vec![],
+            );
+            let t = self.node(
+                "MatMul",
+                &name(&format!("agree{row}_dot")),
+                &[&sv, &ones4],
+                vec![],
+            );
+            // sign(t), with 0 taken as +1.
+            let sg = self.node("Sign", &name(&format!("agree{row}_sign")), &[&t], vec![]);
+            let ab = self.node("Abs", &name(&format!("agree{row}_abs")), &[&sg], vec![]);
+            let up = self.node(
+                "Add",
+                &name(&format!("agree{row}_up")),
+                &[&sg, &one],
+                vec![],
+            );
+            let sigma = self.node("Sub", &name(&format!("agree{row}")), &[&up, &ab], vec![]);
+            let signed = self.node(
+                "Mul",
+                &name(&format!("row{row}_signed")),
+                &[&v, &sigma],
+                vec![],
+            );
+            s = self.node("Add", &name(&format!("sum{row}")), &[&s, &signed], vec![]);
+        }
+        s
+    }
+}
+
+/// The rows of `4 q qᵀ` as linear maps of a rotation matrix's entries (`R_ij` at index `3j + i`,
+/// column-major as the columns head concatenates them): `(weight [9, 4] row-major, bias [4])`
+/// per row, for `q = (w, x, y, z)`. Row 0 is `4w · q`: `(1 + R00 + R11 + R22, R21 − R12,
+/// R02 − R20, R10 − R01)`; rows 1–3 likewise for `x`, `y`, `z`.
+fn quaternion_outer_rows() -> [(Vec<f32>, [f32; 4]); 4] {
+    // Each entry: (coefficient, i, j) terms of R_ij, and a constant.
+    type Term = (f32, usize, usize);
+    let entry = |terms: &[Term], constant: f32| (terms.to_vec(), constant);
+    let diag = |s: [f32; 3]| entry(&[(s[0], 0, 0), (s[1], 1, 1), (s[2], 2, 2)], 1.0);
+    let pair = |s: f32, (i, j): (usize, usize), (k, l): (usize, usize)| {
+        entry(&[(1.0, i, j), (s, k, l)], 0.0)
+    };
+    let wx = pair(-1.0, (2, 1), (1, 2));
+    let wy = pair(-1.0, (0, 2), (2, 0));
+    let wz = pair(-1.0, (1, 0), (0, 1));
+    let xy = pair(1.0, (0, 1), (1, 0));
+    let xz = pair(1.0, (0, 2), (2, 0));
+    let yz = pair(1.0, (1, 2), (2, 1));
+    let rows: [[(Vec<Term>, f32); 4]; 4] = [
+        [diag([1.0, 1.0, 1.0]), wx.clone(), wy.clone(), wz.clone()],
+        [wx, diag([1.0, -1.0, -1.0]), xy.clone(), xz.clone()],
+        [wy, xy, diag([-1.0, 1.0, -1.0]), yz.clone()],
+        [wz, xz, yz, diag([-1.0, -1.0, 1.0])],
+    ];
+    rows.map(|row| {
+        let mut w = vec![0.0; 36];
+        let mut bias = [0.0; 4];
+        for (col, (terms, constant)) in row.into_iter().enumerate() {
+            for (coef, i, j) in terms {
+                w[(3 * j + i) * 4 + col] += coef;
+            }
+            bias[col] = constant;
+        }
+        (w, bias)
+    })
 }
 
 fn int(name: &str, v: i64) -> pb::AttributeProto {

@@ -11,7 +11,7 @@
 //! `conv1.weight`, `conv1.bias`, `conv1.bn.gamma`, `conv1.bn.beta`, `conv1.bn.mean`, `conv1.bn.var`;
 //! for each fire module `fireK.squeeze.*`, `fireK.expand1x1.*`, `fireK.expand3x3.*` with the same six
 //! suffixes; `fc.weight` `[500, 512]`, `fc.bias`; `position.weight` `[3, 500]`, `position.bias`;
-//! `rotation.weight` `[4, 500]`, `rotation.bias`.
+//! `rotation.weight` `[4, 500]` (`[6, 500]` with [`RotationOutput::Columns`]), `rotation.bias`.
 
 use serde::{Deserialize, Serialize};
 
@@ -251,8 +251,33 @@ pub struct ModelSpec {
     pub layers: Vec<Layer>,
     /// Head regressing the normalized position (3 outputs) from the descriptor.
     pub position_head: FcLayer,
-    /// Head regressing the (unnormalized) quaternion w, x, y, z (4 outputs) from the descriptor.
+    /// Head regressing the rotation from the descriptor: an unnormalized quaternion w, x, y, z
+    /// (4 outputs) or two columns of the rotation matrix (6); see [`RotationOutput`].
     pub rotation_head: FcLayer,
+}
+
+/// What the rotation head's outputs are; the ONNX graph turns either into the unit quaternion of
+/// the `orientation` output.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RotationOutput {
+    /// Four outputs: the quaternion w, x, y, z, normalized (the paper's head).
+    Quaternion,
+    /// Six outputs: the first two columns of the camera-to-world rotation matrix, made orthonormal
+    /// by Gram–Schmidt, the third their cross product (Zhou et al., CVPR 2019). Unlike a
+    /// quaternion this is continuous over all rotations: a survey that turns through every
+    /// heading has no label that flips sign (`q` and `−q` are one rotation, so labels kept in one
+    /// hemisphere jump somewhere on a full turn).
+    Columns,
+}
+
+impl RotationOutput {
+    /// Outputs of the head.
+    pub fn width(self) -> usize {
+        match self {
+            Self::Quaternion => 4,
+            Self::Columns => 6,
+        }
+    }
 }
 
 /// Per-layer output shape `[C, H, W]` (`H = W = 1` after global pooling and FC layers).
@@ -328,6 +353,21 @@ impl ModelSpec {
                 out_features: 4,
                 leaky_relu: false,
             },
+        }
+    }
+
+    /// This spec with the six-output rotation head ([`RotationOutput::Columns`]).
+    pub fn with_rotation_columns(mut self) -> Self {
+        self.rotation_head.out_features = RotationOutput::Columns.width();
+        self
+    }
+
+    /// What the rotation head outputs (by its width; [`ModelSpec::validate`] allows 4 and 6).
+    pub fn rotation_output(&self) -> RotationOutput {
+        if self.rotation_head.out_features == RotationOutput::Columns.width() {
+            RotationOutput::Columns
+        } else {
+            RotationOutput::Quaternion
         }
     }
 
@@ -589,7 +629,8 @@ impl ModelSpec {
         if !flat {
             return Err("the layer list has no pooling (global average or flatten)".into());
         }
-        for (head, outs) in [(&self.position_head, 3), (&self.rotation_head, 4)] {
+        let rotation = self.rotation_output().width();
+        for (head, outs) in [(&self.position_head, 3), (&self.rotation_head, rotation)] {
             if head.in_features != channels || head.out_features != outs {
                 return Err(format!(
                     "{} head must map {channels} to {outs} features, maps {} to {}",
@@ -713,6 +754,15 @@ mod tests {
         let mut spec = ModelSpec::default_224();
         spec.rotation_head.out_features = 3;
         assert!(spec.validate().is_err());
+        spec.rotation_head.out_features = 5;
+        assert!(spec.validate().is_err());
+        let columns = ModelSpec::default_224().with_rotation_columns();
+        columns.validate().unwrap();
+        assert_eq!(columns.rotation_output(), RotationOutput::Columns);
+        assert_eq!(
+            ModelSpec::default_224().rotation_output(),
+            RotationOutput::Quaternion
+        );
         let mut spec = ModelSpec::default_224();
         spec.layers.remove(2);
         assert!(spec.validate().is_err());

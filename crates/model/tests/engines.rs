@@ -48,6 +48,18 @@ fn tract_matches_an_independent_forward_pass_with_the_spatial_descriptor() {
     tract_matches_the_reference(spec);
 }
 
+#[test]
+fn tract_matches_an_independent_forward_pass_with_the_rotation_columns() {
+    tract_matches_the_reference(ModelSpec::squeezenet11(48, 40).with_rotation_columns());
+}
+
+/// `q` in the sign of `reference` (`q` and `−q` are one rotation; the columns head's graph
+/// leaves the sign to its arithmetic).
+fn aligned(q: [f32; 4], reference: &[f64; 4]) -> [f32; 4] {
+    let dot: f64 = (0..4).map(|i| q[i] as f64 * reference[i]).sum();
+    if dot < 0.0 { q.map(|v| -v) } else { q }
+}
+
 fn tract_matches_the_reference(spec: ModelSpec) {
     let weights = common::busy_weights(&spec, 11);
     let meta = common::test_meta();
@@ -60,7 +72,7 @@ fn tract_matches_the_reference(spec: ModelSpec) {
         let (pos, q) =
             common::reference_forward(&spec, &weights, &meta, &input[i * len..(i + 1) * len]);
         close(&p.position, &pos, "position");
-        close(&p.orientation, &q, "orientation");
+        close(&aligned(p.orientation, &q), &q, "orientation");
         let norm: f32 = p.orientation.iter().map(|v| v * v).sum();
         assert!((norm - 1.0).abs() < 1e-5);
     }
@@ -170,8 +182,13 @@ fn every_engine_agrees_with_onnxruntime() {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
-    for (w, h) in [(224, 224), (160, 120)] {
+    for (w, h, columns) in [(224, 224, false), (160, 120, false), (80, 60, true)] {
         let spec = ModelSpec::squeezenet11(w, h);
+        let spec = if columns {
+            spec.with_rotation_columns()
+        } else {
+            spec
+        };
         let bytes = write_onnx(
             &spec,
             &common::busy_weights(&spec, 21),
@@ -289,4 +306,62 @@ fn choosing_tract_looks_for_nothing_and_a_configured_library_is_taken_as_given()
         squeezepose_model::find_ort_library(Some(given)).unwrap(),
         given
     );
+}
+
+#[test]
+fn the_columns_head_turns_half_turns_and_their_neighbours_into_their_quaternions() {
+    // With a zero weight the head outputs its bias whatever the image, so the graph's conversion
+    // can be fed chosen columns: half turns (w = 0, where labels kept in the w >= 0 hemisphere
+    // flip), rotations a hair from them, and the identity.
+    let spec = ModelSpec::squeezenet11(32, 32).with_rotation_columns();
+    let mut weights = squeezepose_model::Weights::kaiming(&spec, 2);
+    weights
+        .get_mut("rotation.weight")
+        .unwrap()
+        .data
+        .iter_mut()
+        .for_each(|v| *v = 0.0);
+    let input = common::random_input(1, &spec, 3);
+    let mut rng = common::Rng::new(9);
+    let mut cases: Vec<squeezepose_geom::UnitQuaternion<f64>> = Vec::new();
+    for axis in [
+        squeezepose_geom::Vector3::new(1.0, 0.0, 0.0),
+        squeezepose_geom::Vector3::new(0.0, 0.0, 1.0),
+        squeezepose_geom::Vector3::new(0.6, -0.48, 0.64),
+    ] {
+        for angle in [std::f64::consts::PI, std::f64::consts::PI - 1e-6, 1e-3, 0.0] {
+            cases.push(squeezepose_geom::UnitQuaternion::from_scaled_axis(
+                axis.normalize() * angle,
+            ));
+        }
+    }
+    for _ in 0..8 {
+        let q = squeezepose_geom::Quaternion::new(
+            rng.range(-1.0, 1.0) as f64,
+            rng.range(-1.0, 1.0) as f64,
+            rng.range(-1.0, 1.0) as f64,
+            rng.range(-1.0, 1.0) as f64,
+        );
+        cases.push(squeezepose_geom::UnitQuaternion::from_quaternion(q));
+    }
+    for q in cases {
+        let m = q.to_rotation_matrix().into_inner();
+        // Columns of another length, the second with a part along the first.
+        let a = m.column(0) * 2.5;
+        let b = m.column(1) * 0.7 - m.column(0) * 0.3;
+        let bias = &mut weights.get_mut("rotation.bias").unwrap().data;
+        for (i, v) in [a.x, a.y, a.z, b.x, b.y, b.z].into_iter().enumerate() {
+            bias[i] = v as f32;
+        }
+        let bytes = write_onnx(&spec, &weights, &common::test_meta()).unwrap();
+        let out = load_engine(&bytes, &tract(1, 1))
+            .unwrap()
+            .infer(&input, 1)
+            .unwrap();
+        let o = out[0].orientation.map(f64::from);
+        let got = squeezepose_geom::UnitQuaternion::from_quaternion(
+            squeezepose_geom::Quaternion::new(o[0], o[1], o[2], o[3]),
+        );
+        assert!(got.angle_to(&q) < 1e-5, "{q:?}: {o:?}");
+    }
 }

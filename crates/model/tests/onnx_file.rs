@@ -26,6 +26,12 @@ fn a_written_model_reads_back_exactly() {
     assert_eq!(back.meta, meta);
     // ~1 M parameters of float32 plus a few KB of graph.
     assert!(bytes.len() > 4 * spec.num_params() && bytes.len() < 4 * spec.num_params() + 100_000);
+
+    let columns = ModelSpec::squeezenet11(80, 60).with_rotation_columns();
+    let weights = common::busy_weights(&columns, 4);
+    let back = read_model(&write_onnx(&columns, &weights, &meta).unwrap()).unwrap();
+    assert_eq!(back.spec, columns);
+    assert_eq!(back.weights, weights);
 }
 
 #[test]
@@ -79,8 +85,13 @@ fn the_onnx_checker_accepts_the_file_with_full_check() {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
-    for (w, h) in [(224, 224), (160, 120)] {
+    for (w, h, columns) in [(224, 224, false), (160, 120, false), (80, 60, true)] {
         let spec = ModelSpec::squeezenet11(w, h);
+        let spec = if columns {
+            spec.with_rotation_columns()
+        } else {
+            spec
+        };
         let path = dir.path().join(format!("m{w}x{h}.onnx"));
         onnx::write_onnx_file(
             &path,

@@ -43,6 +43,14 @@ pub struct Fingerprint {
     /// The fixed β (`None`: learned weighting).
     #[serde(default)]
     pub beta: Option<f64>,
+    /// Outputs of the rotation head (4: quaternion, 6: two matrix columns); checkpoints from
+    /// before the columns head had 4.
+    #[serde(default = "quaternion_outputs")]
+    pub rotation_outputs: usize,
+}
+
+fn quaternion_outputs() -> usize {
+    squeezepose_model::RotationOutput::Quaternion.width()
 }
 
 /// The state of a run after an epoch.

@@ -6,9 +6,15 @@
 //! same minimizer and the same meaning of β (metres per unit of quaternion distance) as the paper,
 //! whatever the size of the scene. Labels are in the canonical hemisphere (w ≥ 0). Both norms carry a
 //! tiny epsilon under the square root so the gradient stays finite at zero error.
+//!
+//! With the six-output rotation head ([`RotationOutput::Columns`], the recipe's) the rotation term
+//! is `κ ‖R̂ − R‖_F` instead ([`columns_term_grad`]): the same for `q` and `−q`, and equal to the
+//! quaternion distance to first order, so β keeps its meaning.
 
-use candle_core::Tensor;
+use candle_core::{DType, Tensor};
+use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
+use squeezepose_model::RotationOutput;
 
 /// Added under each square root (squared norms), keeping gradients finite at zero.
 pub const NORM_EPSILON: f64 = 1e-12;
@@ -146,7 +152,8 @@ impl LearnedWeighting {
 }
 
 /// The two mean terms of a batch, `(mean ‖x − x̂‖, mean ‖q − q̂/‖q̂‖‖)`, as scalar tensors (candle
-/// path; see [`posenet_loss`] for the shapes).
+/// path; see [`posenet_loss`] for the shapes). A `rotation` of six columns `[N, 6]` is the columns
+/// head's: its term is [`columns_term_grad`]'s.
 pub fn posenet_terms(
     position: &Tensor,
     rotation: &Tensor,
@@ -155,6 +162,9 @@ pub fn posenet_terms(
 ) -> candle_core::Result<(Tensor, Tensor)> {
     let dp = (position - position_gt)?.sqr()?.sum(1)?;
     let lp = dp.affine(1.0, NORM_EPSILON)?.sqrt()?.mean_all()?;
+    if rotation.dim(1)? == RotationOutput::Columns.width() {
+        return Ok((lp, columns_term(rotation, rotation_gt)?));
+    }
     let qnorm = rotation
         .sqr()?
         .sum_keepdim(1)?
@@ -168,6 +178,100 @@ pub fn posenet_terms(
         .sqrt()?
         .mean_all()?;
     Ok((lp, lq))
+}
+
+/// `κ = 1 / (2√2)`. For rotations `θ` apart `κ ‖R̂ − R‖_F = sin(θ/2)`, which is the quaternion
+/// distance `2 sin(θ/4)` to first order: β means the same with either rotation head.
+pub const COLUMNS_SCALE: f64 = 0.353_553_390_593_273_8;
+
+/// The columns of the rotation matrix of a unit quaternion `(w, x, y, z)`.
+pub fn quaternion_columns(q: [f64; 4]) -> [Vector3<f64>; 3] {
+    let [w, x, y, z] = q;
+    [
+        Vector3::new(
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y + w * z),
+            2.0 * (x * z - w * y),
+        ),
+        Vector3::new(
+            2.0 * (x * y - w * z),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z + w * x),
+        ),
+        Vector3::new(
+            2.0 * (x * z + w * y),
+            2.0 * (y * z - w * x),
+            1.0 - 2.0 * (x * x + y * y),
+        ),
+    ]
+}
+
+/// The rotation term of the columns head ([`RotationOutput::Columns`]) for one sample, and its
+/// gradient by the six outputs: `κ ‖R̂ − R‖_F`, where `R̂`'s columns are Gram–Schmidt on the
+/// outputs (`c1 = a/‖a‖`, `c2` = `b` less its part along `c1`, normalized, `c3 = c1 × c2`) and
+/// `R` is the label's matrix (the same for `q` and `−q`: no hemisphere cuts the labels).
+pub fn columns_term_grad(r: [f64; 6], q_gt: [f64; 4]) -> (f64, [f64; 6]) {
+    let a = Vector3::new(r[0], r[1], r[2]);
+    let b = Vector3::new(r[3], r[4], r[5]);
+    let na = (a.norm_squared() + NORM_EPSILON).sqrt();
+    let c1 = a / na;
+    let along = c1.dot(&b);
+    let u = b - c1 * along;
+    let nu = (u.norm_squared() + NORM_EPSILON).sqrt();
+    let c2 = u / nu;
+    let c3 = c1.cross(&c2);
+    let t = quaternion_columns(q_gt);
+    let e = [c1 - t[0], c2 - t[1], c3 - t[2]];
+    let s = (e.iter().map(|v| v.norm_squared()).sum::<f64>() + NORM_EPSILON).sqrt();
+    let g = e.map(|v| v * (COLUMNS_SCALE / s));
+    // Back through c3 = c1 × c2, c2 = u/‖u‖, u = b − (c1·b) c1, c1 = a/‖a‖.
+    let g1 = g[0] + c2.cross(&g[2]);
+    let g2 = g[1] + g[2].cross(&c1);
+    let gu = (g2 - c2 * c2.dot(&g2)) / nu;
+    let gb = gu - c1 * c1.dot(&gu);
+    let g1 = g1 - gu * along - b * c1.dot(&gu);
+    let ga = (g1 - c1 * c1.dot(&g1)) / na;
+    (COLUMNS_SCALE * s, [ga.x, ga.y, ga.z, gb.x, gb.y, gb.z])
+}
+
+/// The mean rotation term of the columns head on a batch (candle path): `rotation` `[N, 6]`,
+/// `rotation_gt` `[N, 4]` unit quaternions; see [`columns_term_grad`].
+fn columns_term(rotation: &Tensor, rotation_gt: &Tensor) -> candle_core::Result<Tensor> {
+    let unit = |v: &Tensor| -> candle_core::Result<Tensor> {
+        let n = v.sqr()?.sum_keepdim(1)?.affine(1.0, NORM_EPSILON)?.sqrt()?;
+        v.broadcast_div(&n)
+    };
+    let a = rotation.narrow(1, 0, 3)?;
+    let b = rotation.narrow(1, 3, 3)?;
+    let c1 = unit(&a)?;
+    let along = (&c1 * &b)?.sum_keepdim(1)?;
+    let c2 = unit(&(&b - c1.broadcast_mul(&along)?)?)?;
+    let part = |v: &Tensor, i: usize| v.narrow(1, i, 1);
+    let cross = |i: usize, j: usize| -> candle_core::Result<Tensor> {
+        let l = (part(&c1, i)? * part(&c2, j)?)?;
+        let r = (part(&c1, j)? * part(&c2, i)?)?;
+        l - r
+    };
+    let c3 = Tensor::cat(&[cross(1, 2)?, cross(2, 0)?, cross(0, 1)?], 1)?;
+    let estimate = Tensor::cat(&[&c1, &c2, &c3], 1)?;
+    let labels: Vec<f64> = rotation_gt
+        .to_dtype(DType::F64)?
+        .to_vec2::<f64>()?
+        .into_iter()
+        .flat_map(|q| {
+            let c = quaternion_columns([q[0], q[1], q[2], q[3]]);
+            c.into_iter().flat_map(|v| [v.x, v.y, v.z])
+        })
+        .collect();
+    let labels =
+        Tensor::from_vec(labels, estimate.dims(), rotation.device())?.to_dtype(rotation.dtype())?;
+    (estimate - labels)?
+        .sqr()?
+        .sum(1)?
+        .affine(1.0, NORM_EPSILON)?
+        .sqrt()?
+        .affine(COLUMNS_SCALE, 0.0)?
+        .mean_all()
 }
 
 #[cfg(test)]

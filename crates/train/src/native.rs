@@ -33,10 +33,10 @@ use std::collections::BTreeMap;
 use candle_core::{Device, Storage, Tensor, WithDType};
 use rayon::prelude::*;
 use squeezepose_kernels::{MatMut, MatRef, Threads, matmul};
-use squeezepose_model::{ConvLayer, FcLayer, Layer, MaxPoolLayer};
+use squeezepose_model::{ConvLayer, FcLayer, Layer, MaxPoolLayer, RotationOutput};
 
 use crate::TrainError;
-use crate::loss::{LossWeights, NORM_EPSILON};
+use crate::loss::{LossWeights, NORM_EPSILON, columns_term_grad};
 use crate::net::{BatchStat, BnMode, Net};
 
 /// The element types the engine computes in: f32 (training) and f64 (gradient checks).
@@ -297,7 +297,8 @@ pub type Grads = BTreeMap<String, Tensor>;
 pub struct NativeForward<T> {
     /// Normalized positions `[N, 3]`.
     pub position: Vec<T>,
-    /// Raw quaternions `[N, 4]` (w, x, y, z).
+    /// The rotation head's raw outputs: quaternions `[N, 4]` (w, x, y, z), or two matrix columns
+    /// `[N, 6]` ([`RotationOutput::Columns`]).
     pub rotation: Vec<T>,
     /// BatchNorm batch statistics (train mode; empty in inference mode).
     pub batch_stats: Vec<BatchStat>,
@@ -1280,7 +1281,8 @@ pub fn posenet_loss_grad<T: Real>(
 }
 
 /// [`posenet_loss_grad`] with per-term weights; also returns the two unweighted mean terms
-/// `[mean ‖x − x̂‖, mean ‖q − q̂/‖q̂‖‖]`.
+/// `[mean ‖x − x̂‖, mean ‖q − q̂/‖q̂‖‖]`. A `rotation` of `6 · N` values is the columns head's
+/// `[6, N]`: its term is [`columns_term_grad`]'s (labels stay quaternions).
 pub fn posenet_loss_terms_grad<T: Real>(
     position: &[T],
     rotation: &[T],
@@ -1293,22 +1295,34 @@ pub fn posenet_loss_terms_grad<T: Real>(
     let mut terms = [0.0; 2];
     let mut loss = 0.0;
     let mut dpos = vec![c::<T>(0.0); 3 * n];
-    let mut drot = vec![c::<T>(0.0); 4 * n];
+    let width = rotation.len() / n.max(1);
+    let mut drot = vec![c::<T>(0.0); width * n];
     let inv_n = 1.0 / n as f64;
     for b in 0..n {
         let d: [f64; 3] =
             std::array::from_fn(|i| position[i * n + b].to_f64() - position_gt[b * 3 + i].to_f64());
         let lp = (d.iter().map(|v| v * v).sum::<f64>() + NORM_EPSILON).sqrt();
+        for i in 0..3 {
+            dpos[i * n + b] = c(wx * d[i] / lp * inv_n);
+        }
+        terms[0] += lp * inv_n;
+        if width == RotationOutput::Columns.width() {
+            let r: [f64; 6] = std::array::from_fn(|i| rotation[i * n + b].to_f64());
+            let gt: [f64; 4] = std::array::from_fn(|i| rotation_gt[b * 4 + i].to_f64());
+            let (lq, g) = columns_term_grad(r, gt);
+            loss += (wx * lp + beta * lq) * inv_n;
+            terms[1] += lq * inv_n;
+            for k in 0..6 {
+                drot[k * n + b] = c(beta * g[k] * inv_n);
+            }
+            continue;
+        }
         let q: [f64; 4] = std::array::from_fn(|i| rotation[i * n + b].to_f64());
         let s = (q.iter().map(|v| v * v).sum::<f64>() + NORM_EPSILON).sqrt();
         let e: [f64; 4] = std::array::from_fn(|i| rotation_gt[b * 4 + i].to_f64() - q[i] / s);
         let lq = (e.iter().map(|v| v * v).sum::<f64>() + NORM_EPSILON).sqrt();
         loss += (wx * lp + beta * lq) * inv_n;
-        terms[0] += lp * inv_n;
         terms[1] += lq * inv_n;
-        for i in 0..3 {
-            dpos[i * n + b] = c(wx * d[i] / lp * inv_n);
-        }
         // ∂L/∂(q/s) = −β e / lq / N; ∂(q/s)_j/∂q_k = δ_jk / s − q_j q_k / s³.
         let g: [f64; 4] = std::array::from_fn(|i| -beta * e[i] / lq * inv_n);
         let qg: f64 = (0..4).map(|i| q[i] * g[i]).sum();
@@ -1389,7 +1403,7 @@ pub fn forward_with<T: Real>(
     let (p, r, _) = e.head(features)?;
     Ok(NativeForward {
         position: transpose(&p, 3, n),
-        rotation: transpose(&r, 4, n),
+        rotation: transpose(&r, r.len() / n, n),
         batch_stats,
     })
 }
@@ -1427,7 +1441,7 @@ pub fn head_forward<T: Real>(
     let e = Engine::new(net, n, BnMode::Inference, false, &mut ws);
     let channels = features.len() / n;
     let (p, r, _) = e.head(transpose(features, n, channels))?;
-    Ok((transpose(&p, 3, n), transpose(&r, 4, n)))
+    Ok((transpose(&p, 3, n), transpose(&r, r.len() / n, n)))
 }
 
 /// One full training step's forward (BatchNorm in training mode) and backward pass: the PoseNet
@@ -1696,6 +1710,57 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_columns_loss_gradient_matches_finite_differences_and_its_value_the_angle() {
+        let n = 3;
+        let p = [0.3, -0.2, 0.5, -1.0, 0.4, 0.1, 0.0, 0.2, -0.3]; // [3, N]
+        #[rustfmt::skip]
+        let r = [ // [6, N]
+            0.9, -0.1, 0.3,
+            0.2, 0.8, -0.6,
+            0.1, 0.3, 0.2,
+            -0.5, 0.2, 0.7,
+            -0.3, 0.1, 0.5,
+            0.7, -0.9, 0.1,
+        ];
+        let pg = [0.1, 0.2, 0.3, -0.4, 0.0, 0.5, 0.2, 0.2, 0.2]; // [N, 3]
+        // The second label is a half turn (w = 0), where a hemisphere cuts quaternion labels.
+        let rg = [0.5, 0.5, 0.5, 0.5, 0.0, 0.6, 0.0, 0.8, 1.0, 0.0, 0.0, 0.0]; // [N, 4]
+        let beta = 3.0;
+        let (l, _, dr) = posenet_loss_grad(&p, &r, &pg, &rg, n, beta);
+        assert_eq!(dr.len(), 6 * n);
+        let h = 1e-6;
+        for (i, &g) in dr.iter().enumerate() {
+            let (mut a, mut b) = (r, r);
+            a[i] += h;
+            b[i] -= h;
+            let fd = (posenet_loss_grad(&p, &a, &pg, &rg, n, beta).0
+                - posenet_loss_grad(&p, &b, &pg, &rg, n, beta).0)
+                / (2.0 * h);
+            assert!((fd - g).abs() < 1e-6, "rotation {i}: {g} vs {fd}");
+        }
+        // The rotation term is sin(θ/2) of the angle θ between the label and the rotation the
+        // columns give (an independent route: geom's Gram–Schmidt and quaternion angle).
+        let (_, _, _, terms) = posenet_loss_terms_grad(&p, &r, &pg, &rg, n, LossWeights::from(1.0));
+        let mut mean = 0.0;
+        for b in 0..n {
+            let col = |k: usize| [0, 1, 2].map(|i| r[(3 * k + i) * n + b]);
+            let est = squeezepose_geom::rotation_from_columns(col(0), col(1)).unwrap();
+            let gt = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                rg[4 * b],
+                rg[4 * b + 1],
+                rg[4 * b + 2],
+                rg[4 * b + 3],
+            ));
+            mean += (est.angle_to(&gt) / 2.0).sin() / n as f64;
+        }
+        assert!((terms[1] - mean).abs() < 1e-6, "{} vs {mean}", terms[1]);
+        // −q is the same rotation, so the same loss.
+        let flipped: Vec<f64> = rg.iter().map(|v| -v).collect();
+        let (lf, _, _) = posenet_loss_grad(&p, &r, &pg, &flipped, n, beta);
+        assert!((lf - l).abs() < 1e-12);
     }
 
     #[test]

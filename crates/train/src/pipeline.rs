@@ -69,10 +69,12 @@ impl Default for Recipe {
 }
 
 impl Recipe {
-    /// The network this recipe trains: SqueezePoseNet at [`Recipe::input`], with the spatial
+    /// The network this recipe trains: SqueezePoseNet at [`Recipe::input`] with the six-output
+    /// rotation head ([`squeezepose_model::RotationOutput::Columns`]: a survey that turns through
+    /// every heading has no quaternion hemisphere that does not cut its labels), and the spatial
     /// descriptor when [`Recipe::spatial_descriptor`] is set.
     pub fn spec(&self) -> ModelSpec {
-        let spec = ModelSpec::squeezenet11(self.input.0, self.input.1);
+        let spec = ModelSpec::squeezenet11(self.input.0, self.input.1).with_rotation_columns();
         if self.spatial_descriptor {
             spec.with_spatial_descriptor()
         } else {

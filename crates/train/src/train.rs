@@ -24,7 +24,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use squeezepose_geom::{ErrorSummary, PoseError};
 use squeezepose_model::{
-    LoadedModel, ModelError, ModelMeta, ModelSpec, TrunkImport, Weights, write_onnx,
+    LoadedModel, ModelError, ModelMeta, ModelSpec, RotationOutput, TrunkImport, Weights, write_onnx,
 };
 
 use crate::TrainError;
@@ -253,9 +253,26 @@ pub enum Init {
 
 /// Reads `--init FILE` bytes: one of our models, or else a SqueezeNet classification ONNX whose
 /// convolutions are mapped into the trunk of `spec`.
+///
+/// A model of ours whose rotation head differs from `spec`'s (a quaternion model trained before
+/// the columns head was the default) hands on everything else; that head starts fresh (Kaiming,
+/// seed 0), so a service retrains its environments' old versions without a step back to scratch.
 pub fn load_init(bytes: &[u8], spec: &ModelSpec) -> Result<Init, TrainError> {
     match squeezepose_model::read_model(bytes) {
-        Ok(m) => Ok(Init::Model(m)),
+        Ok(mut m) => {
+            if m.spec.rotation_head != spec.rotation_head
+                && m.spec.rotation_head.in_features == spec.rotation_head.in_features
+            {
+                m.spec.rotation_head = spec.rotation_head.clone();
+                let fresh = Weights::kaiming(&m.spec, 0);
+                for suffix in ["weight", "bias"] {
+                    let name = format!("{}.{suffix}", spec.rotation_head.name);
+                    let t = fresh.get(&name).expect("the spec's parameter").clone();
+                    m.weights.insert(name, t);
+                }
+            }
+            Ok(Init::Model(m))
+        }
         Err(ModelError::NotOurs(_)) => Ok(Init::Trunk(squeezepose_model::read_squeezenet_trunk(
             bytes, spec,
         )?)),
@@ -516,6 +533,7 @@ pub fn train_observed(
         position_centre: centre,
         position_scale: scale,
         spatial_descriptor: spec.spatial_descriptor(),
+        rotation_outputs: spec.rotation_head.out_features,
         augment: data.augment.is_some() && !head_only,
         real_share: config.real_share,
         beta: config.beta,
@@ -941,6 +959,8 @@ pub(crate) fn predict_world(
     native: bool,
 ) -> Result<Vec<WorldPose>, TrainError> {
     let (w, h) = (net.spec().input_width, net.spec().input_height);
+    let output = net.spec().rotation_output();
+    let width = output.width();
     let mut out = Vec::with_capacity(samples.len());
     let mut ws = native::Workspace::new();
     for (k, c) in samples.chunks(chunk.max(1)).enumerate() {
@@ -953,7 +973,7 @@ pub(crate) fn predict_world(
                 let (p, r) = native::head_forward(net, &fb, c.len())?;
                 (
                     Tensor::from_vec(p, (c.len(), 3), &Device::Cpu)?,
-                    Tensor::from_vec(r, (c.len(), 4), &Device::Cpu)?,
+                    Tensor::from_vec(r, (c.len(), width), &Device::Cpu)?,
                 )
             }
             Some(f) => net.head(&f.narrow(0, k * chunk, c.len())?)?,
@@ -967,7 +987,7 @@ pub(crate) fn predict_world(
                 )?;
                 (
                     Tensor::from_vec(fw.position, (c.len(), 3), &Device::Cpu)?,
-                    Tensor::from_vec(fw.rotation, (c.len(), 4), &Device::Cpu)?,
+                    Tensor::from_vec(fw.rotation, (c.len(), width), &Device::Cpu)?,
                 )
             }
             None => {
@@ -979,11 +999,25 @@ pub(crate) fn predict_world(
         let r = r.to_dtype(DType::F64)?.to_vec2::<f64>()?;
         for (p, r) in p.into_iter().zip(r) {
             let pos = [0, 1, 2].map(|i| centre[i] as f64 + scale as f64 * p[i]);
-            let norm = r.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
-            out.push((pos, [r[0] / norm, r[1] / norm, r[2] / norm, r[3] / norm]));
+            out.push((pos, rotation_of(output, &r)));
         }
     }
     Ok(out)
+}
+
+/// The unit quaternion (w, x, y, z) the rotation head's raw outputs `r` give, as the ONNX graph
+/// computes it (identity for degenerate columns, which the graph cannot give a rotation either).
+fn rotation_of(output: RotationOutput, r: &[f64]) -> [f64; 4] {
+    match output {
+        RotationOutput::Quaternion => {
+            let norm = r.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
+            [r[0] / norm, r[1] / norm, r[2] / norm, r[3] / norm]
+        }
+        RotationOutput::Columns => {
+            squeezepose_geom::rotation_from_columns([r[0], r[1], r[2]], [r[3], r[4], r[5]])
+                .map_or([1.0, 0.0, 0.0, 0.0], |q| [q.w, q.i, q.j, q.k])
+        }
+    }
 }
 
 fn validate(
@@ -1011,6 +1045,13 @@ fn validate(
         errors.push(PoseError::between(&est, &s.pose));
         let t = s.pose.position;
         let o = s.pose.orientation;
+        // The columns head has no hemisphere: compare its rotation in the label's sign.
+        let q = &match net.spec().rotation_output() {
+            RotationOutput::Columns if q[0] * o.w + q[1] * o.i + q[2] * o.j + q[3] * o.k < 0.0 => {
+                q.map(|v| -v)
+            }
+            _ => *q,
+        };
         score += match config.beta {
             Some(beta) => posenet_loss_one(*p, *q, [t.x, t.y, t.z], [o.w, o.i, o.j, o.k], beta),
             // Scale-free: positions in units of the training split's scale, β = 1.

@@ -291,4 +291,20 @@ fn our_own_model_continues_with_its_weights_and_normalization() {
     assert_eq!(m.weights, w);
     assert_eq!(m.meta.position_scale, 4.5);
     assert!(load_init(b"garbage", &spec).is_err());
+
+    // A quaternion model initializes a columns-head run: everything but that head is handed on.
+    let columns = ModelSpec::squeezenet11(64, 48).with_rotation_columns();
+    let Init::Model(m) = load_init(&bytes, &columns).unwrap() else {
+        panic!("expected our model");
+    };
+    assert_eq!(m.spec, columns);
+    m.weights.validate(&columns).unwrap();
+    for (name, t) in w.iter() {
+        if name.starts_with("rotation.") {
+            assert_ne!(m.weights.get(name).unwrap().shape, t.shape, "{name}");
+        } else {
+            assert_eq!(m.weights.get(name), Some(t), "{name}");
+        }
+    }
+    assert_eq!(m.weights.get("rotation.weight").unwrap().shape, [6, 500]);
 }

@@ -291,6 +291,14 @@ fn the_native_engine_matches_candle_autograd_with_the_spatial_descriptor() {
 }
 
 #[test]
+fn the_native_engine_matches_candle_autograd_with_the_rotation_columns() {
+    // The hand-derived Gram–Schmidt backward against candle's autograd of the same loss.
+    let spec = ModelSpec::squeezenet11(42, 36).with_rotation_columns();
+    let worst = compare::<f64>(&spec, 3, DType::F64, 1e-9);
+    eprintln!("f64 worst relative error {worst:e}");
+}
+
+#[test]
 fn the_native_engine_matches_candle_autograd_on_squeezenet11_in_f64() {
     let spec = ModelSpec::squeezenet11(32, 32);
     let worst = compare::<f64>(&spec, 3, DType::F64, 1e-9);
@@ -345,6 +353,11 @@ fn the_native_gradient_matches_finite_differences_with_the_spatial_descriptor() 
     // 33 -> conv 17 -> pool 8: the FC reads 8 channels x 8 x 8.
     assert_eq!(spec.pooled_features(), 8 * 8 * 8);
     gradient_matches_finite_differences(spec);
+}
+
+#[test]
+fn the_native_gradient_matches_finite_differences_with_the_rotation_columns() {
+    gradient_matches_finite_differences(tiny_spec().with_rotation_columns());
 }
 
 fn gradient_matches_finite_differences(spec: ModelSpec) {

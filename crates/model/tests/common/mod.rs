@@ -6,7 +6,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use squeezepose_model::{Layer, ModelMeta, ModelSpec, Tensor, Weights};
+use squeezepose_geom::rotation_from_columns;
+use squeezepose_model::{Layer, ModelMeta, ModelSpec, RotationOutput, Tensor, Weights};
 
 /// A small deterministic generator (xorshift) for test data.
 pub struct Rng(u64);
@@ -236,6 +237,13 @@ pub fn reference_forward(
     let d = flat.unwrap();
     let p = fc(&d, &spec.position_head.name, w);
     let q = fc(&d, &spec.rotation_head.name, w);
+    let q = match spec.rotation_output() {
+        RotationOutput::Quaternion => q,
+        RotationOutput::Columns => {
+            let r = rotation_from_columns([q[0], q[1], q[2]], [q[3], q[4], q[5]]).unwrap();
+            vec![r.w, r.i, r.j, r.k]
+        }
+    };
     let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
     let s = meta.position_scale as f64;
     let c = meta.position_centre;
