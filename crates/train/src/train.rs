@@ -762,7 +762,7 @@ pub fn train_observed(
         net.load_weights(&w)?;
     }
     if !head_only && config.precise_bn {
-        precise_bn(&mut net, data, batch_size, &dev, native)?;
+        precise_bn(&mut net, data, batch_size, config.seed, &dev, native)?;
     }
     let weights = net.to_weights()?;
     let last = history.last();
@@ -1077,16 +1077,25 @@ fn precise_bn(
     net: &mut Net,
     data: &TrainData,
     batch_size: usize,
+    seed: u64,
     dev: &Device,
     native: bool,
 ) -> Result<(), TrainError> {
     let mut sums: Vec<BatchStat> = Vec::new();
     let mut ws = native::Workspace::new();
     let mut count = 0usize;
-    for chunk in data.train.chunks(batch_size.max(2)) {
-        if chunk.len() < 2 {
+    // Batches drawn in a shuffled order, as training draws them: a survey's images come in flight
+    // order, so consecutive ones see one part of the scene, and averaging their batches' variances
+    // would leave out the variance between parts (Atrium seed 1: plain model 2.62 m / 10.8° on
+    // its own training flight with batches in file order; README).
+    let mut order: Vec<usize> = (0..data.train.len()).collect();
+    order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9_7f4a_7c15));
+    for ids in order.chunks(batch_size.max(2)) {
+        if ids.len() < 2 {
             continue;
         }
+        let chunk: Vec<Sample> = ids.iter().map(|&i| data.train[i].clone()).collect();
+        let chunk = chunk.as_slice();
         let batch_stats = if native {
             native::forward_with(
                 &mut ws,

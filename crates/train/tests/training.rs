@@ -409,3 +409,72 @@ fn bad_inputs_give_clear_errors() {
     .unwrap_err();
     assert!(err.to_string().contains("64x48"), "{err}");
 }
+
+#[test]
+fn precise_batchnorm_statistics_do_not_depend_on_the_order_of_the_images() {
+    // Two halves of very different images one after the other, as a survey flies one part of a
+    // scene and then another: statistics averaged over batches taken in that order would miss the
+    // variance between the halves.
+    let spec = ModelSpec::squeezenet11(32, 32);
+    let n = 64;
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let train_samples: Vec<Sample> = (0..n)
+        .map(|i| {
+            let offset = if i < n / 2 { 1.5 } else { -1.5 };
+            Sample {
+                name: format!("{i}"),
+                image: (0..3 * 32 * 32)
+                    .map(|_| offset + rng.random_range(-0.3..0.3))
+                    .collect(),
+                pose: common::grid_pose(i as f64, 0.0, n),
+                rendered: false,
+            }
+        })
+        .collect();
+    let data = TrainData {
+        width: 32,
+        height: 32,
+        resize: ResizePolicy::CoverCenterCrop,
+        train: train_samples.clone(),
+        val: Vec::new(),
+        augment: None,
+    };
+    // A vanishing rate: the weights stay the initial ones, so only the statistics change.
+    let config = TrainConfig {
+        epochs: 1,
+        batch_size: 16,
+        lr: 1e-12,
+        patience: None,
+        precise_bn: true,
+        ..TrainConfig::default()
+    };
+    let out = train(&spec, &config, &data, &Init::Scratch).unwrap();
+    // The reference: the initial network's statistics over all 64 images as one batch.
+    let net = Net::new(
+        &spec,
+        &Weights::kaiming(&spec, config.seed),
+        &Device::Cpu,
+        DType::F32,
+    )
+    .unwrap();
+    let images: Vec<f32> = train_samples.iter().flat_map(|s| s.image.clone()).collect();
+    let whole = squeezepose_train::native::forward(&net, &images, n, BnMode::Train).unwrap();
+    let conv1 = whole
+        .batch_stats
+        .iter()
+        .find(|s| s.layer == "conv1")
+        .unwrap();
+    let reference = conv1.var.to_vec1::<f32>().unwrap();
+    let got = &out.weights.get("conv1.bn.var").unwrap().data;
+    let ratio: f64 = got
+        .iter()
+        .zip(&reference)
+        .map(|(&g, &r)| g as f64 / r.max(1e-12) as f64)
+        .sum::<f64>()
+        / reference.len() as f64;
+    assert!(
+        (0.8..1.2).contains(&ratio),
+        "precise BN variance / whole-set variance: {ratio}"
+    );
+}
