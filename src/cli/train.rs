@@ -94,8 +94,8 @@ pub(crate) struct TrainArgs {
     /// given here is taken whole).
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_STEPS")]
     steps: Option<usize>,
-    /// The paper's fixed β of the PoseNet loss (metres per unit of quaternion distance, e.g. 500).
-    /// Without it the position/rotation balance is learned from the data (Kendall & Cipolla's
+    /// The paper's fixed β of the PoseNet loss (metres per unit of quaternion distance, e.g. 500;
+    /// the rotation head's matrix term equals that distance for small errors). Without it the position/rotation balance is learned from the data (Kendall & Cipolla's
     /// homoscedastic weighting), which suits a scene of any size.
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_BETA")]
     beta: Option<f64>,

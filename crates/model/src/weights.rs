@@ -57,8 +57,10 @@ impl Weights {
     /// Fresh weights for `spec` from `seed` (reproducible on every platform):
     /// convolution and FC weights Kaiming-normal for LeakyReLU (`std = gain / sqrt(fan_in)`,
     /// `gain = sqrt(2 / (1 + slope²))`; the two heads use `gain = 1`), biases 0 except
-    /// `rotation.bias = [1, 0, 0, 0]` so an untrained model starts near the identity rotation,
-    /// BatchNorm as identity (gamma 1, beta 0, mean 0, var 1).
+    /// `rotation.bias = [1, 0, 0, 0]` so an untrained quaternion model starts near the identity
+    /// rotation (a columns head, [`crate::RotationOutput::Columns`], gets `[1, 0, 0, 0, 0, 0]`:
+    /// its first column starts along x, its second comes from the random weights), BatchNorm as
+    /// identity (gamma 1, beta 0, mean 0, var 1).
     pub fn kaiming(spec: &ModelSpec, seed: u64) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let leaky_gain = (2.0 / (1.0 + spec.leaky_slope * spec.leaky_slope)).sqrt();

@@ -485,8 +485,10 @@ pub fn train_observed(
             for (x, c) in s.pose.position.iter().zip(centre) {
                 p.push(((x - c as f64) / scale as f64) as f32);
             }
-            // The w ≥ 0 hemisphere, compared as it is: a sign-invariant loss and the hemisphere
-            // of the mean rotation both did worse on the Atrium (README, "rotation labels").
+            // The w ≥ 0 hemisphere. A quaternion head compares it as it is (a sign-invariant
+            // loss and the hemisphere of the mean rotation both did worse on the Atrium); the
+            // columns head's loss compares matrices, the same for q and −q (README, "rotation
+            // head").
             let o = squeezepose_geom::pose::canonical(s.pose.orientation);
             q.extend([o.w as f32, o.i as f32, o.j as f32, o.k as f32]);
         }
