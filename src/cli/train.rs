@@ -119,8 +119,8 @@ pub(crate) struct TrainArgs {
     /// Decoupled weight decay (AdamW); 0 is plain Adam (default: the recipe's).
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_WEIGHT_DECAY")]
     weight_decay: Option<f64>,
-    /// Share of the training images held out for validation when --val is not given (0: none;
-    /// default 0.1 for sets of at least 100 images, none for smaller ones).
+    /// Share of the training images held out for validation when --val is not given, from sets of
+    /// at least 100 images (default 0: every image trains and the last epoch is kept).
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_VAL_FRACTION")]
     val_fraction: Option<f64>,
     /// Early stopping: epochs without a better validation score (0: never stop early; default:

@@ -120,8 +120,8 @@ pub struct TrainParams {
     pub seed: Option<u64>,
     /// Early-stopping patience in epochs (0: none; default: the recipe's).
     pub patience: Option<usize>,
-    /// Share of real training images held out for validation when there is no val split
-    /// (default: 0.1 from sets of at least 100 real images, else none).
+    /// Share of real training images held out for validation when there is no val split, from
+    /// sets of at least 100 real images (default: none; every image trains, the last epoch kept).
     pub val_fraction: Option<f64>,
     /// Least share of real images in each epoch when rendered views are mixed in (0–1).
     pub real_share: Option<f64>,

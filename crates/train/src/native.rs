@@ -1712,6 +1712,28 @@ mod tests {
         }
     }
 
+    /// Checks `dr`, the loss's gradient by the rotation outputs, against central differences.
+    fn rotation_gradient_matches_finite_differences(
+        p: &[f64],
+        r: &[f64],
+        pg: &[f64],
+        rg: &[f64],
+        n: usize,
+        beta: f64,
+        dr: &[f64],
+    ) {
+        let h = 1e-6;
+        for (i, &g) in dr.iter().enumerate() {
+            let (mut a, mut b) = (r.to_vec(), r.to_vec());
+            a[i] += h;
+            b[i] -= h;
+            let fd = (posenet_loss_grad(p, &a, pg, rg, n, beta).0
+                - posenet_loss_grad(p, &b, pg, rg, n, beta).0)
+                / (2.0 * h);
+            assert!((fd - g).abs() < 1e-6, "rotation {i}: {g} vs {fd}");
+        }
+    }
+
     #[test]
     fn the_columns_loss_gradient_matches_finite_differences_and_its_value_the_angle() {
         let n = 3;
@@ -1731,16 +1753,7 @@ mod tests {
         let beta = 3.0;
         let (l, _, dr) = posenet_loss_grad(&p, &r, &pg, &rg, n, beta);
         assert_eq!(dr.len(), 6 * n);
-        let h = 1e-6;
-        for (i, &g) in dr.iter().enumerate() {
-            let (mut a, mut b) = (r, r);
-            a[i] += h;
-            b[i] -= h;
-            let fd = (posenet_loss_grad(&p, &a, &pg, &rg, n, beta).0
-                - posenet_loss_grad(&p, &b, &pg, &rg, n, beta).0)
-                / (2.0 * h);
-            assert!((fd - g).abs() < 1e-6, "rotation {i}: {g} vs {fd}");
-        }
+        rotation_gradient_matches_finite_differences(&p, &r, &pg, &rg, n, beta, &dr);
         // The rotation term is sin(θ/2) of the angle θ between the label and the rotation the
         // columns give (an independent route: geom's Gram–Schmidt and quaternion angle).
         let (_, _, _, terms) = posenet_loss_terms_grad(&p, &r, &pg, &rg, n, LossWeights::from(1.0));
@@ -1782,15 +1795,7 @@ mod tests {
                 / (2.0 * h);
             assert!((fd - g).abs() < 1e-6, "position {i}: {g} vs {fd}");
         }
-        for (i, &g) in dr.iter().enumerate() {
-            let (mut a, mut b) = (r, r);
-            a[i] += h;
-            b[i] -= h;
-            let fd = (posenet_loss_grad(&p, &a, &pg, &rg, n, beta).0
-                - posenet_loss_grad(&p, &b, &pg, &rg, n, beta).0)
-                / (2.0 * h);
-            assert!((fd - g).abs() < 1e-6, "rotation {i}: {g} vs {fd}");
-        }
+        rotation_gradient_matches_finite_differences(&p, &r, &pg, &rg, n, beta, &dr);
         // The value is the f64 reference's mean.
         let one = |b: usize| {
             crate::loss::posenet_loss_one(

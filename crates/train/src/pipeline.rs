@@ -26,7 +26,7 @@ pub struct Recipe {
     /// Network input `(width, height)`.
     pub input: (usize, usize),
     /// Share of the real training images held out for validation when the set has at least
-    /// [`MIN_REAL_FOR_VALIDATION`] of them.
+    /// [`MIN_REAL_FOR_VALIDATION`] of them (the recipe's: none).
     pub val_fraction: f64,
     /// Photometric augmentation of every training batch (real and rendered images alike).
     pub photometric: bool,
@@ -41,7 +41,11 @@ impl Default for Recipe {
     fn default() -> Self {
         Self {
             input: (80, 60),
-            val_fraction: 0.1,
+            // Every real image trains and the last epoch is kept: Atrium seeds 1–3, medium flight
+            // plain, 16 of 160 images held out and the best epoch on them kept 2.46 m / 9.72°,
+            // 2.31 m / 10.3°, 2.66 m / 12.5°; none held out 2.33 m / 9.62°, 2.43 m / 9.39°,
+            // 2.35 m / 10.0° (README).
+            val_fraction: 0.0,
             photometric: true,
             spatial_descriptor: false,
             train: TrainConfig {
@@ -270,7 +274,7 @@ mod tests {
             t.max_epochs.unwrap(),
             t.min_epochs.unwrap(),
         );
-        // A large set (the Atrium's 144 real images and 1800 renders: 122 batches an epoch) gets
+        // A large set (144 real images and 1800 renders: 122 batches an epoch) gets
         // more steps than the budget: the epoch floor decides.
         assert_eq!(t.batches_per_epoch(1944), 122);
         assert!(steps.div_ceil(122) < floor);
@@ -306,8 +310,13 @@ mod tests {
 
     #[test]
     fn validation_is_held_out_only_from_large_sets() {
-        let r = Recipe::default();
+        // The recipe holds out none; a fraction asked for applies to large sets only.
+        assert_eq!(Recipe::default().val_fraction_for(1000), 0.0);
+        let r = Recipe {
+            val_fraction: 0.1,
+            ..Recipe::default()
+        };
         assert_eq!(r.val_fraction_for(19), 0.0);
-        assert_eq!(r.val_fraction_for(MIN_REAL_FOR_VALIDATION), r.val_fraction);
+        assert_eq!(r.val_fraction_for(MIN_REAL_FOR_VALIDATION), 0.1);
     }
 }
