@@ -9,8 +9,22 @@
 //!
 //! Each output element's sum runs over the inner dimension in blocks whose size depends on the
 //! shapes and the CPU's caches only, so a product gives the same bits whatever the thread count.
+//!
+//! [`vectorized`] runs the engine's element-wise loops with the same run-time choice of vector
+//! instructions (safe: `pulp` checks the CPU before it calls the wide code).
 
 use std::fmt;
+
+/// Runs `f` compiled for the widest vector instructions this CPU has: AVX-512 or AVX2, detected
+/// at run time by `pulp` (the build's baseline otherwise). For the element-wise loops and per-row
+/// reductions around the products, which the baseline x86-64 build compiles to SSE2 only.
+///
+/// Vectorizing keeps every result bit for bit: the compiler reorders no floating-point sums and
+/// fuses no multiply-adds (Rust never contracts them), so `f` computes what it computes without.
+#[inline(always)]
+pub fn vectorized<R>(f: impl FnOnce() -> R) -> R {
+    pulp::Arch::new().dispatch(f)
+}
 
 mod sealed {
     pub trait Sealed {}
@@ -449,5 +463,43 @@ mod tests {
             MatMut::row_major(&mut c, 2, 2).unwrap(),
             Threads::One,
         );
+    }
+
+    /// The engine's kinds of loop, computed in `T`: a sum in eight interleaved f64 accumulators,
+    /// an affine map through a two-sided slope, a square root and a division, a select.
+    #[inline(always)]
+    fn loops(x: &[f32], y: &mut [f32]) -> (f64, u64) {
+        let mut acc = [0f64; 8];
+        for ch in x.chunks_exact(8) {
+            for i in 0..8 {
+                let v = f64::from(ch[i]);
+                acc[i] += v * v;
+            }
+        }
+        let sum = ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]));
+        for (o, &v) in y.iter_mut().zip(x) {
+            let z = v * 1.7 - 0.3;
+            let leaky = z * if z > 0.0 { 1.0 } else { 0.01 };
+            *o = leaky / ((v * v * 0.999) as f64).sqrt() as f32 + 1e-8;
+        }
+        let bits = y
+            .iter()
+            .fold(0u64, |h, v| h.rotate_left(5) ^ u64::from(v.to_bits()));
+        (sum, bits)
+    }
+
+    #[test]
+    fn vectorized_loops_give_the_bits_of_the_plain_build() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let x: Vec<f32> = (0..10_007).map(|_| rng.random_range(-3.0..3.0)).collect();
+        let mut plain_out = vec![0f32; x.len()];
+        let mut wide_out = vec![0f32; x.len()];
+        let plain = loops(&x, &mut plain_out);
+        let wide = vectorized(|| loops(&x, &mut wide_out));
+        assert_eq!(plain.0.to_bits(), wide.0.to_bits(), "the sum");
+        assert_eq!(plain.1, wide.1, "the element-wise results");
+        assert_eq!(plain_out, wide_out);
+        // The loops did compute something.
+        assert!(plain.0 > 1000.0 && plain_out.iter().any(|v| *v != 0.0));
     }
 }

@@ -32,7 +32,7 @@ use std::collections::BTreeMap;
 
 use candle_core::{Device, Storage, Tensor, WithDType};
 use rayon::prelude::*;
-use squeezepose_kernels::{MatMut, MatRef, Threads, matmul};
+use squeezepose_kernels::{MatMut, MatRef, Threads, matmul, vectorized};
 use squeezepose_model::{ConvLayer, FcLayer, Layer, MaxPoolLayer, RotationOutput};
 
 use crate::TrainError;
@@ -478,9 +478,11 @@ impl<'a, T: Real> Engine<'a, T> {
                     let scale = p.gamma[r] / (var[r] + eps).sqrt();
                     let shift = p.beta[r] + (p.bias[r] - mean[r]) * scale;
                     let (a, s): (T, T) = (c(scale), c(shift));
-                    for v in row {
-                        *v = leaky.apply(*v * a + s);
-                    }
+                    vectorized(|| {
+                        for v in row {
+                            *v = leaky.apply(*v * a + s);
+                        }
+                    })
                 });
                 self.ws.give(cols);
                 Ok(ConvTape {
@@ -501,20 +503,22 @@ impl<'a, T: Real> Engine<'a, T> {
                     .zip(y.par_chunks(m))
                     .enumerate()
                     .map(|(r, (dst, src))| {
-                        let (s, q) = sum2_f64(src, src, |v, _| {
-                            let v = v.to_f64();
-                            (v, v * v)
-                        });
-                        let mean = s / m as f64;
-                        let var = (q / m as f64 - mean * mean).max(0.0);
-                        let inv = 1.0 / (var + eps).sqrt();
-                        // leaky(γ (y − μ)/σ + β) = leaky(a y + b).
-                        let (a, s): (T, T) =
-                            (c(p.gamma[r] * inv), c(p.beta[r] - p.gamma[r] * inv * mean));
-                        for (d, &v) in dst.iter_mut().zip(src) {
-                            *d = leaky.apply(v * a + s);
-                        }
-                        (mean, var)
+                        vectorized(|| {
+                            let (s, q) = sum2_f64(src, src, |v, _| {
+                                let v = v.to_f64();
+                                (v, v * v)
+                            });
+                            let mean = s / m as f64;
+                            let var = (q / m as f64 - mean * mean).max(0.0);
+                            let inv = 1.0 / (var + eps).sqrt();
+                            // leaky(γ (y − μ)/σ + β) = leaky(a y + b).
+                            let (a, s): (T, T) =
+                                (c(p.gamma[r] * inv), c(p.beta[r] - p.gamma[r] * inv * mean));
+                            for (d, &v) in dst.iter_mut().zip(src) {
+                                *d = leaky.apply(v * a + s);
+                            }
+                            (mean, var)
+                        })
                     })
                     .collect();
                 let unbiased = if m > 1 {
@@ -821,26 +825,28 @@ impl<'a, T: Real> Engine<'a, T> {
             .zip(da.par_chunks(m))
             .enumerate()
             .map(|(r, ((dyr, yr), dar))| {
-                let inv = t.inv_std[r];
-                // x̂ = (y − μ)/σ; z = γ x̂ + β = a y + b; dz = da · leaky'(z).
-                let (xa, xb): (T, T) = (c(inv), c(-t.mean[r] * inv));
-                let (za, zb): (T, T) = (
-                    c(p.gamma[r] * inv),
-                    c(p.beta[r] - p.gamma[r] * inv * t.mean[r]),
-                );
-                let (s1, s2) = sum2_f64(dar, yr, |a, y| {
-                    let dz = a * leaky.grad(y * za + zb);
-                    (dz.to_f64(), (dz * (y * xa + xb)).to_f64())
-                });
-                // dy = γ/σ · (dz − mean(dz) − x̂ · mean(dz · x̂)).
-                let k: T = c(p.gamma[r] * inv);
-                let (m1, m2): (T, T) = (c(s1 / m as f64), c(s2 / m as f64));
-                for ((d, &a), &y) in dyr.iter_mut().zip(dar).zip(yr) {
-                    let dz = a * leaky.grad(y * za + zb);
-                    *d = k * (dz - m1 - (y * xa + xb) * m2);
-                }
-                let s3 = sum_f64(dyr, |v| v.to_f64());
-                (s1, s2, s3)
+                vectorized(|| {
+                    let inv = t.inv_std[r];
+                    // x̂ = (y − μ)/σ; z = γ x̂ + β = a y + b; dz = da · leaky'(z).
+                    let (xa, xb): (T, T) = (c(inv), c(-t.mean[r] * inv));
+                    let (za, zb): (T, T) = (
+                        c(p.gamma[r] * inv),
+                        c(p.beta[r] - p.gamma[r] * inv * t.mean[r]),
+                    );
+                    let (s1, s2) = sum2_f64(dar, yr, |a, y| {
+                        let dz = a * leaky.grad(y * za + zb);
+                        (dz.to_f64(), (dz * (y * xa + xb)).to_f64())
+                    });
+                    // dy = γ/σ · (dz − mean(dz) − x̂ · mean(dz · x̂)).
+                    let k: T = c(p.gamma[r] * inv);
+                    let (m1, m2): (T, T) = (c(s1 / m as f64), c(s2 / m as f64));
+                    for ((d, &a), &y) in dyr.iter_mut().zip(dar).zip(yr) {
+                        let dz = a * leaky.grad(y * za + zb);
+                        *d = k * (dz - m1 - (y * xa + xb) * m2);
+                    }
+                    let s3 = sum_f64(dyr, |v| v.to_f64());
+                    (s1, s2, s3)
+                })
             })
             .collect();
         let dtype = self.net.dtype();
@@ -1040,30 +1046,32 @@ fn im2col<T: Real>(x: &[T], l: &ConvLayer, n: usize, (h, w): (usize, usize), col
     debug_assert_eq!(cols.len(), l.in_channels * k * k * m);
     let zero: T = c(0.0);
     cols.par_chunks_mut(m).enumerate().for_each(|(r, row)| {
-        let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
-        let plane = &x[ci * n * h * w..(ci + 1) * n * h * w];
-        let (lo, hi) = valid_columns(w, ow, kx, s, p);
-        for b in 0..n {
-            for oy in 0..oh {
-                let iy = oy * s + ky;
-                let dst = &mut row[(b * oh + oy) * ow..][..ow];
-                if iy < p || iy - p >= h {
-                    dst.fill(zero);
-                    continue;
-                }
-                let src = &plane[(b * h + iy - p) * w..][..w];
-                dst[..lo].fill(zero);
-                dst[hi..].fill(zero);
-                if s == 1 {
-                    let off = lo + kx - p;
-                    dst[lo..hi].copy_from_slice(&src[off..off + hi - lo]);
-                } else {
-                    for (ox, d) in dst[lo..hi].iter_mut().enumerate() {
-                        *d = src[(ox + lo) * s + kx - p];
+        vectorized(|| {
+            let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
+            let plane = &x[ci * n * h * w..(ci + 1) * n * h * w];
+            let (lo, hi) = valid_columns(w, ow, kx, s, p);
+            for b in 0..n {
+                for oy in 0..oh {
+                    let iy = oy * s + ky;
+                    let dst = &mut row[(b * oh + oy) * ow..][..ow];
+                    if iy < p || iy - p >= h {
+                        dst.fill(zero);
+                        continue;
+                    }
+                    let src = &plane[(b * h + iy - p) * w..][..w];
+                    dst[..lo].fill(zero);
+                    dst[hi..].fill(zero);
+                    if s == 1 {
+                        let off = lo + kx - p;
+                        dst[lo..hi].copy_from_slice(&src[off..off + hi - lo]);
+                    } else {
+                        for (ox, d) in dst[lo..hi].iter_mut().enumerate() {
+                            *d = src[(ox + lo) * s + kx - p];
+                        }
                     }
                 }
             }
-        }
+        })
     });
 }
 
@@ -1081,36 +1089,39 @@ fn col2im<T: Real>(
     dx.par_chunks_mut(n * h * w)
         .enumerate()
         .for_each(|(ci, plane)| {
-            for ky in 0..k {
-                for kx in 0..k {
-                    let row = &dcols[((ci * k + ky) * k + kx) * m..][..m];
-                    let (lo, hi) = valid_columns(w, ow, kx, s, p);
-                    if lo >= hi {
-                        continue;
-                    }
-                    for b in 0..n {
-                        for oy in 0..oh {
-                            let iy = oy * s + ky;
-                            if iy < p || iy - p >= h {
-                                continue;
-                            }
-                            let src = &row[(b * oh + oy) * ow..][..ow];
-                            let dst = &mut plane[(b * h + iy - p) * w..][..w];
-                            if s == 1 {
-                                let off = lo + kx - p;
-                                for (d, &g) in dst[off..off + hi - lo].iter_mut().zip(&src[lo..hi])
-                                {
-                                    *d += g;
+            vectorized(|| {
+                for ky in 0..k {
+                    for kx in 0..k {
+                        let row = &dcols[((ci * k + ky) * k + kx) * m..][..m];
+                        let (lo, hi) = valid_columns(w, ow, kx, s, p);
+                        if lo >= hi {
+                            continue;
+                        }
+                        for b in 0..n {
+                            for oy in 0..oh {
+                                let iy = oy * s + ky;
+                                if iy < p || iy - p >= h {
+                                    continue;
                                 }
-                            } else {
-                                for ox in lo..hi {
-                                    dst[ox * s + kx - p] += src[ox];
+                                let src = &row[(b * oh + oy) * ow..][..ow];
+                                let dst = &mut plane[(b * h + iy - p) * w..][..w];
+                                if s == 1 {
+                                    let off = lo + kx - p;
+                                    for (d, &g) in
+                                        dst[off..off + hi - lo].iter_mut().zip(&src[lo..hi])
+                                    {
+                                        *d += g;
+                                    }
+                                } else {
+                                    for ox in lo..hi {
+                                        dst[ox * s + kx - p] += src[ox];
+                                    }
                                 }
                             }
                         }
                     }
                 }
-            }
+            })
         });
 }
 
@@ -1141,12 +1152,12 @@ fn max_pool<T: Real>(
     if arg.is_empty() {
         y.par_chunks_mut(out_len)
             .zip(x.par_chunks(n * h * w))
-            .for_each(|(yr, xr)| pool_plane::<T, false>(&geometry, xr, yr, &mut []));
+            .for_each(|(yr, xr)| vectorized(|| pool_plane::<T, false>(&geometry, xr, yr, &mut [])));
     } else {
         y.par_chunks_mut(out_len)
             .zip(arg.par_chunks_mut(out_len))
             .zip(x.par_chunks(n * h * w))
-            .for_each(|((yr, ar), xr)| pool_plane::<T, true>(&geometry, xr, yr, ar));
+            .for_each(|((yr, ar), xr)| vectorized(|| pool_plane::<T, true>(&geometry, xr, yr, ar)));
     }
 }
 
@@ -1238,12 +1249,14 @@ fn transpose_into<T: Real>(src: &[T], r: usize, cols: usize, dst: &mut [T]) {
         .for_each(|(blk, out)| {
             let j0 = blk * B;
             let width = out.len() / r.max(1);
-            for i in 0..r {
-                let row = &src[i * cols + j0..i * cols + j0 + width];
-                for (jj, &v) in row.iter().enumerate() {
-                    out[jj * r + i] = v;
+            vectorized(|| {
+                for i in 0..r {
+                    let row = &src[i * cols + j0..i * cols + j0 + width];
+                    for (jj, &v) in row.iter().enumerate() {
+                        out[jj * r + i] = v;
+                    }
                 }
-            }
+            })
         });
 }
 

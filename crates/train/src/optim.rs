@@ -213,7 +213,7 @@ fn update<T: WithDType>(
                 .zip(v_out.par_chunks_mut(UPDATE_CHUNK)),
         )
         .enumerate()
-        .for_each(|(k, c)| update_chunk(k, c));
+        .for_each(|(k, c)| squeezepose_kernels::vectorized(|| update_chunk(k, c)));
     let shape = w.shape();
     Ok((
         Tensor::from_vec(next, shape, w.device())?,

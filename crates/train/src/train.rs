@@ -613,105 +613,114 @@ pub fn train_observed(
                     }
                 });
             }
-            let next_batch = || {
-                prefetched
-                    .recv()
-                    .map_err(|_| TrainError::Config("the batch preparation thread stopped".into()))
-            };
-            for b in 0..batches_per_epoch {
-                let idx = batch_idx(b);
-                let progress = (epoch - 1) as f64 + b as f64 / batches_per_epoch as f64;
-                lr = config.schedule.rate(config.lr, progress, epochs);
-                let ids = Tensor::from_vec(
-                    idx.iter().map(|&i| i as u32).collect::<Vec<_>>(),
-                    idx.len(),
-                    &dev,
-                )?;
-                let pos_gt = train_split.positions.index_select(&ids, 0)?;
-                let rot_gt = train_split.rotations.index_select(&ids, 0)?;
-                let weights = match (&learned, config.beta) {
-                    (Some(l), _) => l.weights(),
-                    (None, beta) => LossWeights::from(beta.unwrap_or_default() / scale as f64),
+            // The steps run on a rayon worker thread: the engine's parallel loops then start
+            // inside the pool, where the worker runs its share at once instead of handing each
+            // loop to a sleeping worker and waiting to be woken, and two trainings of one
+            // process (the protocols' plain and augmented models) each keep a worker busy,
+            // the idle one stealing the other's loops once its own training is done.
+            rayon::scope(|_| -> Result<(), TrainError> {
+                let prefetched = prefetched;
+                let next_batch = || {
+                    prefetched.recv().map_err(|_| {
+                        TrainError::Config("the batch preparation thread stopped".into())
+                    })
                 };
-                let (value, terms, grads, stats) = if native {
-                    let pg = pos_gt.flatten_all()?.to_vec1::<f32>()?;
-                    let rg = rot_gt.flatten_all()?.to_vec1::<f32>()?;
-                    let step = match &train_split.features {
-                        Some(f) => {
-                            let fb = f.index_select(&ids, 0)?.flatten_all()?.to_vec1::<f32>()?;
-                            native::head_step(&net, &fb, idx.len(), &pg, &rg, weights)?
-                        }
-                        None => {
-                            let x = next_batch()?;
-                            native::train_step_with(
-                                &mut workspace,
-                                &net,
-                                &x,
-                                idx.len(),
-                                &pg,
-                                &rg,
-                                weights,
-                            )?
-                        }
+                for b in 0..batches_per_epoch {
+                    let idx = batch_idx(b);
+                    let progress = (epoch - 1) as f64 + b as f64 / batches_per_epoch as f64;
+                    lr = config.schedule.rate(config.lr, progress, epochs);
+                    let ids = Tensor::from_vec(
+                        idx.iter().map(|&i| i as u32).collect::<Vec<_>>(),
+                        idx.len(),
+                        &dev,
+                    )?;
+                    let pos_gt = train_split.positions.index_select(&ids, 0)?;
+                    let rot_gt = train_split.rotations.index_select(&ids, 0)?;
+                    let weights = match (&learned, config.beta) {
+                        (Some(l), _) => l.weights(),
+                        (None, beta) => LossWeights::from(beta.unwrap_or_default() / scale as f64),
                     };
-                    (
-                        step.loss as f32,
-                        step.terms,
-                        StepGrads::Named(step.grads),
-                        step.batch_stats,
-                    )
-                } else {
-                    let (pos, rot, stats) = match &train_split.features {
-                        Some(f) => {
-                            let (p, r) = net.head(&f.index_select(&ids, 0)?)?;
-                            (p, r, Vec::new())
-                        }
-                        None => {
-                            let x = Tensor::from_vec(
-                                next_batch()?,
-                                (idx.len(), 3, data.height, data.width),
-                                &dev,
-                            )?;
-                            let fw = net.forward(&x, BnMode::Train)?;
-                            (fw.position, fw.rotation, fw.batch_stats)
-                        }
+                    let (value, terms, grads, stats) = if native {
+                        let pg = pos_gt.flatten_all()?.to_vec1::<f32>()?;
+                        let rg = rot_gt.flatten_all()?.to_vec1::<f32>()?;
+                        let step = match &train_split.features {
+                            Some(f) => {
+                                let fb =
+                                    f.index_select(&ids, 0)?.flatten_all()?.to_vec1::<f32>()?;
+                                native::head_step(&net, &fb, idx.len(), &pg, &rg, weights)?
+                            }
+                            None => {
+                                let x = next_batch()?;
+                                native::train_step_with(
+                                    &mut workspace,
+                                    &net,
+                                    &x,
+                                    idx.len(),
+                                    &pg,
+                                    &rg,
+                                    weights,
+                                )?
+                            }
+                        };
+                        (
+                            step.loss as f32,
+                            step.terms,
+                            StepGrads::Named(step.grads),
+                            step.batch_stats,
+                        )
+                    } else {
+                        let (pos, rot, stats) = match &train_split.features {
+                            Some(f) => {
+                                let (p, r) = net.head(&f.index_select(&ids, 0)?)?;
+                                (p, r, Vec::new())
+                            }
+                            None => {
+                                let x = Tensor::from_vec(
+                                    next_batch()?,
+                                    (idx.len(), 3, data.height, data.width),
+                                    &dev,
+                                )?;
+                                let fw = net.forward(&x, BnMode::Train)?;
+                                (fw.position, fw.rotation, fw.batch_stats)
+                            }
+                        };
+                        let (lp, lq) = posenet_terms(&pos, &rot, &pos_gt, &rot_gt)?;
+                        let loss = (lp.affine(weights.position, 0.0)?
+                            + lq.affine(weights.rotation, 0.0)?)?;
+                        let value = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
+                        let terms = [
+                            lp.to_dtype(DType::F64)?.to_scalar::<f64>()?,
+                            lq.to_dtype(DType::F64)?.to_scalar::<f64>()?,
+                        ];
+                        (value, terms, StepGrads::Candle(loss), stats)
                     };
-                    let (lp, lq) = posenet_terms(&pos, &rot, &pos_gt, &rot_gt)?;
-                    let loss =
-                        (lp.affine(weights.position, 0.0)? + lq.affine(weights.rotation, 0.0)?)?;
-                    let value = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
-                    let terms = [
-                        lp.to_dtype(DType::F64)?.to_scalar::<f64>()?,
-                        lq.to_dtype(DType::F64)?.to_scalar::<f64>()?,
-                    ];
-                    (value, terms, StepGrads::Candle(loss), stats)
-                };
-                if !value.is_finite() {
-                    bar.abandon_with_message(format!("epoch {epoch}: loss is {value}"));
-                    return Err(TrainError::NonFinite {
-                        epoch,
-                        batch: b + 1,
-                        value,
-                        checkpoint: config.checkpoint.clone().filter(|p| p.exists()),
-                    });
+                    if !value.is_finite() {
+                        bar.abandon_with_message(format!("epoch {epoch}: loss is {value}"));
+                        return Err(TrainError::NonFinite {
+                            epoch,
+                            batch: b + 1,
+                            value,
+                            checkpoint: config.checkpoint.clone().filter(|p| p.exists()),
+                        });
+                    }
+                    loss_sum += match &learned {
+                        Some(l) => l.loss(terms[0], terms[1]),
+                        None => value as f64,
+                    };
+                    if let Some(l) = &mut learned {
+                        l.step(terms[0], terms[1], WEIGHTING_LR_FACTOR * lr);
+                    }
+                    match grads {
+                        StepGrads::Named(g) => adam.step_named(&vars, &g, lr)?,
+                        StepGrads::Candle(loss) => adam.step(&vars, &loss.backward()?, lr)?,
+                    }
+                    if !stats.is_empty() {
+                        net.update_running_stats(&stats, config.bn_momentum)?;
+                    }
+                    bar.inc(1);
                 }
-                loss_sum += match &learned {
-                    Some(l) => l.loss(terms[0], terms[1]),
-                    None => value as f64,
-                };
-                if let Some(l) = &mut learned {
-                    l.step(terms[0], terms[1], WEIGHTING_LR_FACTOR * lr);
-                }
-                match grads {
-                    StepGrads::Named(g) => adam.step_named(&vars, &g, lr)?,
-                    StepGrads::Candle(loss) => adam.step(&vars, &loss.backward()?, lr)?,
-                }
-                if !stats.is_empty() {
-                    net.update_running_stats(&stats, config.bn_momentum)?;
-                }
-                bar.inc(1);
-            }
-            Ok(())
+                Ok(())
+            })
         })?;
         let train_seconds = t0.elapsed().as_secs_f64();
         let val = if data.val.is_empty() {

@@ -245,6 +245,25 @@ fn the_same_seed_and_data_give_identical_weights_and_another_seed_does_not() {
     assert_ne!(a.weights, c.weights);
 }
 
+/// The protocols train their plain and augmented models side by side in one process (each run's
+/// steps on a rayon worker of the shared pool): each ends with the weights it gives alone.
+#[test]
+fn two_runs_at_once_end_with_the_weights_each_gives_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data_a, config_a) = small_run(dir.path(), Mode::Full, 3, 21);
+    let (data_b, config_b) = small_run(dir.path(), Mode::Full, 4, 22);
+    let alone_a = train(&spec(), &config_a, &data_a, &Init::Scratch).unwrap();
+    let alone_b = train(&spec(), &config_b, &data_b, &Init::Scratch).unwrap();
+    let (both_a, both_b) = std::thread::scope(|s| {
+        let a = s.spawn(|| train(&spec(), &config_a, &data_a, &Init::Scratch).unwrap());
+        let b = s.spawn(|| train(&spec(), &config_b, &data_b, &Init::Scratch).unwrap());
+        (a.join().unwrap(), b.join().unwrap())
+    });
+    assert_eq!(both_a.weights, alone_a.weights);
+    assert_eq!(both_b.weights, alone_b.weights);
+    assert_ne!(alone_a.weights, alone_b.weights);
+}
+
 #[test]
 fn a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     let dir = tempfile::tempdir().unwrap();
