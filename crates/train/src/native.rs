@@ -1725,25 +1725,21 @@ mod tests {
         }
     }
 
-    /// Checks `dr`, the loss's gradient by the rotation outputs, against central differences.
-    fn rotation_gradient_matches_finite_differences(
-        p: &[f64],
-        r: &[f64],
-        pg: &[f64],
-        rg: &[f64],
-        n: usize,
-        beta: f64,
-        dr: &[f64],
+    /// Checks `grad`, the gradient of `loss` at `x`, against central differences (`what` names
+    /// the outputs in the message).
+    fn gradient_matches_finite_differences(
+        what: &str,
+        x: &[f64],
+        grad: &[f64],
+        loss: impl Fn(&[f64]) -> f64,
     ) {
         let h = 1e-6;
-        for (i, &g) in dr.iter().enumerate() {
-            let (mut a, mut b) = (r.to_vec(), r.to_vec());
+        for (i, &g) in grad.iter().enumerate() {
+            let (mut a, mut b) = (x.to_vec(), x.to_vec());
             a[i] += h;
             b[i] -= h;
-            let fd = (posenet_loss_grad(p, &a, pg, rg, n, beta).0
-                - posenet_loss_grad(p, &b, pg, rg, n, beta).0)
-                / (2.0 * h);
-            assert!((fd - g).abs() < 1e-6, "rotation {i}: {g} vs {fd}");
+            let fd = (loss(&a) - loss(&b)) / (2.0 * h);
+            assert!((fd - g).abs() < 1e-6, "{what} {i}: {g} vs {fd}");
         }
     }
 
@@ -1766,7 +1762,9 @@ mod tests {
         let beta = 3.0;
         let (l, _, dr) = posenet_loss_grad(&p, &r, &pg, &rg, n, beta);
         assert_eq!(dr.len(), 6 * n);
-        rotation_gradient_matches_finite_differences(&p, &r, &pg, &rg, n, beta, &dr);
+        gradient_matches_finite_differences("rotation", &r, &dr, |r| {
+            posenet_loss_grad(&p, r, &pg, &rg, n, beta).0
+        });
         // The rotation term is sin(θ/2) of the angle θ between the label and the rotation the
         // columns give (an independent route: geom's Gram–Schmidt and quaternion angle).
         let (_, _, _, terms) = posenet_loss_terms_grad(&p, &r, &pg, &rg, n, LossWeights::from(1.0));
@@ -1798,17 +1796,12 @@ mod tests {
         let rg = [0.5, 0.5, 0.5, 0.5, 1.0, 0.0, 0.0, 0.0]; // [N, 4]
         let beta = 3.0;
         let (l, dp, dr) = posenet_loss_grad(&p, &r, &pg, &rg, n, beta);
-        let h = 1e-6;
-        for (i, &g) in dp.iter().enumerate() {
-            let (mut a, mut b) = (p, p);
-            a[i] += h;
-            b[i] -= h;
-            let fd = (posenet_loss_grad(&a, &r, &pg, &rg, n, beta).0
-                - posenet_loss_grad(&b, &r, &pg, &rg, n, beta).0)
-                / (2.0 * h);
-            assert!((fd - g).abs() < 1e-6, "position {i}: {g} vs {fd}");
-        }
-        rotation_gradient_matches_finite_differences(&p, &r, &pg, &rg, n, beta, &dr);
+        gradient_matches_finite_differences("position", &p, &dp, |p| {
+            posenet_loss_grad(p, &r, &pg, &rg, n, beta).0
+        });
+        gradient_matches_finite_differences("rotation", &r, &dr, |r| {
+            posenet_loss_grad(&p, r, &pg, &rg, n, beta).0
+        });
         // The value is the f64 reference's mean.
         let one = |b: usize| {
             crate::loss::posenet_loss_one(
