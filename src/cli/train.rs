@@ -71,6 +71,12 @@ pub(crate) struct TrainArgs {
     /// Turn the photometric augmentation off.
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_NO_AUGMENT")]
     no_augment: bool,
+    /// Do not turn training views about their centres. By default half the images of each batch
+    /// whose camera is known are pitched, yawed and rolled by up to a sixth of the vertical field
+    /// of view each (the image warped by the homography of that turn, the label turned with it),
+    /// so the model sees orientations a little beyond the survey's.
+    #[arg(long, env = "SQUEEZEPOSE_TRAIN_NO_TURN")]
+    no_turn: bool,
     /// Test dataset, evaluated with the exported model after training.
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_TEST")]
     test: Option<PathBuf>,
@@ -192,6 +198,9 @@ pub(crate) fn run(args: TrainArgs) -> anyhow::Result<()> {
     let (w, h) = args.input.unwrap_or(recipe.input);
     recipe.input = (w, h);
     recipe.photometric = !args.no_augment;
+    if args.no_turn {
+        recipe.turn = None;
+    }
     if let Some(d) = args.descriptor {
         recipe.spatial_descriptor = d == Descriptor::Spatial;
     }

@@ -62,6 +62,7 @@ pub fn synthetic_samples(width: usize, height: usize, n: usize, seed: u64) -> Ve
                 ),
             ),
             rendered: false,
+            intrinsics: None,
         })
         .collect()
 }

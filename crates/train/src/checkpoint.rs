@@ -37,6 +37,9 @@ pub struct Fingerprint {
     /// Batches are augmented on the fly.
     #[serde(default)]
     pub augment: bool,
+    /// Views are turned about their centres ([`crate::turn`]).
+    #[serde(default)]
+    pub turn: bool,
     /// Least share of real images per epoch.
     #[serde(default)]
     pub real_share: f64,

@@ -18,6 +18,7 @@ use squeezepose_geom::Pose;
 use squeezepose_model::{IMAGENET_MEAN, IMAGENET_STD, Preprocessor, ResizePolicy, RgbImage};
 
 use crate::TrainError;
+use crate::turn::{InputIntrinsics, ViewTurn, input_intrinsics};
 
 /// One training or validation example.
 #[derive(Clone, Debug, PartialEq)]
@@ -30,6 +31,9 @@ pub struct Sample {
     pub pose: Pose,
     /// Whether the image was rendered from the scene's mesh (never used for validation or tests).
     pub rendered: bool,
+    /// The camera's intrinsics at the input's resolution ([`crate::turn::input_intrinsics`]);
+    /// `None` when the dataset has no camera (such images are never turned).
+    pub intrinsics: Option<InputIntrinsics>,
 }
 
 /// What an [`Augment`] is told about the batch it modifies.
@@ -118,6 +122,10 @@ pub fn load_samples(dataset: &Dataset, pre: &Preprocessor) -> Result<Vec<Sample>
                                 image,
                                 pose: img.pose,
                                 rendered: false,
+                                intrinsics: dataset
+                                    .cameras
+                                    .get(&img.camera_id)
+                                    .map(|c| input_intrinsics(c, pre)),
                             })
                         })
                         .collect()
@@ -151,6 +159,8 @@ pub struct TrainData {
     pub val: Vec<Sample>,
     /// Per-batch augmentation (full mode).
     pub augment: Option<Arc<dyn Augment>>,
+    /// Views turned about their centres, labels turned with them (full mode; before `augment`).
+    pub turn: Option<ViewTurn>,
 }
 
 impl std::fmt::Debug for TrainData {
@@ -160,6 +170,7 @@ impl std::fmt::Debug for TrainData {
             .field("train", &self.train.len())
             .field("val", &self.val.len())
             .field("augment", &self.augment.is_some())
+            .field("turn", &self.turn)
             .finish()
     }
 }
@@ -237,6 +248,7 @@ impl TrainData {
             train,
             val,
             augment: None,
+            turn: None,
         })
     }
 

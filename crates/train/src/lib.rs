@@ -32,6 +32,7 @@ pub mod optim;
 pub mod pipeline;
 pub mod plots;
 pub mod train;
+pub mod turn;
 
 pub use data::{Augment, AugmentContext, Sample, TrainData, load_samples};
 pub use eval::{EvalReport, ImageResult, evaluate_file, evaluate_model};

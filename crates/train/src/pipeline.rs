@@ -13,6 +13,7 @@ use squeezepose_render::sampler::Sampler;
 use squeezepose_render::{PhotometricConfig, PhotometricParams, RenderOptions, Renderer, Scene};
 
 use crate::data::{Augment, AugmentContext, Sample, TrainData, tensor_to_rgb};
+use crate::turn::{ViewTurn, input_intrinsics};
 use crate::{TrainConfig, TrainError};
 
 /// Validation is held out only from training sets at least this large (smaller ones train on
@@ -30,6 +31,9 @@ pub struct Recipe {
     pub val_fraction: f64,
     /// Photometric augmentation of every training batch (real and rendered images alike).
     pub photometric: bool,
+    /// Training views turned about their centres with their labels ([`crate::turn`]; images
+    /// whose camera is known).
+    pub turn: Option<ViewTurn>,
     /// The descriptor FC reads the flattened last feature map instead of its global average
     /// ([`ModelSpec::with_spatial_descriptor`]).
     pub spatial_descriptor: bool,
@@ -47,6 +51,7 @@ impl Default for Recipe {
             // 2.35 m / 10.0° (README).
             val_fraction: 0.0,
             photometric: true,
+            turn: Some(ViewTurn::default()),
             spatial_descriptor: false,
             train: TrainConfig {
                 steps: Some(2000),
@@ -115,6 +120,7 @@ impl Recipe {
         if self.photometric {
             data.augment = Some(Arc::new(Photometric(PhotometricConfig::default())));
         }
+        data.turn = self.turn;
         Ok(data)
     }
 }
@@ -198,6 +204,7 @@ pub fn render_samples(
     )
     .map_err(|e| TrainError::Config(format!("rendering: {e}")))?;
     let images = renderer.render_all(poses);
+    let k = input_intrinsics(camera, pre);
     poses
         .iter()
         .zip(images)
@@ -219,6 +226,7 @@ pub fn render_samples(
                 image,
                 pose: *pose,
                 rendered: true,
+                intrinsics: Some(k),
             })
         })
         .collect()

@@ -489,8 +489,7 @@ pub fn train_observed(
             // loss and the hemisphere of the mean rotation both did worse on the Atrium); the
             // columns head's loss compares matrices, the same for q and −q (README, "rotation
             // head").
-            let o = squeezepose_geom::pose::canonical(s.pose.orientation);
-            q.extend([o.w as f32, o.i as f32, o.j as f32, o.k as f32]);
+            q.extend(quaternion_label(&s.pose.orientation));
         }
         Ok((
             Tensor::from_vec(p, (samples.len(), 3), &dev)?,
@@ -537,6 +536,7 @@ pub fn train_observed(
         spatial_descriptor: spec.spatial_descriptor(),
         rotation_outputs: spec.rotation_head.out_features,
         augment: data.augment.is_some() && !head_only,
+        turn: data.turn.is_some() && !head_only,
         real_share: config.real_share,
         beta: config.beta,
     };
@@ -602,7 +602,7 @@ pub fn train_observed(
         // order, as computing them in the loop.
         std::thread::scope(|scope| -> Result<(), TrainError> {
             let batch_idx = |b: usize| &order[b * batch_size..((b + 1) * batch_size).min(n)];
-            let (tx, prefetched) = std::sync::mpsc::sync_channel::<Vec<f32>>(1);
+            let (tx, prefetched) = std::sync::mpsc::sync_channel::<Batch>(1);
             if train_split.features.is_none() {
                 scope.spawn(move || {
                     for b in 0..batches_per_epoch {
@@ -635,7 +635,15 @@ pub fn train_observed(
                         &dev,
                     )?;
                     let pos_gt = train_split.positions.index_select(&ids, 0)?;
-                    let rot_gt = train_split.rotations.index_select(&ids, 0)?;
+                    // Full mode: the prepared batch, whose turned views bring their turned labels.
+                    let batch = match train_split.features {
+                        Some(_) => None,
+                        None => Some(next_batch()?),
+                    };
+                    let rot_gt = match batch.as_ref().and_then(|b| b.rotations.clone()) {
+                        Some(r) => Tensor::from_vec(r, (idx.len(), 4), &dev)?,
+                        None => train_split.rotations.index_select(&ids, 0)?,
+                    };
                     let weights = match (&learned, config.beta) {
                         (Some(l), _) => l.weights(),
                         (None, beta) => LossWeights::from(beta.unwrap_or_default() / scale as f64),
@@ -650,7 +658,7 @@ pub fn train_observed(
                                 native::head_step(&net, &fb, idx.len(), &pg, &rg, weights)?
                             }
                             None => {
-                                let x = next_batch()?;
+                                let x = batch.map(|b| b.images).unwrap_or_default();
                                 native::train_step_with(
                                     &mut workspace,
                                     &net,
@@ -676,7 +684,7 @@ pub fn train_observed(
                             }
                             None => {
                                 let x = Tensor::from_vec(
-                                    next_batch()?,
+                                    batch.map(|b| b.images).unwrap_or_default(),
                                     (idx.len(), 3, data.height, data.width),
                                     &dev,
                                 )?;
@@ -883,18 +891,44 @@ enum StepGrads {
     Candle(Tensor),
 }
 
-/// The samples `idx` as one `[n, 3, H, W]` buffer, augmented.
-fn batch_buffer(
-    data: &TrainData,
-    idx: &[usize],
-    epoch: usize,
-    batch: usize,
-    seed: u64,
-) -> Vec<f32> {
+/// One prepared training batch: the images, and the rotation labels when views were turned.
+struct Batch {
+    /// `[n, 3, H, W]`, augmented.
+    images: Vec<f32>,
+    /// `[n, 4]` canonical quaternions (w, x, y, z) of the turned batch; `None` when nothing was
+    /// turned (the labels are the samples').
+    rotations: Option<Vec<f32>>,
+}
+
+/// The samples `idx` as one batch: turned ([`TrainData::turn`], labels with them), then augmented.
+fn batch_buffer(data: &TrainData, idx: &[usize], epoch: usize, batch: usize, seed: u64) -> Batch {
     let len = 3 * data.width * data.height;
-    let mut buf = Vec::with_capacity(idx.len() * len);
-    for &i in idx {
-        buf.extend_from_slice(&data.train[i].image);
+    let mut buf = vec![0.0f32; idx.len() * len];
+    let turn_seed = epoch_seed(seed, epoch)
+        .wrapping_mul(31)
+        .wrapping_add(batch as u64);
+    let mut labels = Vec::with_capacity(4 * idx.len());
+    let mut turned_any = false;
+    for (k, (&i, out)) in idx.iter().zip(buf.chunks_mut(len)).enumerate() {
+        let s = &data.train[i];
+        let turn = match (&data.turn, &s.intrinsics) {
+            (Some(t), Some(ki)) => t
+                .draw(ki, data.height, turn_seed, k as u64)
+                .map(|r| (r, ki)),
+            _ => None,
+        };
+        let q = match turn {
+            Some((r, ki)) => {
+                crate::turn::warp(&s.image, out, data.width, data.height, ki, &r);
+                turned_any = true;
+                crate::turn::turned_orientation(&s.pose.orientation, &r)
+            }
+            None => {
+                out.copy_from_slice(&s.image);
+                s.pose.orientation
+            }
+        };
+        labels.extend(quaternion_label(&q));
     }
     if let Some(aug) = &data.augment {
         let rendered: Vec<bool> = idx.iter().map(|&i| data.train[i].rendered).collect();
@@ -910,7 +944,16 @@ fn batch_buffer(
         };
         aug.augment(&mut buf, &rendered, &ctx);
     }
-    buf
+    Batch {
+        images: buf,
+        rotations: turned_any.then_some(labels),
+    }
+}
+
+/// A rotation label as the training split stores them: canonical (w ≥ 0) `[w, x, y, z]`.
+fn quaternion_label(q: &nalgebra::UnitQuaternion<f64>) -> [f32; 4] {
+    let o = squeezepose_geom::pose::canonical(*q);
+    [o.w as f32, o.i as f32, o.j as f32, o.k as f32]
 }
 
 fn images_buffer(samples: &[Sample]) -> Vec<f32> {
@@ -1138,4 +1181,65 @@ fn precise_bn(
         s.var = s.var.affine(1.0 / count as f64, 0.0)?;
     }
     net.set_running_stats(&sums)
+}
+
+#[cfg(test)]
+mod tests {
+    use squeezepose_geom::Pose;
+    use squeezepose_model::{Preprocessor, ResizePolicy};
+
+    use super::*;
+    use crate::turn::ViewTurn;
+
+    fn data(turn: Option<ViewTurn>) -> TrainData {
+        let pre = Preprocessor::new(16, 12, ResizePolicy::CoverCenterCrop);
+        let mut samples = crate::bench::synthetic_samples(16, 12, 8, 3);
+        // Half the images have a camera, half none (those are never turned).
+        for s in samples.iter_mut().step_by(2) {
+            s.intrinsics = Some([14.0, 14.0, 8.0, 6.0]);
+        }
+        let mut d = TrainData::split(&pre, samples, None, 0.0, 1).unwrap();
+        d.turn = turn;
+        d
+    }
+
+    #[test]
+    fn turned_batches_bring_turned_labels_and_the_rest_stays() {
+        let idx: Vec<usize> = (0..8).collect();
+        let plain = batch_buffer(&data(None), &idx, 1, 1, 5);
+        assert!(plain.rotations.is_none());
+        let d = data(Some(ViewTurn {
+            probability: 1.0,
+            ..ViewTurn::default()
+        }));
+        let turned = batch_buffer(&d, &idx, 1, 1, 5);
+        assert_eq!(plain.images.len(), turned.images.len());
+        let labels = turned.rotations.expect("turned labels");
+        let len = d.train[0].image.len();
+        let fov = 2.0 * (12.0f64 / 28.0).atan();
+        for (k, s) in d.train.iter().enumerate() {
+            let q = &labels[4 * k..4 * k + 4];
+            let label = Pose::new(
+                s.pose.position,
+                nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                    q[0] as f64,
+                    q[1] as f64,
+                    q[2] as f64,
+                    q[3] as f64,
+                )),
+            );
+            let angle = label.orientation.angle_to(&s.pose.orientation);
+            let same_image = turned.images[k * len..(k + 1) * len] == s.image[..];
+            if s.intrinsics.is_some() {
+                assert!(
+                    angle > 1e-4 && angle <= 3f64.sqrt() * fov / 6.0 + 1e-4,
+                    "{angle}"
+                );
+                assert!(!same_image, "image {k} was turned");
+            } else {
+                assert!(angle < 1e-5, "{angle}");
+                assert!(same_image, "image {k} has no camera and stays");
+            }
+        }
+    }
 }

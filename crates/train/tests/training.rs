@@ -448,6 +448,7 @@ fn precise_batchnorm_statistics_do_not_depend_on_the_order_of_the_images() {
                     .collect(),
                 pose: common::grid_pose(i as f64, 0.0, n),
                 rendered: false,
+                intrinsics: None,
             }
         })
         .collect();
@@ -458,6 +459,7 @@ fn precise_batchnorm_statistics_do_not_depend_on_the_order_of_the_images() {
         train: train_samples.clone(),
         val: Vec::new(),
         augment: None,
+        turn: None,
     };
     // A vanishing rate: the weights stay the initial ones, so only the statistics change.
     let config = TrainConfig {
@@ -496,4 +498,69 @@ fn precise_batchnorm_statistics_do_not_depend_on_the_order_of_the_images() {
         (0.8..1.2).contains(&ratio),
         "precise BN variance / whole-set variance: {ratio}"
     );
+}
+
+#[test]
+fn a_turned_view_is_the_view_from_the_turned_pose() {
+    // The warp against an independent computation: the plane drawn in closed form (`common`) from
+    // the pose the turned label gives.
+    use squeezepose_train::turn::{ViewTurn, input_intrinsics, turned_orientation, warp};
+    let dir = tempfile::tempdir().unwrap();
+    let camera = squeezepose_geom::Camera::pinhole(
+        common::F,
+        common::F,
+        common::W as f64 / 2.0,
+        common::H as f64 / 2.0,
+        common::W as u32,
+        common::H as u32,
+    );
+    let base = common::nadir_pose(0.3, -0.2, 3.0, 0.4, 0.05);
+    let turn = ViewTurn {
+        probability: 1.0,
+        ..ViewTurn::default()
+    };
+    let k = input_intrinsics(&camera, &pre());
+    let turns: Vec<_> = (0..6)
+        .map(|i| turn.draw(&k, common::H, 11, i).unwrap())
+        .collect();
+    let mut poses = vec![base];
+    poses.extend(
+        turns
+            .iter()
+            .map(|r| Pose::new(base.position, turned_orientation(&base.orientation, r))),
+    );
+    let mut ds = common::make_dataset(dir.path(), "turn", &poses);
+    ds.cameras.insert(1, camera);
+    let samples = load_samples(&ds, &pre()).unwrap();
+    assert_eq!(samples[0].intrinsics, Some(k));
+    let (w, h) = (common::W, common::H);
+    // Compared away from the borders, where the turned view sees what the original did not.
+    let inner = |a: &[f32], b: &[f32]| {
+        let (mut sum, mut n) = (0.0f64, 0usize);
+        for c in 0..3 {
+            for v in h / 4..3 * h / 4 {
+                for u in w / 4..3 * w / 4 {
+                    let i = c * w * h + v * w + u;
+                    sum += (a[i] - b[i]).abs() as f64;
+                    n += 1;
+                }
+            }
+        }
+        sum / n as f64
+    };
+    let mut warped = vec![0.0; samples[0].image.len()];
+    for (r, truth) in turns.iter().zip(&samples[1..]) {
+        assert!(r.angle() > 0.01, "a turn worth checking: {}", r.angle());
+        warp(&samples[0].image, &mut warped, w, h, &k, r);
+        let (turned, unturned) = (
+            inner(&warped, &truth.image),
+            inner(&samples[0].image, &truth.image),
+        );
+        // ImageNet-normalized units (about 4 per full range): off by a few 8-bit levels.
+        assert!(
+            turned < 0.08 && turned < unturned / 4.0,
+            "warped {turned:.4}, unwarped {unturned:.4} (turn {:.2}°)",
+            r.angle().to_degrees()
+        );
+    }
 }

@@ -26,7 +26,7 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
-use squeezepose_geom::{ErrorSummary, Pose, PoseError};
+use squeezepose_geom::{Camera, ErrorSummary, Pose, PoseError};
 use squeezepose_jobs::isolation::{self, job_error as task_error, run_sandboxed};
 use squeezepose_jobs::{EvaluateParams, TrainMode, TrainParams};
 use squeezepose_model::{EngineOptions, PoseModel, Preprocessor, ResizePolicy};
@@ -70,6 +70,8 @@ struct Fetched {
     pose: Pose,
     bytes: bytes::Bytes,
     rendered: bool,
+    /// The stored camera (training views are turned only when it is known).
+    camera: Option<Camera>,
 }
 
 /// The sandbox tasks of this worker, for [`squeezepose_sandbox::dispatch`] in `main`.
@@ -163,12 +165,14 @@ impl TrainerWorker {
             .ok_or_else(|| JobError::permanent("the job has no environment"))
     }
 
-    /// Every image of a split (optionally one source), with its bytes.
+    /// Every image of a split (optionally one source), with its bytes; each with its own camera
+    /// or else `camera` (the environment's).
     async fn fetch(
         &self,
         env: i64,
         split: Split,
         source: Option<Source>,
+        camera: Option<Camera>,
     ) -> Result<Vec<Fetched>, JobError> {
         let mut out = Vec::new();
         let mut after = None;
@@ -197,6 +201,7 @@ impl TrainerWorker {
                     pose: image.pose,
                     bytes,
                     rendered: image.source == Source::Rendered,
+                    camera: image.camera.or(camera),
                 });
             }
         }
@@ -239,7 +244,9 @@ impl TrainerWorker {
             .map_err(JobError::from)?
             .ok_or_else(|| JobError::permanent(format!("environment {env_id} is gone")))?;
         ctx.set_progress(0.0, "fetching images");
-        let mut train_images = self.fetch(env_id, Split::Train, Some(Source::Real)).await?;
+        let mut train_images = self
+            .fetch(env_id, Split::Train, Some(Source::Real), env.camera)
+            .await?;
         if train_images.is_empty() {
             return Err(JobError::permanent(format!(
                 "environment {:?} has no real training images",
@@ -248,12 +255,12 @@ impl TrainerWorker {
         }
         if params.with_rendered() {
             train_images.extend(
-                self.fetch(env_id, Split::Train, Some(Source::Rendered))
+                self.fetch(env_id, Split::Train, Some(Source::Rendered), env.camera)
                     .await?,
             );
         }
-        let val_images = self.fetch(env_id, Split::Val, None).await?;
-        let test_images = self.fetch(env_id, Split::Test, None).await?;
+        let val_images = self.fetch(env_id, Split::Val, None, env.camera).await?;
+        let test_images = self.fetch(env_id, Split::Test, None, env.camera).await?;
         let init = match params.init_version {
             Some(v) => Some(self.model_bytes(env_id, v).await?),
             None => None,
@@ -337,7 +344,7 @@ impl TrainerWorker {
                     .ok_or_else(|| JobError::permanent("no version given and no active model"))?,
             },
         };
-        let test = self.fetch(env_id, Split::Test, None).await?;
+        let test = self.fetch(env_id, Split::Test, None, None).await?;
         if test.is_empty() {
             return Err(JobError::permanent(
                 "the environment has no test images to evaluate on",
@@ -469,6 +476,10 @@ fn preprocess(images: &[Fetched], pre: &Preprocessor) -> Result<Vec<Sample>, Tas
                                 image,
                                 pose: f.pose,
                                 rendered: f.rendered,
+                                intrinsics: f
+                                    .camera
+                                    .as_ref()
+                                    .map(|c| squeezepose_train::turn::input_intrinsics(c, pre)),
                             })
                         })
                         .collect()
@@ -592,6 +603,9 @@ struct ImageFile {
     rendered: bool,
     /// Its file in [`IMAGES_DIR`].
     file: String,
+    /// The stored camera.
+    #[serde(default)]
+    camera: Option<Camera>,
 }
 
 /// What a train task is asked to do.
@@ -652,6 +666,7 @@ fn write_images(
                 pose: f.pose,
                 rendered: f.rendered,
                 file,
+                camera: f.camera,
             })
         })
         .collect()
@@ -668,6 +683,7 @@ fn read_images(dir: &Path, list: &[ImageFile]) -> Result<Vec<Fetched>, TaskError
                 pose: e.pose,
                 bytes: bytes.into(),
                 rendered: e.rendered,
+                camera: e.camera,
             })
         })
         .collect()
