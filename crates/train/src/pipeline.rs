@@ -51,6 +51,9 @@ impl Default for Recipe {
             // 2.35 m / 10.0° (README).
             val_fraction: 0.0,
             photometric: true,
+            // Atrium seeds 1–3, medium flight plain 2.37 m / 9.68° -> 2.28 m / 8.39° (it had
+            // predicted the flight's pitch too level), low flight augmented 3.25 m / 8.98° ->
+            // 3.00 m / 7.32°; Puzzle oblique augmented 0.078 m / 4.79° -> 0.066 m / 4.30° (README).
             turn: Some(ViewTurn::default()),
             spatial_descriptor: false,
             train: TrainConfig {

@@ -61,7 +61,7 @@ impl ViewTurn {
     ) -> Option<Rotation3<f64>> {
         let mut rng =
             ChaCha8Rng::seed_from_u64(seed ^ TURN_SALT ^ index.wrapping_mul(0x9e37_79b9_7f4a_7c15));
-        if !(rng.random::<f64>() < self.probability) {
+        if rng.random::<f64>() >= self.probability {
             return None;
         }
         let fov = 2.0 * (height as f64 / (2.0 * k[1])).atan();
