@@ -6,7 +6,9 @@
 //! (from `crates/render`) are added to [`TrainData::train`] with `rendered = true` and are never put
 //! in the validation split. An [`Augment`] applied per batch (photometric augmentation) modifies
 //! the batch tensor in place; [`tensor_to_rgb`] and [`Preprocessor::run_rgb`] convert between the
-//! tensor and 8-bit RGB for augmenters that work on pixels.
+//! tensor and 8-bit RGB for augmenters that work on pixels. The one geometric change, views turned
+//! about their centres ([`TrainData::turn`], [`crate::turn`]), happens before it and turns the
+//! labels too; it needs each sample's [`Sample::intrinsics`].
 
 use std::sync::Arc;
 
