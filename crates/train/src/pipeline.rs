@@ -58,7 +58,10 @@ impl Default for Recipe {
             spatial_descriptor: false,
             train: TrainConfig {
                 steps: Some(2000),
-                max_epochs: Some(500),
+                // The Puzzle's 19 images (2 batches an epoch) take the whole budget: seed 4 (not
+                // one the defaults were tuned on), plain, own training images, at the 500-epoch
+                // cap 0.084 m / 0.61° (0.064 m without the turned views), at 1000 0.033 m / 0.64°.
+                max_epochs: Some(1000),
                 // Atrium seed 1 (160 real images), low flight, augmented: 1800 renders and 2000
                 // steps (17 epochs) 4.95 m / 14.3°, with 4000 steps (32 epochs) 3.48 m / 7.87°
                 // (600 renders: 2000 steps 5.30 m / 17.8°, 4000 steps 5.96 m / 14.5°): more views
