@@ -636,11 +636,14 @@ pub fn train_observed(
                     )?;
                     let pos_gt = train_split.positions.index_select(&ids, 0)?;
                     // Full mode: the prepared batch, whose turned views bring their turned labels.
-                    let batch = match train_split.features {
-                        Some(_) => None,
-                        None => Some(next_batch()?),
+                    let (images, turned) = match train_split.features {
+                        Some(_) => (Vec::new(), None),
+                        None => {
+                            let b = next_batch()?;
+                            (b.images, b.rotations)
+                        }
                     };
-                    let rot_gt = match batch.as_ref().and_then(|b| b.rotations.clone()) {
+                    let rot_gt = match turned {
                         Some(r) => Tensor::from_vec(r, (idx.len(), 4), &dev)?,
                         None => train_split.rotations.index_select(&ids, 0)?,
                     };
@@ -657,18 +660,15 @@ pub fn train_observed(
                                     f.index_select(&ids, 0)?.flatten_all()?.to_vec1::<f32>()?;
                                 native::head_step(&net, &fb, idx.len(), &pg, &rg, weights)?
                             }
-                            None => {
-                                let x = batch.map(|b| b.images).unwrap_or_default();
-                                native::train_step_with(
-                                    &mut workspace,
-                                    &net,
-                                    &x,
-                                    idx.len(),
-                                    &pg,
-                                    &rg,
-                                    weights,
-                                )?
-                            }
+                            None => native::train_step_with(
+                                &mut workspace,
+                                &net,
+                                &images,
+                                idx.len(),
+                                &pg,
+                                &rg,
+                                weights,
+                            )?,
                         };
                         (
                             step.loss as f32,
@@ -684,7 +684,7 @@ pub fn train_observed(
                             }
                             None => {
                                 let x = Tensor::from_vec(
-                                    batch.map(|b| b.images).unwrap_or_default(),
+                                    images,
                                     (idx.len(), 3, data.height, data.width),
                                     &dev,
                                 )?;
@@ -904,7 +904,8 @@ struct Batch {
 fn batch_buffer(data: &TrainData, idx: &[usize], epoch: usize, batch: usize, seed: u64) -> Batch {
     let len = 3 * data.width * data.height;
     let mut buf = vec![0.0f32; idx.len() * len];
-    let turn_seed = epoch_seed(seed, epoch)
+    // One seed per batch for its turns and its photometric augmentation.
+    let batch_seed = epoch_seed(seed, epoch)
         .wrapping_mul(31)
         .wrapping_add(batch as u64);
     let mut labels = Vec::with_capacity(4 * idx.len());
@@ -913,7 +914,7 @@ fn batch_buffer(data: &TrainData, idx: &[usize], epoch: usize, batch: usize, see
         let s = &data.train[i];
         let turn = match (&data.turn, &s.intrinsics) {
             (Some(t), Some(ki)) => t
-                .draw(ki, data.height, turn_seed, k as u64)
+                .draw(ki, data.height, batch_seed, k as u64)
                 .map(|r| (r, ki)),
             _ => None,
         };
@@ -938,9 +939,7 @@ fn batch_buffer(data: &TrainData, idx: &[usize], epoch: usize, batch: usize, see
             height: data.height,
             epoch,
             batch,
-            seed: epoch_seed(seed, epoch)
-                .wrapping_mul(31)
-                .wrapping_add(batch as u64),
+            seed: batch_seed,
         };
         aug.augment(&mut buf, &rendered, &ctx);
     }
