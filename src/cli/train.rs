@@ -95,8 +95,8 @@ pub(crate) struct TrainArgs {
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_EPOCHS", conflicts_with = "steps")]
     epochs: Option<usize>,
     /// Budget of optimizer steps (mini-batches): as many epochs as that takes (default: the
-    /// recipe's 2000, but at least 32 epochs, so that a large set such as many renders beside the
-    /// real images is seen often enough, and at most 500, by which a small set has fit; a budget
+    /// recipe's 2000, but at least 48 epochs, so that a large set such as many renders beside the
+    /// real images is seen often enough, and at most 1000, by which a small set has fit; a budget
     /// given here is taken whole).
     #[arg(long, env = "SQUEEZEPOSE_TRAIN_STEPS")]
     steps: Option<usize>,
