@@ -44,6 +44,11 @@ pub(crate) struct AccuracyArgs {
     /// flights).
     #[arg(long)]
     quick: bool,
+    /// Optimizer steps of every model, in place of the recipe's budget and its epoch bounds (as
+    /// `train --steps`). A small number runs the whole pipeline as a smoke test; its errors then
+    /// say little about the method.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    steps: Option<u64>,
     /// Regenerate environments and flights that already exist under --dir.
     #[arg(long)]
     fresh: bool,
@@ -137,6 +142,7 @@ fn accuracy(args: AccuracyArgs) -> anyhow::Result<()> {
         seeds: (args.first_seed..args.first_seed + args.seeds).collect(),
         renders: args.renders,
         quick: args.quick,
+        steps: args.steps.map(|s| s as usize),
         fresh: args.fresh,
         progress: !args.quiet,
     };

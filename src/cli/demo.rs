@@ -20,6 +20,11 @@ pub(crate) struct DemoArgs {
     /// flights).
     #[arg(long, env = "SQUEEZEPOSE_DEMO_QUICK")]
     quick: bool,
+    /// Optimizer steps of every model, in place of the recipe's budget and its epoch bounds (as
+    /// `train --steps`). A small number runs the whole pipeline as a smoke test; its errors then
+    /// say little about the method.
+    #[arg(long, env = "SQUEEZEPOSE_DEMO_STEPS", value_parser = clap::value_parser!(u64).range(1..))]
+    steps: Option<u64>,
     /// Stop after the report instead of serving the trained model (with rendered views) as
     /// environment `demo-atrium` of `squeezepose serve`'s default store (./squeezepose-data).
     #[arg(long, env = "SQUEEZEPOSE_DEMO_NO_SERVE")]
@@ -46,6 +51,7 @@ pub(crate) fn run(args: DemoArgs) -> anyhow::Result<()> {
     let config = DemoConfig {
         dir: args.dir,
         quick: args.quick,
+        steps: args.steps.map(|s| s as usize),
         fresh: args.fresh,
         seed: args.seed,
     };

@@ -18,6 +18,7 @@ fn main() -> anyhow::Result<()> {
         seeds: (1..=seeds).collect(),
         renders: None,
         quick: args.iter().any(|a| a == "--quick"),
+        steps: None,
         fresh: false,
         progress: true,
     })?;

@@ -15,6 +15,8 @@ pub struct DemoConfig {
     /// The smaller run (a quarter of the training steps, a third of the renders, half the Atrium's
     /// flights).
     pub quick: bool,
+    /// Optimizer steps of every model in place of the recipe's budget (a smoke run).
+    pub steps: Option<usize>,
     /// Regenerate everything instead of reusing what exists.
     pub fresh: bool,
     /// Seed of the environments, the flights, rendering and training.
@@ -47,6 +49,7 @@ pub fn run(config: &DemoConfig) -> anyhow::Result<DemoReport> {
         seeds: vec![config.seed],
         renders: None,
         quick: config.quick,
+        steps: config.steps,
         fresh: false,
         progress: true,
     };

@@ -90,6 +90,9 @@ pub struct ProtocolConfig {
     /// A shorter run (a quarter of the steps, a third of the renders; for the quick demo and
     /// tests).
     pub quick: bool,
+    /// Optimizer steps of every model, in place of the recipe's budget and its epoch bounds
+    /// ([`squeezepose_train::TrainConfig::set_length`]); for smoke runs.
+    pub steps: Option<usize>,
     /// Regenerate the environment and flights instead of reusing them.
     pub fresh: bool,
     /// Show progress bars.
@@ -346,6 +349,7 @@ pub fn recipe(config: &ProtocolConfig, seed: u64) -> Recipe {
             .min_epochs
             .map(|e| e.div_ceil(QUICK_STEPS_DIVISOR));
     }
+    recipe.train.set_length(None, config.steps);
     recipe
 }
 

@@ -1,11 +1,15 @@
-//! The training defaults on the Puzzle protocol's scene: they fit a small training set, and they
-//! do not depend on the scene's size (the same scene at 1×, 10× and 100× gives the same errors in
-//! units of the scene's size).
+//! The training defaults on the Puzzle protocol's scene, on a small budget of steps: they fit a
+//! small training set, rendered views lower the errors where the training flight has no coverage
+//! (the paper's point), and they do not depend on the scene's size (the same scene at 1×, 10× and
+//! 100× gives the same errors in units of the scene's size). The full budget's figures are
+//! `squeezepose bench accuracy`'s (docs/build.md).
 
 use std::path::Path;
+use std::sync::OnceLock;
 
 use squeezepose_dataset::Dataset;
 use squeezepose_demo::{capture, puzzle};
+use squeezepose_geom::ErrorSummary;
 use squeezepose_model::{ModelSpec, Preprocessor, ResizePolicy};
 use squeezepose_render::{LoadOptions, load_scene};
 use squeezepose_train::pipeline::{default_sampler, rendered_views};
@@ -82,17 +86,65 @@ fn train_and_eval(
         .collect()
 }
 
+/// Steps of the small budget the Puzzle's plain and augmented models train for here (the recipe's
+/// is 2000): enough for the direction of the effects, not for the paper's figures.
+const SMALL_BUDGET: usize = 400;
+
+/// Views rendered for the augmented model (the quick demo's third of the protocol's 479).
+const RENDERS: usize = 160;
+
+/// The Puzzle at 1×, its plain model's fit to the training images and both models' errors on the
+/// oblique views, trained once on the small budget for the tests that judge them.
+struct Puzzle {
+    fit: EvalReport,
+    plain_oblique: EvalReport,
+    augmented_oblique: EvalReport,
+}
+
+fn puzzle() -> &'static Puzzle {
+    static PUZZLE: OnceLock<Puzzle> = OnceLock::new();
+    PUZZLE.get_or_init(|| {
+        let tmp = tempfile::tempdir().unwrap();
+        let (mesh, train, oblique) = puzzle_at(tmp.path(), 1.0, 24);
+        let mut recipe = Recipe::default();
+        recipe.train.set_length(None, Some(SMALL_BUDGET));
+        let mut plain = train_and_eval(tmp.path(), &recipe, &mesh, &train, 0, &[&train, &oblique]);
+        let augmented =
+            train_and_eval(tmp.path(), &recipe, &mesh, &train, RENDERS, &[&oblique]).remove(0);
+        let plain_oblique = plain.remove(1);
+        Puzzle {
+            fit: plain.remove(0),
+            plain_oblique,
+            augmented_oblique: augmented,
+        }
+    })
+}
+
 #[test]
 fn the_defaults_fit_the_puzzles_19_training_images() {
-    let tmp = tempfile::tempdir().unwrap();
-    let (mesh, train, _) = puzzle_at(tmp.path(), 1.0, 1);
-    let recipe = Recipe::default();
-    let fit = &train_and_eval(tmp.path(), &recipe, &mesh, &train, 0, &[&train])[0].summary;
+    let fit = &puzzle().fit.summary;
     let (p, r) = (fit.position_error_m.mean, fit.rotation_error_deg.mean);
-    eprintln!("fit on the 19 training images: {p:.4} m, {r:.3}°");
+    eprintln!("fit on the 19 training images after {SMALL_BUDGET} steps: {p:.4} m, {r:.3}°");
+    // The Puzzle is 1.1 m across; a model that has not fit errs a quarter of it and tens of
+    // degrees (the full budget fits to 0.02 m / 0.6°, `bench accuracy`).
     assert!(
-        p <= 0.05 && r <= 3.0,
+        p <= 0.08 && r <= 5.0,
         "the defaults do not fit: {p} m, {r}°"
+    );
+}
+
+#[test]
+fn rendered_views_lower_the_errors_on_the_oblique_views_the_flight_does_not_cover() {
+    let t = puzzle();
+    let (plain, augmented) = (&t.plain_oblique.summary, &t.augmented_oblique.summary);
+    let pair = |s: &ErrorSummary| (s.position_error_m.mean, s.rotation_error_deg.mean);
+    let ((pp, pr), (ap, ar)) = (pair(plain), pair(augmented));
+    eprintln!("oblique views: plain {pp:.4} m / {pr:.2}°, augmented {ap:.4} m / {ar:.2}°");
+    // At the full budget the renders cut both errors by more than 80 %; on this small budget
+    // they must at least cut both by a third.
+    assert!(
+        ap <= 0.67 * pp && ar <= 0.67 * pr,
+        "renders did not help: plain {pp} m / {pr}°, augmented {ap} m / {ar}°"
     );
 }
 

@@ -3,7 +3,7 @@
 //! `cargo bench -p squeezepose-train --bench mode_choice [-- EPOCHS_FULL EPOCHS_HEAD]`.
 //! Prints one JSON line per mode with training seconds and held-out errors.
 
-#[path = "../tests/common/mod.rs"]
+#[path = "../tests/it/common/mod.rs"]
 mod common;
 
 use squeezepose_geom::{ErrorSummary, PoseError};

@@ -120,7 +120,12 @@ async fn crash_scenario(db: TestDb, test_name: &str) {
 
     let marker = dir.path().join("effects-published");
     let mut child = Command::new(std::env::current_exe().unwrap())
-        .args([test_name, "--exact", "--nocapture", "--test-threads=1"])
+        .args([
+            &crate::libtest_path(module_path!(), test_name),
+            "--exact",
+            "--nocapture",
+            "--test-threads=1",
+        ])
         .env(CHILD_URL, &db.url)
         .env(CHILD_BLOBS, &blob_url)
         .env(CHILD_MARKER, &marker)

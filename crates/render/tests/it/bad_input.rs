@@ -1,7 +1,7 @@
 //! Bad input: missing textures and material libraries, degenerate and NaN triangles, meshes without
 //! texture coordinates, empty meshes, malformed files, and a camera inside a mesh.
 
-mod common;
+use crate::common;
 
 use common::*;
 use image::{Rgb, RgbImage};

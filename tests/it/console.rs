@@ -6,7 +6,7 @@
 //! Needs node, `/usr/bin/chromium` and `tests/console/setup.sh` (npm); skips loudly without
 //! them, and fails instead when `SQUEEZEPOSE_REQUIRE_BROWSER=1` (CI).
 
-mod common;
+use crate::common;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};

@@ -2,7 +2,7 @@
 //! plane, ray–box intersection with several materials, a GLB with node transforms, PLY vertex
 //! colours, lens distortion, the texel/pixel conventions, and mip-mapping against aliasing.
 
-mod common;
+use crate::common;
 
 use common::*;
 use image::{Rgb, RgbImage};

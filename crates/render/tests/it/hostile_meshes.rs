@@ -3,7 +3,7 @@
 //! never a panic or an abort; for the file-reading cases, an error that names no server path,
 //! repeats nothing of the outside file, and reads the same whether the outside file exists or not.
 
-mod common;
+use crate::common;
 
 use std::path::PathBuf;
 

@@ -3,7 +3,7 @@
 //! by tract agrees with candle's forward pass; runs are reproducible and resumable; bad inputs give
 //! clear errors.
 
-mod common;
+use crate::common;
 
 use std::ops::ControlFlow;
 use std::sync::Arc;

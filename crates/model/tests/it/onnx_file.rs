@@ -1,6 +1,6 @@
 //! The ONNX file: round trip, the ONNX checker, bad files, and the SqueezeNet trunk reader.
 
-mod common;
+use crate::common;
 
 use std::process::Command;
 

@@ -6,7 +6,7 @@
 use squeezepose_store::testsuite::TestDb;
 use squeezepose_store::{ConnectRetry, Error, Migrations, Store, StoreConfig, both_backends};
 
-mod common;
+use crate::common;
 use common::ok;
 
 both_backends! {

@@ -1,7 +1,7 @@
 //! Preprocessing: exact-size images untouched, DCT-domain JPEG reduction, crop geometry, colour
 //! types, and bad input (empty, non-image, truncated, corrupt, decompression bombs).
 
-mod common;
+use crate::common;
 
 use squeezepose_model::preprocess::{ImageError, ImageFormat, MAX_PIXELS, decode_rgb, read_header};
 use squeezepose_model::{IMAGENET_MEAN, IMAGENET_STD, Preprocessor, ResizePolicy, RgbImage};

@@ -18,7 +18,7 @@
 //! skips loudly without them (CI has both, and fails instead). Logs of every replica are kept in
 //! its folder and printed for the failing step; `SQUEEZEPOSE_TEST_SHOW_LOGS=1` streams them.
 
-mod common;
+use crate::common;
 #[path = "multi_replica/topology.rs"]
 mod topology;
 

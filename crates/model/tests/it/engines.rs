@@ -1,7 +1,7 @@
 //! Engines: tract against an independent forward pass, against onnxruntime (Python, via the bench
 //! environment) and against the `ort` engine; batches and threads give the same numbers.
 
-mod common;
+use crate::common;
 
 use std::process::Command;
 

@@ -116,7 +116,12 @@ async fn scenario(db: TestDb, test_name: &str) {
     let dir = tempfile::tempdir().unwrap();
     let marker = dir.path().join("marker");
     let mut child = Command::new(std::env::current_exe().unwrap())
-        .args([test_name, "--exact", "--nocapture", "--test-threads=1"])
+        .args([
+            &crate::libtest_path(module_path!(), test_name),
+            "--exact",
+            "--nocapture",
+            "--test-threads=1",
+        ])
         .env(CHILD_URL, &db.url)
         .env(CHILD_ENV, env.to_string())
         .env(CHILD_MARKER, &marker)

@@ -2,7 +2,7 @@
 //! block means of a full-resolution `jpeg-decoder` decode, `jpeg-decoder`'s own 1/8-scale decode,
 //! and the preprocessing tensor of the old path; plus truncated, corrupted and odd input.
 
-mod common;
+use crate::common;
 
 use squeezepose_model::jpeg_dc::{self, DcError};
 use squeezepose_model::preprocess::decode_rgb;

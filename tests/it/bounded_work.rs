@@ -15,7 +15,7 @@ use squeezepose_store::Store;
 use squeezepose_store::blobs::BlobStore;
 use squeezepose_store::environments::EnvironmentFields;
 
-mod common;
+use crate::common;
 use common::grid_obj;
 use common::server::{Server, http_get};
 

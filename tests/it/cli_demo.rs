@@ -1,13 +1,17 @@
-//! `squeezepose demo --quick --no-serve` end to end, as a newcomer runs it, checking its report.
+//! `squeezepose demo --quick --no-serve` end to end, as a newcomer runs it, checking its report:
+//! both protocols generated, rendered, trained, evaluated and reported. A smoke run (a few training
+//! steps per model), so its errors say nothing of the method: that rendered views help where the
+//! training flight has no coverage is asserted by `crates/demo/tests` on a small budget and
+//! measured at the full budget by `squeezepose bench accuracy` (docs/build.md).
 
 use std::process::Command;
 
 #[test]
-fn quick_demo_runs_both_protocols_and_augmentation_helps_where_coverage_is_missing() {
+fn quick_demo_runs_both_protocols_end_to_end_and_reports_every_split() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("demo");
     let out = Command::new(env!("CARGO_BIN_EXE_squeezepose"))
-        .args(["demo", "--quick", "--no-serve", "--dir"])
+        .args(["demo", "--quick", "--steps", "12", "--no-serve", "--dir"])
         .arg(&data)
         .output()
         .unwrap();
@@ -37,6 +41,9 @@ fn quick_demo_runs_both_protocols_and_augmentation_helps_where_coverage_is_missi
         for (k, split) in splits.iter().enumerate() {
             let s = &r["mean"][k];
             assert_eq!(s["split"], *split, "{s}");
+            for key in ["position_improvement_pct", "rotation_improvement_pct"] {
+                assert!(s[key].as_f64().is_some_and(f64::is_finite), "{key}: {s}");
+            }
             for model in ["plain", "augmented"] {
                 let c = &s[model];
                 assert!(c["position_mean_m"].as_f64().unwrap() > 0.0, "{c}");
@@ -54,19 +61,6 @@ fn quick_demo_runs_both_protocols_and_augmentation_helps_where_coverage_is_missi
                     eval["count"].as_u64().unwrap()
                 );
             }
-        }
-    }
-    // The paper's point: rendered views lower the errors where the training flight has no
-    // coverage (the Puzzle's oblique views, the Atrium's high flight); the run is seeded and
-    // deterministic on CPU.
-    for (protocol, k) in [("puzzle", 1), ("atrium", 2)] {
-        let s = &report[protocol]["mean"][k];
-        for key in ["position_improvement_pct", "rotation_improvement_pct"] {
-            let pct = s[key].as_f64().unwrap();
-            assert!(
-                pct > 0.0,
-                "augmentation did not help {protocol}: {key} = {pct}: {s}"
-            );
         }
     }
     assert!(data.join("atrium/seed-1/scene/atrium.obj").is_file());

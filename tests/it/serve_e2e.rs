@@ -11,7 +11,7 @@ use std::time::Instant;
 use squeezepose_proto::v1::localizer_client::LocalizerClient;
 use squeezepose_proto::v1::{LocalizeRequest, localize_stream_response};
 
-mod common;
+use crate::common;
 // The store's test harness: a fresh database per test on either backend (dropped afterwards), and
 // the loud skip when PostgreSQL is not configured.
 use squeezepose_store::testsuite as store_harness;

@@ -3,7 +3,7 @@
 //! the programs they are for and document every key, and the Dockerfiles run the binaries the
 //! manifests name. (The topology itself runs in `multi_replica.rs`.)
 
-mod common;
+use crate::common;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
