@@ -125,10 +125,11 @@ fn the_defaults_fit_the_puzzles_19_training_images() {
     let fit = &puzzle().fit.summary;
     let (p, r) = (fit.position_error_m.mean, fit.rotation_error_deg.mean);
     eprintln!("fit on the 19 training images after {SMALL_BUDGET} steps: {p:.4} m, {r:.3}°");
-    // The Puzzle is 1.1 m across; a model that has not fit errs a quarter of it and tens of
-    // degrees (the full budget fits to 0.02 m / 0.6°, `bench accuracy`).
+    // The Puzzle is 1.1 m across and a model that has not fit errs tens of centimetres and
+    // degrees; 400 steps fit to 0.077 m / 1.1° (the full budget to 0.02 m / 0.6°, `bench
+    // accuracy`), and the bound leaves room for other machines' kernels.
     assert!(
-        p <= 0.08 && r <= 5.0,
+        p <= 0.12 && r <= 4.0,
         "the defaults do not fit: {p} m, {r}°"
     );
 }
@@ -141,7 +142,7 @@ fn rendered_views_lower_the_errors_on_the_oblique_views_the_flight_does_not_cove
     let ((pp, pr), (ap, ar)) = (pair(plain), pair(augmented));
     eprintln!("oblique views: plain {pp:.4} m / {pr:.2}°, augmented {ap:.4} m / {ar:.2}°");
     // At the full budget the renders cut both errors by more than 80 %; on this small budget
-    // they must at least cut both by a third.
+    // (measured: 0.54 m / 34° → 0.16 m / 9.9°) they must at least cut both by a third.
     assert!(
         ap <= 0.67 * pp && ar <= 0.67 * pr,
         "renders did not help: plain {pp} m / {pr}°, augmented {ap} m / {ar}°"
