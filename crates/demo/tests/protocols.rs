@@ -108,9 +108,21 @@ fn puzzle() -> &'static Puzzle {
         let (mesh, train, oblique) = puzzle_at(tmp.path(), 1.0, 24);
         let mut recipe = Recipe::default();
         recipe.train.set_length(None, Some(SMALL_BUDGET));
-        let mut plain = train_and_eval(tmp.path(), &recipe, &mesh, &train, 0, &[&train, &oblique]);
-        let augmented =
-            train_and_eval(tmp.path(), &recipe, &mesh, &train, RENDERS, &[&oblique]).remove(0);
+        // The two trainings run side by side, each in its own folder.
+        let (plain_dir, augmented_dir) = (tmp.path().join("plain"), tmp.path().join("augmented"));
+        let (mut plain, augmented) = std::thread::scope(|scope| {
+            let (recipe, mesh, train, oblique) = (&recipe, &mesh, &train, &oblique);
+            let (plain_dir, augmented_dir) = (&plain_dir, &augmented_dir);
+            let plain = scope.spawn(move || {
+                std::fs::create_dir_all(plain_dir).unwrap();
+                train_and_eval(plain_dir, recipe, mesh, train, 0, &[train, oblique])
+            });
+            let augmented = scope.spawn(move || {
+                std::fs::create_dir_all(augmented_dir).unwrap();
+                train_and_eval(augmented_dir, recipe, mesh, train, RENDERS, &[oblique]).remove(0)
+            });
+            (plain.join().unwrap(), augmented.join().unwrap())
+        });
         let plain_oblique = plain.remove(1);
         Puzzle {
             fit: plain.remove(0),
@@ -164,19 +176,28 @@ fn the_same_scene_at_1_10_and_100_times_gives_the_same_errors_in_scene_units() {
     // causes. At 1e-3 the rounding spread stays under 1.3× (train 0.147 / 0.119 / 0.138, not
     // ordered by scale, as noise is not).
     recipe.train.lr = 1e-3;
-    let mut results = Vec::new();
-    for scale in [1.0, 10.0, 100.0] {
-        let tmp = tempfile::tempdir().unwrap();
-        let (mesh, train, test) = puzzle_at(tmp.path(), scale, 12);
-        let r = train_and_eval(tmp.path(), &recipe, &mesh, &train, 48, &[&train, &test]);
-        let unit = |e: &EvalReport| {
-            (
-                e.summary.position_error_m.mean / scale,
-                e.summary.rotation_error_deg.mean,
-            )
-        };
-        results.push((scale, unit(&r[0]), unit(&r[1])));
-    }
+    // The three trainings run side by side (each alone leaves part of the cores idle).
+    let results: Vec<_> = std::thread::scope(|scope| {
+        let recipe = &recipe;
+        let runs: Vec<_> = [1.0, 10.0, 100.0]
+            .map(|scale| {
+                scope.spawn(move || {
+                    let tmp = tempfile::tempdir().unwrap();
+                    let (mesh, train, test) = puzzle_at(tmp.path(), scale, 12);
+                    let r = train_and_eval(tmp.path(), recipe, &mesh, &train, 48, &[&train, &test]);
+                    let unit = |e: &EvalReport| {
+                        (
+                            e.summary.position_error_m.mean / scale,
+                            e.summary.rotation_error_deg.mean,
+                        )
+                    };
+                    (scale, unit(&r[0]), unit(&r[1]))
+                })
+            })
+            .into_iter()
+            .collect();
+        runs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
     eprintln!("(scale, train (size units, °), test (size units, °)): {results:?}");
     // Renders of the scaled scenes differ by float rounding, and 200 steps of training amplify
     // that: the errors in scene units differed by up to 27 % between the scales (measured over two
