@@ -1,5 +1,5 @@
 //! No input of at most 1 MB makes the server use more than 1 GB of memory or more than 5 s of
-//! CPU (issue 16). The real `squeezepose serve` over SQLite takes a catalogue of hostile (and of
+//! CPU. The real `squeezepose serve` over SQLite takes a catalogue of hostile (and of
 //! legitimate but expensive) inputs, each at most 1 MB, on the routes that take uploads; before
 //! each request the server's peak resident set is reset (`/proc/PID/clear_refs`), after it the
 //! peak (`VmHWM`) and the CPU time it spent (all its threads, and the scene check's child

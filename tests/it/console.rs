@@ -1,4 +1,4 @@
-//! The web console (issue 18) in a real headless browser: Debian's Chromium driven by
+//! The web console in a real headless browser: Debian's Chromium driven by
 //! playwright-core (`tests/console/e2e.mjs`) against `squeezepose serve` on a generated
 //! environment. Every action goes through the console's pages, which call only the `/v1` API.
 //! Screenshots of each page at 1280×800 are written and checked to be non-blank.

@@ -1,4 +1,4 @@
-//! `deploy/` (issue 17): the Kubernetes manifests validate against the Kubernetes schemas and
+//! `deploy/`: the Kubernetes manifests validate against the Kubernetes schemas and
 //! the project's lints (`deploy/k8s/check.py`), the example configuration files are accepted by
 //! the programs they are for and document every key, and the Dockerfiles run the binaries the
 //! manifests name. (The topology itself runs in `multi_replica.rs`.)

@@ -1,4 +1,4 @@
-//! The deployment of `deploy/k8s` on one machine (issue 17): PostgreSQL, a local S3 (moto), the
+//! The deployment of `deploy/k8s` on one machine: PostgreSQL, a local S3 (moto), the
 //! migration Job, 2 API replicas, 2 render workers and 2 trainer workers, run as processes with
 //! the commands, environment variables, config files, ports and probe paths of
 //! `deploy/k8s/base` (read from it: see `topology`), so a drift between the manifests and the

@@ -1,4 +1,4 @@
-//! Acceptance test of the service (issue 8): `squeezepose serve` on port 0 over a temporary
+//! Acceptance test of the service: `squeezepose serve` on port 0 over a temporary
 //! database and blob folder, driven as a client would: create an environment, import a training
 //! and a test dataset archive and a scene, run a retrain job through the workers to completion,
 //! activate the model, and localize over HTTP and gRPC (unary and stream) with the same answers

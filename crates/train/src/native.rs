@@ -867,7 +867,7 @@ impl<'a, T: Real> Engine<'a, T> {
         );
         // dW = dY · colsᵀ, with both operands stored k-major ([M, O] and [M, C·k·k]): the layout
         // matrixmultiply needed for speed. The gemm kernels pack either layout, but taking the
-        // row-major buffers directly measured no faster (README), so the transposes stay.
+        // row-major buffers directly measured no faster (docs/training.md), so the transposes stay.
         let mut dyt = self.ws.take(o * m);
         transpose_into(&dy, o, m, &mut dyt);
         let mut colst = self.ws.take(ck * m);

@@ -21,7 +21,7 @@ use crate::{TrainConfig, TrainError};
 pub const MIN_REAL_FOR_VALIDATION: usize = 100;
 
 /// The default recipe: what every entry point trains with unless told otherwise. Each choice and
-/// the measurement behind it is recorded in the README's accuracy section.
+/// the measurement behind it is recorded in docs/training.md.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Recipe {
     /// Network input `(width, height)`.
@@ -48,12 +48,12 @@ impl Default for Recipe {
             // Every real image trains and the last epoch is kept: Atrium seeds 1–3, medium flight
             // plain, 16 of 160 images held out and the best epoch on them kept 2.46 m / 9.72°,
             // 2.31 m / 10.3°, 2.66 m / 12.5°; none held out 2.33 m / 9.62°, 2.43 m / 9.39°,
-            // 2.35 m / 10.0° (README).
+            // 2.35 m / 10.0° (docs/training.md).
             val_fraction: 0.0,
             photometric: true,
             // Atrium seeds 1–3, medium flight plain 2.37 m / 9.68° -> 2.28 m / 8.39° (it had
             // predicted the flight's pitch too level), low flight augmented 3.25 m / 8.98° ->
-            // 3.00 m / 7.32°; Puzzle oblique augmented 0.078 m / 4.79° -> 0.066 m / 4.30° (README).
+            // 3.00 m / 7.32°; Puzzle oblique augmented 0.078 m / 4.79° -> 0.066 m / 4.30° (docs/training.md).
             turn: Some(ViewTurn::default()),
             spatial_descriptor: false,
             train: TrainConfig {
@@ -65,18 +65,18 @@ impl Default for Recipe {
                 // Atrium seed 1 (160 real images), low flight, augmented: 1800 renders and 2000
                 // steps (17 epochs) 4.95 m / 14.3°, with 4000 steps (32 epochs) 3.48 m / 7.87°
                 // (600 renders: 2000 steps 5.30 m / 17.8°, 4000 steps 5.96 m / 14.5°): more views
-                // need more passes over them (README). Atrium seed 4 (not tuned on), `train
+                // need more passes over them (docs/training.md). Atrium seed 4 (not tuned on), `train
                 // --render 1800`, low flight: 32 epochs 3.13 m / 8.01°, 48 epochs 2.43 m / 6.82°.
                 min_epochs: Some(48),
                 batch_size: 16,
                 patience: None,
                 // Real and rendered images as they come: repeating the real ones (a 25 % share)
-                // pulled oblique views towards the real flight's nadir poses (README).
+                // pulled oblique views towards the real flight's nadir poses (docs/training.md).
                 real_share: 0.0,
                 // Puzzle seed 1, `train --render 479 --seed 1`, oblique test flight: 5e-4
                 // 0.124 m / 7.21°, 1e-3 0.103 m / 6.14°, 2e-3 0.091 m / 4.66°, 3e-3 0.072 m /
                 // 4.09°; but at 3e-3 the Atrium's medium flight went 3.19 m / 9.95° -> 3.51 m /
-                // 13.1° plain (README).
+                // 13.1° plain (docs/training.md).
                 lr: 2e-3,
                 ..TrainConfig::default()
             },

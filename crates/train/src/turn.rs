@@ -6,7 +6,7 @@
 //! near the borders, where the turned view sees what the original did not (filled by repeating the
 //! border). [`ViewTurn`] draws such turns within a share of the camera's field of view, so a survey
 //! flown level teaches the model views pitched, yawed and rolled a little beyond it (the Atrium's
-//! medium flight looks 5–20° down where the training flight looks 0–15°, README).
+//! medium flight looks 5–20° down where the training flight looks 0–15°, docs/training.md).
 
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};

@@ -1,4 +1,4 @@
-//! Hostile meshes (issue 16): files that name files outside their upload, and files that declare
+//! Hostile meshes: files that name files outside their upload, and files that declare
 //! more than they hold. Each case builds its input in a temporary folder and expects a clear error,
 //! never a panic or an abort; for the file-reading cases, an error that names no server path,
 //! repeats nothing of the outside file, and reads the same whether the outside file exists or not.
